@@ -1,0 +1,57 @@
+"""The error hierarchy of femcapsule.
+
+Every failure a user can cause or meet is one of these; the CLI maps each to exit status 2 and
+a single ``error: ...`` line.
+
+``FemcapsuleError``
+    base class of everything raised on purpose.
+``SceneError`` (also a ``ValueError``)
+    malformed input: unknown or missing key, wrong unit, value out of its allowed range. The
+    message names the key and the allowed range.
+``InfeasibleGeometry``
+    the input is well formed but no equilibrium can exist (for instance the capsule cannot seal
+    in the pipette at this contact diameter). The message says why, with the numbers.
+``NotConverged``
+    an iterative method stopped without meeting its tolerance; ``history`` holds the residual
+    norms of the iterations made.
+``UnphysicalSolution`` (a ``UserWarning``)
+    an equilibrium was found but violates a physical validity check (Pc < 0, negative wall
+    reaction, wall crossing, bending not negligible). Reported as a warning string on the
+    solution, never silently dropped.
+"""
+
+from __future__ import annotations
+
+
+class FemcapsuleError(Exception):
+    """Base class of all errors raised by femcapsule on purpose."""
+
+
+class SceneError(FemcapsuleError, ValueError):
+    """Malformed input; the message names the offending key and its allowed range."""
+
+    def __init__(self, message: str, key: str | None = None):
+        super().__init__(message)
+        self.key = key
+
+
+class InfeasibleGeometry(FemcapsuleError):
+    """Well-formed input for which no equilibrium exists; the message says why."""
+
+
+class NotConverged(FemcapsuleError):
+    """An iterative solver did not meet its tolerance.
+
+    Attributes
+    ----------
+    history : list of float
+        Residual norm after each iteration (may be empty).
+    """
+
+    def __init__(self, message: str, history=None):
+        super().__init__(message)
+        self.history = list(history or [])
+
+
+class UnphysicalSolution(UserWarning):
+    """A computed equilibrium fails a physical validity check."""

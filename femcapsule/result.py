@@ -1,0 +1,298 @@
+"""Equilibria and the quantities derived from them, computed in one place for every method.
+
+A solver returns, for each equilibrium, the handful of scalars it computes accurately
+(dimensionless, see :mod:`femcapsule.geometry`) and the sampled meridian of the cap, cylinder and
+free region. Everything reported to users -- tension at the rim, contact angle, fracture energy,
+lengths, areas, volumes, validity checks -- is derived here, so results of different methods
+compare like for like.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import Problem
+
+CAP, CYLINDER, FREE, CONTACT = 0, 1, 2, 3
+REGION_NAMES = {CAP: "cap", CYLINDER: "cylinder", FREE: "free", CONTACT: "contact"}
+
+# the columns of a profile, in order (dimensionless in Profile, physical units in tables)
+PROFILE_FIELDS = ("a", "s", "r", "z", "theta", "tau_m", "tau_phi", "lambda_m", "lambda_phi")
+
+
+@dataclass
+class Profile:
+    """A meridian sampled along the material coordinate, from the pole in the pipette.
+
+    All arrays have the same length n; lengths / Rp, areas / Rp^2, tensions / (Pp Rp / 2),
+    angles in radians; ``region`` holds CAP, CYLINDER, FREE or CONTACT per point. The pole of the
+    cap is at z = 0 and z grows towards the sphere.
+    """
+
+    a: np.ndarray
+    s: np.ndarray
+    r: np.ndarray
+    z: np.ndarray
+    theta: np.ndarray
+    tau_m: np.ndarray
+    tau_phi: np.ndarray
+    lambda_m: np.ndarray
+    lambda_phi: np.ndarray
+    region: np.ndarray
+
+    def select(self, region: int) -> "Profile":
+        """The points of one region."""
+        keep = self.region == region
+        return Profile(**{k: getattr(self, k)[keep] for k in PROFILE_FIELDS}, region=self.region[keep])
+
+    @staticmethod
+    def concatenate(parts) -> "Profile":
+        parts = [p for p in parts if p is not None and len(p.a)]
+        return Profile(
+            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in PROFILE_FIELDS},
+            region=np.concatenate([p.region for p in parts]),
+        )
+
+
+@dataclass
+class Equilibrium:
+    """One equilibrium of a Problem, as computed by one method.
+
+    Parameters (dimensionless, see :mod:`femcapsule.geometry`)
+    ----------
+    problem : Problem
+    method : str
+        "cmc", "fe", "shooting" or "bvp".
+    internal_pressure_ratio : float
+        P_c = Pc / Pp (the Lagrange multiplier of the volume constraint).
+    cap_area, cap_volume, cap_length : float
+        Area, volume and axial length (pole to the wall) of the cap inside the pipette.
+    free_area, free_volume : float
+        Area of the free region and its volume up to the plane of the contact perimeter.
+    free_length : float
+        Axial distance from where the membrane leaves the wall to the contact perimeter.
+    free_reach : float
+        Largest axial distance of a free-region point beyond where it leaves the wall
+        (>= free_length; equal when the meridian advances monotonically).
+    rim_angle : float
+        theta_rim, meridian angle of the free membrane at the perimeter (rad).
+    rim_tension : float
+        tau_m at the perimeter (units of Pp Rp / 2).
+    profile : Profile
+        cap, cylinder and free region samples (the contact region is added here).
+    info : dict
+        Method diagnostics: iterations, residual history, branch index, ...
+    """
+
+    problem: Problem
+    method: str
+    internal_pressure_ratio: float
+    cap_area: float
+    cap_volume: float
+    cap_length: float
+    free_area: float
+    free_volume: float
+    free_length: float
+    free_reach: float
+    rim_angle: float
+    rim_tension: float
+    profile: Profile
+    info: dict = field(default_factory=dict)
+
+    # ---- derived scalars (dimensionless) -------------------------------------------------
+    @property
+    def cylinder_length(self) -> float:
+        """Lcyl = (a_t - a_cap) / (2 pi): area not in cap, free region or contact, on the wall."""
+        p = self.problem
+        return (p.rim_area - self.free_area - self.cap_area) / (2.0 * math.pi)
+
+    @property
+    def wall_exit(self) -> float:
+        """a_t, material coordinate where the free region leaves the wall."""
+        return self.problem.rim_area - self.free_area
+
+    @property
+    def length(self) -> float:
+        """L: pole in the pipette to the farthest point towards the sphere."""
+        return self.cap_length + self.cylinder_length + max(self.free_reach, self.free_length)
+
+    @property
+    def total_volume(self) -> float:
+        """Volume bookkeeping: cap + cylinder + free region - sphere segment."""
+        p = self.problem
+        return self.cap_volume + math.pi * self.cylinder_length + self.free_volume - p.indent_volume
+
+    @property
+    def contact_angle(self) -> float:
+        """theta_c = pi - |theta_rim - alpha| (rad), physics.md."""
+        return math.pi - abs(self.rim_angle - self.problem.contact_half_angle)
+
+    @property
+    def fracture_energy(self) -> float:
+        """w_f = tau_c (1 - cos theta_c), units of Pp Rp / 2 (Young-Dupre)."""
+        return self.rim_tension * (1.0 - math.cos(self.contact_angle))
+
+    @property
+    def pipette_tension(self) -> float:
+        """tau_m on the cylinder, (P_c + 1) in units of Pp Rp / 2 (axial balance at the wall)."""
+        return self.internal_pressure_ratio + 1.0
+
+    def wall_reaction(self) -> np.ndarray:
+        """N / Pp = P_c + 1 - tau_phi / 2 on the cylinder (at the junction if Lcyl = 0)."""
+        prof = self.profile
+        on_wall = prof.region == CYLINDER
+        if not np.any(on_wall):
+            # no cylinder: the junction points (end of cap, start of free region)
+            on_wall = np.zeros_like(on_wall)
+            for reg, pick in ((CAP, -1), (FREE, 0)):
+                idx = np.flatnonzero(prof.region == reg)
+                if idx.size:
+                    on_wall[idx[pick]] = True
+        return self.internal_pressure_ratio + 1.0 - prof.tau_phi[on_wall] / 2.0
+
+    # ---- validity ------------------------------------------------------------------------
+    def warnings(self) -> list[str]:
+        """Physical validity checks of physics.md, as readable strings (empty: all passed)."""
+        p = self.problem
+        out = []
+        if self.internal_pressure_ratio < 0:
+            out.append(
+                f"internal pressure Pc/Pp = {self.internal_pressure_ratio:.6g} < 0: the membrane "
+                "would buckle (unphysical shape)"
+            )
+        reaction = self.wall_reaction()
+        if reaction.size and reaction.min() < -1e-9:
+            out.append(
+                f"negative wall reaction (min N/Pp = {reaction.min():.6g}): the membrane would leave "
+                "the pipette wall"
+            )
+        free = self.profile.select(FREE)
+        if free.z.size:
+            z_exit = self.cap_length + self.cylinder_length
+            back = z_exit - free.z.min()
+            if back > 1e-9:
+                out.append(
+                    f"free membrane crosses the pipette wall (reaches {back * p.pipette_radius_um:.4g} um "
+                    "behind the pipette mouth)"
+                )
+        if self.rim_tension <= p.bending_tension:
+            out.append(
+                f"bending not negligible: tension at the rim {self.rim_tension * p.tension_scale_mN_per_m:.4g} "
+                f"mN/m <= 8 B / rc^2 = {p.bending_tension * p.tension_scale_mN_per_m:.4g} mN/m"
+            )
+        return out
+
+    # ---- profile -------------------------------------------------------------------------
+    def full_profile(self, contact_points: int = 33) -> Profile:
+        """Cap, cylinder and free region plus the contact region on the sphere.
+
+        In the bonded contact the tensions are carried by the adhesive and are not resolved by
+        the model; they are reported as 0 there. Stretches there follow from r / r0(a).
+        """
+        p = self.problem
+        prof = self.profile
+        alpha = p.contact_half_angle
+        rs = p.sphere_radius
+        free = prof.select(FREE)
+        z_rim = self.cap_length + self.cylinder_length + self.free_length
+        s_rim = free.s[-1] if free.s.size else prof.s[-1]
+        # polar angle from the sphere's pole facing the capsule, alpha at the rim -> 0 on the axis
+        phi = np.linspace(alpha, 0.0, contact_points)
+        r = rs * np.sin(phi)
+        z = z_rim - rs * (np.cos(phi) - math.cos(alpha))
+        s = s_rim + rs * (alpha - phi)
+        a = p.rim_area + 2 * math.pi * rs * rs * (np.cos(phi) - math.cos(alpha))
+        r0 = p.reference.radius(np.minimum(a, p.area))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam_phi = np.where(r0 > 0, r / np.where(r0 > 0, r0, 1.0), 1.0)
+        lam_phi[-1] = lam_phi[-2] if contact_points > 1 else 1.0  # pole: limit of the ratio
+        contact = Profile(
+            a=a, s=s, r=r, z=z, theta=math.pi + phi, tau_m=np.zeros_like(r), tau_phi=np.zeros_like(r),
+            lambda_m=1.0 / lam_phi, lambda_phi=lam_phi, region=np.full(r.shape, CONTACT),
+        )
+        return Profile.concatenate([prof, contact])
+
+    # ---- reporting -----------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """The solution keys of the JSON contract (units in the names)."""
+        p = self.problem
+        rp, tension = p.pipette_radius_um, p.tension_scale_mN_per_m
+        d = {
+            "internal_pressure_ratio": self.internal_pressure_ratio,
+            "internal_pressure_Pa": self.internal_pressure_ratio * p.suction_Pa,
+            "tension_rim_mN_per_m": self.rim_tension * tension,
+            "tension_rim_bar": self.rim_tension,
+            "tension_pipette_mN_per_m": self.pipette_tension * tension,
+            "contact_angle_deg": math.degrees(self.contact_angle),
+            "rim_angle_deg": math.degrees(self.rim_angle),
+            "contact_half_angle_deg": math.degrees(p.contact_half_angle),
+            "fracture_energy_mJ_per_m2": self.fracture_energy * tension,
+            "length_um": self.length * rp,
+            "cylinder_length_um": self.cylinder_length * rp,
+            "cap_length_um": self.cap_length * rp,
+            "free_length_um": self.free_length * rp,
+            "free_area_um2": self.free_area * rp**2,
+            "cap_area_um2": self.cap_area * rp**2,
+            "cylinder_area_um2": 2 * math.pi * self.cylinder_length * rp**2,
+            "contact_area_um2": p.contact_area * rp**2,
+            "free_volume_um3": self.free_volume * rp**3,
+            "cap_volume_um3": self.cap_volume * rp**3,
+            "cylinder_volume_um3": math.pi * self.cylinder_length * rp**3,
+            "indent_volume_um3": p.indent_volume * rp**3,
+            "volume_um3": self.total_volume * rp**3,
+            "wall_reaction_min_Pa": float(self.wall_reaction().min()) * p.suction_Pa
+            if self.wall_reaction().size
+            else None,
+            "dimensionless_suction": None if p.mu == 0 else p.dimensionless_suction,
+            "reference": p.reference_kind,
+            "warnings": self.warnings(),
+        }
+        d.update({k: v for k, v in self.info.items() if k in INFO_KEYS})
+        return d
+
+    def profile_table(self) -> dict:
+        """The full meridian in physical units: column name -> array."""
+        p = self.problem
+        prof = self.full_profile()
+        rp, tension = p.pipette_radius_um, p.tension_scale_mN_per_m
+        return {
+            "region": np.array([REGION_NAMES[int(k)] for k in prof.region]),
+            "a_um2": prof.a * rp**2,
+            "s_um": prof.s * rp,
+            "r_um": prof.r * rp,
+            "z_um": prof.z * rp,
+            "theta_rad": prof.theta,
+            "tau_m_mN_per_m": prof.tau_m * tension,
+            "tau_phi_mN_per_m": prof.tau_phi * tension,
+            "lambda_m": prof.lambda_m,
+            "lambda_phi": prof.lambda_phi,
+        }
+
+
+# diagnostics copied from Equilibrium.info into the JSON document
+INFO_KEYS = ("branch", "iterations", "residual", "elements", "order", "dofs", "cap_model")
+
+
+@dataclass
+class Result:
+    """All equilibria of one scene found by one method, ordered by free area (primary first)."""
+
+    problem: Problem
+    method: str
+    solutions: list
+    scene: object = None
+
+    @property
+    def primary(self) -> Equilibrium:
+        """The equilibrium with the smallest free region."""
+        return self.solutions[0]
+
+    def to_dict(self) -> dict:
+        return {
+            "method": self.method,
+            "scene": self.scene.canonical() if self.scene is not None else None,
+            "solutions": [s.to_dict() for s in self.solutions],
+        }

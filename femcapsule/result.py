@@ -296,3 +296,43 @@ class Result:
             "scene": self.scene.canonical() if self.scene is not None else None,
             "solutions": [s.to_dict() for s in self.solutions],
         }
+
+
+# columns of the readable summary table: (header, JSON key, format)
+SUMMARY_COLUMNS = (
+    ("#", None, "{:>2d}"),
+    ("Pc/Pp", "internal_pressure_ratio", "{:>10.6f}"),
+    ("tau_c mN/m", "tension_rim_mN_per_m", "{:>11.6f}"),
+    ("tau_c_bar", "tension_rim_bar", "{:>10.6f}"),
+    ("theta_c deg", "contact_angle_deg", "{:>11.4f}"),
+    ("w_f mJ/m2", "fracture_energy_mJ_per_m2", "{:>10.6f}"),
+    ("L um", "length_um", "{:>9.4f}"),
+    ("Lcyl um", "cylinder_length_um", "{:>9.4f}"),
+    ("A_free um2", "free_area_um2", "{:>10.4f}"),
+)
+
+
+def summary_table(result: Result) -> str:
+    """A readable table of all equilibria (primary first) with the scene and any warnings."""
+    lines = []
+    if result.scene is not None:
+        s = result.scene
+        lines.append(
+            f"scene {s.source or '<memory>'}: A = {s.area:g} um^2, V = {s.volume:g} um^3, "
+            f"mu = {s.shear_modulus:g} mN/m ({s.reference} reference), Rp = {s.pipette_radius:g} um, "
+            f"Pp = {s.suction:g} Pa, Dp = {s.sphere_diameter:g} um, Dc = {s.contact_diameter:g} um"
+        )
+    n = len(result.solutions)
+    lines.append(f"method {result.method}: {n} equilibri{'um' if n == 1 else 'a'} (ordered by free area, primary first)")
+    header = "  ".join(f"{h:>{len(f.format(0) if k else f.format(0))}}" for h, k, f in SUMMARY_COLUMNS)
+    lines.append(header)
+    warnings = []
+    for i, sol in enumerate(result.solutions):
+        d = sol.to_dict()
+        cells = [f.format(i) if k is None else f.format(d[k]) for _, k, f in SUMMARY_COLUMNS]
+        lines.append("  ".join(cells))
+        warnings += [f"  solution {i}: {w}" for w in d["warnings"]]
+    if warnings:
+        lines.append("warnings:")
+        lines += warnings
+    return "\n".join(lines)

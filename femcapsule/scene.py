@@ -1,0 +1,385 @@
+"""Scenes: one configuration of capsule, pipette, sphere and contact, with units.
+
+A scene is a TOML file::
+
+    [capsule]
+    area = "135 um^2"
+    volume = "130 um^3"
+    shear_modulus = "0 mN/m"     # 0 = fluid membrane
+    reference = "sphere"          # stress-free shape: "sphere" or "biconcave"
+    [pipette]
+    radius = "2.5 um"
+    suction = "100 dyn/cm^2"
+    [sphere]
+    diameter = "6.0 um"
+    [contact]
+    diameter = "3.0 um"
+
+Every dimensional value is a number in the canonical unit or a string with units parsed by pint.
+Canonical units: um, um^2, um^3, Pa, mN/m (and J for the optional bending modulus). Optional
+tables: ``[solver]`` (method, discretisation) and ``[output]`` (what to write, where); see
+``SOLVER_KEYS`` and ``OUTPUT_KEYS``. Every malformed input raises :class:`SceneError` with a
+one-line message naming the key and the allowed range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from .errors import SceneError
+from .geometry import Problem, sphere_volume_for_area
+
+# key -> (canonical unit, pint dimensionality, description)
+QUANTITY_KEYS = {
+    ("capsule", "area"): ("um^2", "membrane area A"),
+    ("capsule", "volume"): ("um^3", "enclosed volume V"),
+    ("capsule", "shear_modulus"): ("mN/m", "membrane shear modulus mu"),
+    ("capsule", "bending_modulus"): ("J", "bending modulus B (only for the bending check)"),
+    ("pipette", "radius"): ("um", "pipette inner radius Rp"),
+    ("pipette", "suction"): ("Pa", "suction pressure Pp"),
+    ("sphere", "diameter"): ("um", "test sphere diameter Dp"),
+    ("contact", "diameter"): ("um", "contact diameter Dc"),
+}
+REQUIRED = [k for k in QUANTITY_KEYS if k != ("capsule", "bending_modulus")] + [("capsule", "shear_modulus")]
+OPTIONAL_CAPSULE = {"reference": "sphere", "bending_modulus": 1e-19}
+METHODS = ("auto", "cmc", "fe", "shooting", "bvp")
+SOLVER_KEYS = {
+    "method": METHODS,
+    "order": (1, 2),
+    "elements": "integer >= 2",
+    "cap": ("free", "hemisphere"),
+    "tolerance": "number in (0, 1e-3]",
+    "variant": ("full", "pressureless"),
+}
+OUTPUT_KEYS = {
+    "directory": "path",
+    "profile": "true/false: write profile CSV",
+    "summary": "true/false: write summary JSON",
+    "mesh": "file name of a VTK/XDMF mesh (vtu, vtk, xdmf) or empty",
+    "divisions": "integer >= 8",
+    "cell": ("quad", "triangle"),
+    "png": "file name of a 3D rendering or empty",
+    "profile_png": "file name of a meridian plot or empty",
+}
+TABLES = {"capsule", "pipette", "sphere", "contact", "solver", "output"}
+
+_ureg = None
+
+
+def _units():
+    """The pint registry, created on first use (pint takes ~0.3 s to import)."""
+    global _ureg
+    if _ureg is None:
+        import pint
+
+        _ureg = pint.UnitRegistry()
+        _ureg.define("micron = micrometer")
+    return _ureg
+
+
+def parse_quantity(value, unit: str, key: str) -> float:
+    """``value`` (number in ``unit`` or string with units) as a float in ``unit``.
+
+    Raises SceneError naming ``key`` for text that is not a quantity, a wrong dimension, or a
+    non-finite value.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise SceneError(f"{key}: expected a number in {unit} or a string with units, got {value!r}", key)
+    if isinstance(value, str):
+        ureg = _units()
+        try:
+            q = ureg.Quantity(value.replace("µ", "u").strip())
+        except Exception:
+            raise SceneError(f"{key}: cannot read {value!r} as a quantity (example: \"2.5 um\")", key) from None
+        if not hasattr(q, "to") or not hasattr(q, "magnitude"):
+            raise SceneError(f"{key}: cannot read {value!r} as a quantity", key)
+        if q.dimensionless and unit != "1":
+            # a bare number in a string: the canonical unit
+            number = float(q.magnitude)
+        else:
+            try:
+                number = float(q.to(unit).magnitude)
+            except Exception:
+                raise SceneError(
+                    f"{key}: {value!r} has units of {q.dimensionality}, expected a quantity convertible to {unit}",
+                    key,
+                ) from None
+    else:
+        number = float(value)
+    if not math.isfinite(number):
+        raise SceneError(f"{key}: value must be finite, got {value!r}", key)
+    return number
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """``[solver]`` table: which method and how finely."""
+
+    method: str = "auto"
+    order: int = 2
+    elements: int = 64
+    cap: str = "free"
+    tolerance: float = 1e-10
+    variant: str = "full"
+
+
+@dataclass(frozen=True)
+class OutputSettings:
+    """``[output]`` table: what ``femcapsule run`` writes, and where."""
+
+    directory: str = "femcapsule-out"
+    profile: bool = True
+    summary: bool = True
+    mesh: str = ""
+    divisions: int = 64
+    cell: str = "quad"
+    png: str = ""
+    profile_png: str = ""
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A validated configuration in canonical units (um, um^2, um^3, Pa, mN/m, J)."""
+
+    area: float
+    volume: float
+    shear_modulus: float
+    pipette_radius: float
+    suction: float
+    sphere_diameter: float
+    contact_diameter: float
+    reference: str = "sphere"
+    bending_modulus: float = 1e-19
+    solver: SolverSettings = field(default_factory=SolverSettings)
+    output: OutputSettings = field(default_factory=OutputSettings)
+    source: str = ""
+
+    def __post_init__(self):
+        self.validate()
+
+    # ---- construction ----------------------------------------------------------------
+    @classmethod
+    def from_toml(cls, path) -> "Scene":
+        """Read and validate a TOML scene file."""
+        import tomllib
+
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise SceneError(f"scene file {str(path)!r} does not exist", "scene") from None
+        except OSError as exc:
+            raise SceneError(f"cannot read scene file {str(path)!r}: {exc.strerror}", "scene") from None
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise SceneError(f"scene file {path.name}: invalid TOML: {exc}", "scene") from None
+        return cls.from_dict(data, source=str(path))
+
+    @classmethod
+    def default(cls) -> "Scene":
+        """The embedded default scene (the red cell of the seed, shipped with the package)."""
+        text = resources.files("femcapsule").joinpath("data/default.toml").read_text(encoding="utf-8")
+        import tomllib
+
+        return cls.from_dict(tomllib.loads(text), source="<default>")
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "") -> "Scene":
+        """Validate a parsed TOML document (nested dicts) into a Scene."""
+        if not isinstance(data, dict):
+            raise SceneError("scene must be a table of tables", "scene")
+        for table in data:
+            if table not in TABLES:
+                raise SceneError(f"unknown table [{table}]; allowed: {', '.join(sorted(TABLES))}", table)
+            if not isinstance(data[table], dict):
+                raise SceneError(f"[{table}] must be a table", table)
+        values = {}
+        allowed = {t: {k for (tt, k) in QUANTITY_KEYS if tt == t} for t in ("capsule", "pipette", "sphere", "contact")}
+        allowed["capsule"] |= {"reference"}
+        for table, keys in allowed.items():
+            for key in data.get(table, {}):
+                if key not in keys:
+                    raise SceneError(
+                        f"unknown key {table}.{key}; allowed in [{table}]: {', '.join(sorted(keys))}", f"{table}.{key}"
+                    )
+        for (table, key), (unit, what) in QUANTITY_KEYS.items():
+            name = f"{table}.{key}"
+            if key not in data.get(table, {}):
+                if (table, key) == ("capsule", "bending_modulus"):
+                    continue
+                raise SceneError(f"missing key {name} ({what}, in {unit})", name)
+            values[name] = parse_quantity(data[table][key], unit, name)
+        reference = data.get("capsule", {}).get("reference", "sphere")
+        solver = _settings(SolverSettings, data.get("solver", {}), "solver", SOLVER_KEYS)
+        output = _settings(OutputSettings, data.get("output", {}), "output", OUTPUT_KEYS)
+        return cls(
+            area=values["capsule.area"],
+            volume=values["capsule.volume"],
+            shear_modulus=values["capsule.shear_modulus"],
+            reference=reference,
+            bending_modulus=values.get("capsule.bending_modulus", OPTIONAL_CAPSULE["bending_modulus"]),
+            pipette_radius=values["pipette.radius"],
+            suction=values["pipette.suction"],
+            sphere_diameter=values["sphere.diameter"],
+            contact_diameter=values["contact.diameter"],
+            solver=solver,
+            output=output,
+            source=source,
+        )
+
+    def replace(self, **changes) -> "Scene":
+        """A new validated scene with some values changed (canonical units), e.g. contact_diameter."""
+        solver = changes.pop("solver", None)
+        if isinstance(solver, dict):
+            solver = dataclasses.replace(self.solver, **solver)
+        new = dataclasses.replace(self, **changes, **({"solver": solver} if solver else {}))
+        return new
+
+    # ---- validation ------------------------------------------------------------------
+    def validate(self) -> None:
+        """Check ranges; raises SceneError naming the key and its allowed range."""
+        for name, value, unit in (
+            ("capsule.area", self.area, "um^2"),
+            ("capsule.volume", self.volume, "um^3"),
+            ("pipette.radius", self.pipette_radius, "um"),
+            ("pipette.suction", self.suction, "Pa"),
+            ("sphere.diameter", self.sphere_diameter, "um"),
+            ("contact.diameter", self.contact_diameter, "um"),
+            ("capsule.bending_modulus", self.bending_modulus, "J"),
+        ):
+            _finite(name, value)
+            if name == "capsule.bending_modulus":
+                if value < 0:
+                    raise SceneError(f"{name} = {value:g} {unit}: allowed range is >= 0", name)
+            elif not value > 0:
+                raise SceneError(f"{name} = {value:g} {unit}: must be positive (allowed range > 0 {unit})", name)
+        _finite("capsule.shear_modulus", self.shear_modulus)
+        if self.shear_modulus < 0:
+            raise SceneError(
+                f"capsule.shear_modulus = {self.shear_modulus:g} mN/m: allowed range is >= 0 (0 = fluid)",
+                "capsule.shear_modulus",
+            )
+        if self.reference not in ("sphere", "biconcave"):
+            raise SceneError(
+                f"capsule.reference = {self.reference!r}: allowed values are \"sphere\", \"biconcave\"",
+                "capsule.reference",
+            )
+        vmax = sphere_volume_for_area(self.area)
+        if self.volume > vmax * (1 + 1e-12):
+            raise SceneError(
+                f"capsule.volume = {self.volume:.6g} um^3 exceeds the largest volume area {self.area:.6g} um^2 can "
+                f"enclose (a sphere: {vmax:.6g} um^3); allowed range 0 < volume <= {vmax:.6g} um^3",
+                "capsule.volume",
+            )
+        if self.contact_diameter >= 2 * self.pipette_radius:
+            raise SceneError(
+                f"contact.diameter = {self.contact_diameter:g} um must be smaller than the pipette diameter "
+                f"2 Rp = {2 * self.pipette_radius:g} um (allowed range 0 < Dc < {2 * self.pipette_radius:g} um)",
+                "contact.diameter",
+            )
+        if self.contact_diameter > self.sphere_diameter:
+            raise SceneError(
+                f"contact.diameter = {self.contact_diameter:g} um exceeds the sphere diameter "
+                f"{self.sphere_diameter:g} um (allowed range 0 < Dc <= Dp)",
+                "contact.diameter",
+            )
+        if self.solver.method == "cmc" and self.shear_modulus > 0:
+            raise SceneError(
+                "solver.method = \"cmc\" is the fluid solution and needs capsule.shear_modulus = 0; use \"fe\", "
+                "\"shooting\" or \"bvp\" (or \"auto\") for a membrane with shear",
+                "solver.method",
+            )
+        if self.solver.variant == "pressureless" and self.shear_modulus == 0:
+            raise SceneError(
+                "solver.variant = \"pressureless\" exists only with shear (capsule.shear_modulus > 0)", "solver.variant"
+            )
+
+    # ---- derived -----------------------------------------------------------------------
+    @property
+    def method(self) -> str:
+        """The method "auto" resolves to: the fluid solver for mu = 0, FE otherwise."""
+        if self.solver.method != "auto":
+            return self.solver.method
+        return "cmc" if self.shear_modulus == 0 else "fe"
+
+    def problem(self) -> Problem:
+        """The dimensionless Problem (lengths / Rp, pressures / Pp, tensions / (Pp Rp / 2))."""
+        rp, pp = self.pipette_radius, self.suction
+        tension_scale = 0.5 * pp * rp * 1e-3  # mN/m
+        rc = 0.5 * self.contact_diameter
+        # B / rc^2 in mN/m: J / um^2 = 1e12 N/m = 1e15 mN/m
+        bending = 8.0 * self.bending_modulus / rc**2 * 1e15
+        return Problem(
+            area=self.area / rp**2,
+            volume=self.volume / rp**3,
+            contact_radius=rc / rp,
+            sphere_radius=0.5 * self.sphere_diameter / rp,
+            mu=self.shear_modulus / tension_scale,
+            reference_kind=self.reference,
+            pressureless=self.solver.variant == "pressureless",
+            bending_tension=bending / tension_scale,
+            pipette_radius_um=rp,
+            suction_Pa=pp,
+        )
+
+    def canonical(self) -> dict:
+        """The inputs in canonical units, for the JSON document (units in the key names)."""
+        return {
+            "area_um2": self.area,
+            "volume_um3": self.volume,
+            "shear_modulus_mN_per_m": self.shear_modulus,
+            "reference": self.reference,
+            "bending_modulus_J": self.bending_modulus,
+            "pipette_radius_um": self.pipette_radius,
+            "suction_Pa": self.suction,
+            "sphere_diameter_um": self.sphere_diameter,
+            "contact_diameter_um": self.contact_diameter,
+            "dimensionless_suction": (
+                None if self.shear_modulus == 0 else self.suction * self.pipette_radius * 1e-3 / self.shear_modulus
+            ),
+            "solver": dataclasses.asdict(self.solver),
+        }
+
+
+def _finite(name, value):
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise SceneError(f"{name}: value must be a finite number, got {value!r}", name)
+
+
+def _settings(cls, table: dict, prefix: str, allowed: dict):
+    """Build SolverSettings / OutputSettings from a TOML table, checking every key and value."""
+    defaults = cls()
+    values = {}
+    for key, value in table.items():
+        name = f"{prefix}.{key}"
+        if key not in allowed:
+            raise SceneError(f"unknown key {name}; allowed in [{prefix}]: {', '.join(allowed)}", name)
+        rule = allowed[key]
+        expected = type(getattr(defaults, key))
+        if isinstance(rule, tuple):
+            if value not in rule or isinstance(value, bool):
+                shown = ", ".join(repr(v) if isinstance(v, str) else str(v) for v in rule)
+                raise SceneError(f"{name} = {value!r}: allowed values are {shown}", name)
+        elif expected is bool:
+            if not isinstance(value, bool):
+                raise SceneError(f"{name} = {value!r}: must be true or false", name)
+        elif expected is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise SceneError(f"{name} = {value!r}: must be an integer ({rule})", name)
+            low = 8 if key == "divisions" else 2
+            if not low <= value <= 100000:
+                raise SceneError(f"{name} = {value}: allowed range {low} to 100000", name)
+        elif expected is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= 1e-3:
+                raise SceneError(f"{name} = {value!r}: allowed range is 0 < {key} <= 1e-3", name)
+            value = float(value)
+        elif expected is str:
+            if not isinstance(value, str):
+                raise SceneError(f"{name} = {value!r}: must be a string ({rule})", name)
+        values[key] = value
+    return cls(**values)

@@ -1,0 +1,128 @@
+"""The command-line contract: JSON keys, exit codes, one-line errors, files written."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from femcapsule import Scene, solve
+from femcapsule.cli import main
+
+CONTRACT_KEYS = {
+    "internal_pressure_ratio", "internal_pressure_Pa", "tension_rim_mN_per_m", "tension_rim_bar",
+    "contact_angle_deg", "rim_angle_deg", "fracture_energy_mJ_per_m2", "length_um",
+    "cylinder_length_um", "free_area_um2", "warnings",
+}
+
+SCENE = """
+[capsule]
+area = "135 um^2"
+volume = "{volume} um^3"
+shear_modulus = "0 mN/m"
+reference = "sphere"
+[pipette]
+radius = "2.5 um"
+suction = "100 dyn/cm^2"
+[sphere]
+diameter = "6.0 um"
+[contact]
+diameter = "3.0 um"
+"""
+
+
+def write_scene(tmp_path, volume=130, extra=""):
+    p = tmp_path / f"scene_{volume}.toml"
+    p.write_text(SCENE.format(volume=volume) + extra)
+    return p
+
+
+def run_cli(*args):
+    """The installed entry point in a subprocess, as a user runs it."""
+    return subprocess.run([sys.executable, "-m", "femcapsule.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_solve_json_contract(tmp_path):
+    proc = run_cli("solve", write_scene(tmp_path, 115), "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""
+    doc = json.loads(proc.stdout)  # stdout holds one JSON document and nothing else
+    assert set(doc) == {"method", "scene", "solutions"}
+    assert doc["method"] == "cmc"
+    assert doc["scene"]["suction_Pa"] == pytest.approx(10.0)
+    assert len(doc["solutions"]) == 2
+    for sol in doc["solutions"]:
+        assert CONTRACT_KEYS <= set(sol)
+        assert isinstance(sol["warnings"], list)
+    areas = [s["free_area_um2"] for s in doc["solutions"]]
+    assert areas == sorted(areas)  # primary first
+    # the numbers are the library's (itself verified against independent references in test_cmc)
+    lib = solve(Scene.from_toml(write_scene(tmp_path, 115))).to_dict()
+    assert doc["solutions"][0]["internal_pressure_ratio"] == lib["solutions"][0]["internal_pressure_ratio"]
+
+
+@pytest.mark.parametrize("args,needle", [
+    (("solve", "missing.toml", "--json"), "does not exist"),
+    (("solve",), "the following arguments are required"),
+    (("nonsense",), "invalid choice"),
+])
+def test_errors_are_one_line_exit_2(args, needle):
+    proc = run_cli(*args)
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0]
+    assert "Traceback" not in proc.stderr
+
+
+def test_infeasible_scene_is_an_error(tmp_path):
+    proc = run_cli("solve", write_scene(tmp_path, 110), "--json")
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.startswith("error: no equilibrium: the capsule cannot seal in the pipette")
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_bad_key_is_an_error(tmp_path):
+    path = write_scene(tmp_path, 130, extra='[solver]\nmethod = "quantum"\n')
+    proc = run_cli("solve", path, "--json")
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("error: solver.method = 'quantum': allowed values")
+
+
+def test_run_default_scene_writes_results(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "Pc/Pp" in printed and "theta_c deg" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scene"]["area_um2"] == 135.0
+    profile = (out / "profile.csv").read_text().splitlines()
+    assert profile[0].startswith("region,a_um2,s_um,r_um,z_um,theta_rad")
+    regions = {line.split(",")[0] for line in profile[1:]}
+    assert regions == {"cap", "cylinder", "free", "contact"}
+    # no temporary files left behind by the atomic writes
+    assert sorted(p.name for p in out.iterdir()) == ["profile.csv", "summary.json"]
+
+
+def test_run_refuses_unwritable_output_before_computing(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    proc = run_cli("run", "--out", blocker)
+    assert proc.returncode == 2 and "not a directory" in proc.stderr
+    if os.geteuid() != 0:  # root can write anywhere; the not-a-directory case covers root
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+        proc = run_cli("run", "--out", ro / "sub")
+        assert proc.returncode == 2 and "not writable" in proc.stderr
+
+
+def test_console_script_is_installed():
+    exe = Path(sys.executable).with_name("femcapsule")
+    if not exe.exists():
+        pytest.fail("the femcapsule console script is not installed beside the interpreter")
+    proc = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.startswith("femcapsule ")

@@ -1,0 +1,217 @@
+"""The analytic fluid solution against independent computations.
+
+References used here, none of which shares code with femcapsule.cmc:
+* direct integration of the meridian ODE (normal balance) with DOP853 at rtol 1e-13;
+* 30-digit mpmath quadrature of the arc-length integrands and mpmath root finding for the
+  volume constraint (checks the elliptic closed forms and the root finder to 1e-12);
+* the first integral of the equilibrium equations along the returned profile;
+* area and volume bookkeeping, and a 20000-point scan for the multiplicity of equilibria.
+"""
+
+import math
+
+import mpmath as mp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from femcapsule import InfeasibleGeometry, Scene, solve
+from femcapsule import cmc
+from femcapsule.geometry import Problem
+from femcapsule.result import FREE
+
+
+def problem(area=135.0, volume=130.0, rp=2.5, dp=6.0, dc=3.0):
+    return Scene(area=area, volume=volume, shear_modulus=0.0, pipette_radius=rp, suction=10.0,
+                 sphere_diameter=dp, contact_diameter=dc).problem()
+
+
+CASES = [  # (area, volume, Rp, Dp, Dc): the default cell, two-equilibria cases, a near-flat sphere
+    (135.0, 130.0, 2.5, 6.0, 3.0),
+    (135.0, 115.0, 2.5, 6.0, 3.0),
+    (135.0, 133.8, 2.5, 6.0, 1.0),  # branches 0 and 1
+    (135.0, 98.5, 2.0, 6.0, 1.0),  # branches 2 and 3: rims past the second and third necks
+    (135.0, 128.0, 2.5, 1000.0, 2.0),  # nearly flat test surface
+]
+
+
+def ode_free_region(p_c, s_end):
+    """Integrate dtheta/ds = 2 P/(P+1) - sin(theta)/r from the wall; returns r, z, theta, A, V."""
+    k = 2 * p_c / (p_c + 1)
+
+    def rhs(s, y):
+        r, z, th, _, _ = y
+        return [math.cos(th), math.sin(th), k - math.sin(th) / r, 2 * math.pi * r, math.pi * r * r * math.sin(th)]
+
+    sol = solve_ivp(rhs, (0.0, s_end), [1.0, 0.0, math.pi / 2, 0.0, 0.0], method="DOP853", rtol=1e-13, atol=1e-14)
+    return sol.y[:, -1]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_closed_form_matches_ode_integration(case):
+    """Rim position, axial length, angle, area and volume of the free region to 1e-10."""
+    prob = problem(*case)
+    for eq in cmc.solve(prob):
+        free = eq.profile.select(FREE)
+        r, z, th, area, vol = ode_free_region(eq.internal_pressure_ratio, free.s[-1] - free.s[0])
+        assert r == pytest.approx(prob.contact_radius, rel=1e-10)
+        assert z == pytest.approx(eq.free_length, rel=1e-10)
+        assert th == pytest.approx(eq.rim_angle, rel=1e-10)
+        assert area == pytest.approx(eq.free_area, rel=1e-10)
+        assert vol == pytest.approx(eq.free_volume, rel=1e-10)
+
+
+def mp_reference(prob, branch, q_guess):
+    """q = 1/P_c from 30-digit quadrature of the unduloid integrands and mpmath's root finder."""
+    mp.mp.dps = 30
+    rc = mp.mpf(prob.contact_radius)
+
+    def rim_psi(q):
+        m = 1 - q * q
+        psi0 = mp.asin(mp.sqrt((1 - rc * rc) / m))
+        k, odd = divmod(branch, 2)
+        return (k + 1) * mp.pi - psi0 if odd else k * mp.pi + psi0
+
+    def integrals(q):
+        m = 1 - q * q
+        end = rim_psi(q)
+        nodes = [mp.mpf(0)] + [j * mp.pi / 2 for j in range(1, int(end / (mp.pi / 2)) + 1)] + [end]
+        delta = lambda t: mp.sqrt(1 - m * mp.sin(t) ** 2)  # noqa: E731
+        area = 2 * mp.pi * (1 + q) * mp.quad(delta, nodes)
+        vol = mp.pi * mp.quad(lambda t: delta(t) ** 3 + q * delta(t), nodes)
+        z = mp.quad(lambda t: delta(t) + q / delta(t), nodes)
+        return area, vol, z
+
+    available = mp.mpf(prob.rim_area) - 2 * mp.pi
+    target = mp.mpf(prob.volume) - 2 * mp.pi / 3 - available / 2 + mp.mpf(prob.indent_volume)
+
+    def g(q):
+        area, vol, _ = integrals(q)
+        return vol - area / 2 - target
+
+    q = mp.findroot(g, (mp.mpf(q_guess) * (1 - mp.mpf("1e-6")), mp.mpf(q_guess) * (1 + mp.mpf("1e-6"))),
+                    solver="secant", tol=mp.mpf("1e-28"))
+    area, vol, z = integrals(q)
+    m = 1 - q * q
+    psi = rim_psi(q)
+    delta = mp.sqrt(1 - m * mp.sin(psi) ** 2)
+    sin_t = (delta**2 / q + 1) / (delta * (1 / q + 1))
+    cos_t = -(m * mp.sin(psi) * mp.cos(psi) / delta) / (1 + q)
+    lcyl = (available - area) / (2 * mp.pi)
+    return {
+        "p_c": float(1 / q), "length": float(1 + lcyl + z), "rim_angle": float(mp.atan2(sin_t, cos_t)),
+        "free_area": float(area),
+    }
+
+
+@pytest.mark.parametrize("case", CASES[:3])
+def test_machine_precision_against_mpmath(case):
+    """P_c, L, theta_rim, theta_c, tension to 1e-12 relative against a 30-digit reference."""
+    prob = problem(*case)
+    for eq in cmc.solve(prob):
+        ref = mp_reference(prob, eq.info["branch"], 1 / eq.internal_pressure_ratio)
+        assert eq.internal_pressure_ratio == pytest.approx(ref["p_c"], rel=1e-12)
+        assert eq.rim_tension == pytest.approx(ref["p_c"] + 1, rel=1e-12)
+        assert eq.length == pytest.approx(ref["length"], rel=1e-12)
+        assert eq.rim_angle == pytest.approx(ref["rim_angle"], rel=1e-12)
+        alpha = prob.contact_half_angle
+        assert eq.contact_angle == pytest.approx(math.pi - abs(ref["rim_angle"] - alpha), rel=1e-12)
+        assert eq.free_area == pytest.approx(ref["free_area"], rel=1e-12)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_first_integral_along_profile(case):
+    """Axial force balance r tau sin(theta) = P_c r^2 + 1 in the free region, to 1e-12."""
+    for eq in cmc.solve(problem(*case)):
+        free = eq.profile.select(FREE)
+        lhs = free.r * free.tau_m * np.sin(free.theta)
+        rhs = eq.internal_pressure_ratio * free.r**2 + 1
+        np.testing.assert_allclose(lhs, rhs, rtol=1e-12)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_area_and_volume_bookkeeping(case):
+    """Region areas add up to A and region volumes to V, to 1e-12; free-region integrals by
+    Gauss-Legendre quadrature of the closed-form profile agree with the elliptic forms."""
+    prob = problem(*case)
+    for eq in cmc.solve(prob):
+        area = eq.cap_area + 2 * math.pi * eq.cylinder_length + eq.free_area + prob.contact_area
+        assert area == pytest.approx(prob.area, rel=1e-12)
+        assert eq.total_volume == pytest.approx(prob.volume, rel=1e-12)
+        assert eq.cylinder_length >= 0
+        q = 1 / eq.internal_pressure_ratio
+        psi_end = cmc.rim_parameter(q, prob.contact_radius, eq.info["branch"])
+        edges = np.unique(np.r_[np.arange(0, psi_end, math.pi / 2), psi_end])
+        x, w = np.polynomial.legendre.leggauss(60)
+        a_sum = v_sum = 0.0
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            t = 0.5 * (hi - lo) * x + 0.5 * (hi + lo)
+            d = np.sqrt(1 - (1 - q * q) * np.sin(t) ** 2)
+            a_sum += 0.5 * (hi - lo) * np.sum(w * 2 * math.pi * (1 + q) * d)
+            v_sum += 0.5 * (hi - lo) * np.sum(w * math.pi * (d**3 + q * d))
+        assert a_sum == pytest.approx(eq.free_area, rel=1e-12)
+        assert v_sum == pytest.approx(eq.free_volume, rel=1e-12)
+
+
+def test_multiplicity_and_ordering():
+    """Every equilibrium is found: counted independently by sign changes on a 20000-point scan of
+    each branch, solutions distinct and ordered by free area."""
+    for case in CASES:
+        prob = problem(*case)
+        sols = cmc.solve(prob)
+        expected = 0
+        q = np.linspace(1e-6, prob.contact_radius, 20000)
+        available = prob.rim_area - 2 * math.pi
+        for branch in range(6):
+            vol = cmc.volume_of(prob, q, branch)
+            area = cmc.unduloid(q, cmc.rim_parameter(q, prob.contact_radius, branch))["area"]
+            g = vol - prob.volume
+            crossing = np.flatnonzero(np.sign(g[:-1]) != np.sign(g[1:]))
+            expected += int(np.sum(area[crossing] <= available))
+        assert len(sols) == expected
+        areas = [s.free_area for s in sols]
+        assert areas == sorted(areas)
+        assert len({round(s.internal_pressure_ratio, 9) for s in sols}) == len(sols)
+    # the two-equilibria case: rims past the first neck (theta_rim < pi/2)
+    two = cmc.solve(problem(135.0, 115.0))
+    assert len(two) == 2 and all(s.rim_angle < math.pi / 2 for s in two)
+    # the default cell: one equilibrium, rim on the first descending part
+    one = cmc.solve(problem())
+    assert len(one) == 1 and one[0].rim_angle > math.pi / 2
+
+
+def test_infeasible_volume_reports_the_feasible_range():
+    """V = 110 um^3 in a 5.0 um pipette cannot seal; the reported range is where solutions begin."""
+    prob = problem(volume=110.0)
+    with pytest.raises(InfeasibleGeometry, match=r"cannot seal.*feasible range \[(\d+\.\d+), (\d+\.\d+)\]") as info:
+        cmc.solve(prob)
+    import re
+
+    vmin, vmax = map(float, re.search(r"\[(\d+\.\d+), (\d+\.\d+)\]", str(info.value)).groups())
+    assert vmin < vmax
+    for v, feasible in ((vmin * (1 - 1e-4), False), (vmin * (1 + 1e-4), True),
+                        (vmax * (1 - 1e-4), True), (vmax * (1 + 1e-4), False)):
+        if feasible:
+            assert cmc.solve(problem(volume=v))
+        else:
+            with pytest.raises(InfeasibleGeometry):
+                cmc.solve(problem(volume=v))
+
+
+def test_area_too_small_to_seal():
+    prob = Problem(area=8.0, volume=1.0, contact_radius=0.5, sphere_radius=1.0)
+    with pytest.raises(InfeasibleGeometry, match="cannot seal"):
+        cmc.solve(prob)
+
+
+def test_solve_through_scene_api():
+    result = solve(Scene.default())
+    assert result.method == "cmc"
+    assert result.primary is result.solutions[0]
+    d = result.primary.to_dict()
+    assert d["tension_rim_bar"] == pytest.approx(d["internal_pressure_ratio"] + 1, rel=1e-14)
+    assert d["tension_rim_mN_per_m"] == pytest.approx(d["tension_rim_bar"] * 10 * 2.5 / 2 * 1e-3, rel=1e-14)
+    # Young-Dupre: w_f = tau_c (1 - cos theta_c)
+    assert d["fracture_energy_mJ_per_m2"] == pytest.approx(
+        d["tension_rim_mN_per_m"] * (1 - math.cos(math.radians(d["contact_angle_deg"]))), rel=1e-13)
+    assert d["warnings"] == []

@@ -88,10 +88,111 @@ def cmd_solve(args) -> int:
     return 0
 
 
+def _solution(result, index):
+    if not 0 <= index < len(result.solutions):
+        raise SceneError(f"--solution {index}: allowed range 0 to {len(result.solutions) - 1} "
+                         f"({len(result.solutions)} equilibria)", "--solution")
+    return result.solutions[index]
+
+
+def cmd_export(args) -> int:
+    """Write the revolved capsule (and sphere, pipette beside it) as VTK/XDMF through meshio."""
+    from .outputs import ensure_parent_writable
+    from .solve import solve
+
+    out = Path(args.out)
+    fmt = args.format or out.suffix.lstrip(".").lower()
+    if fmt not in ("vtu", "vtk", "xdmf"):
+        raise SceneError(f"--format {fmt!r}: allowed values are vtu, vtk, xdmf", "--format")
+    if args.divisions < 8:
+        raise SceneError(f"--divisions {args.divisions}: allowed range >= 8", "--divisions")
+    ensure_parent_writable(out, "--out")
+    scene = _apply_method(_scene(args.scene), args)
+    eq = _solution(solve(scene), args.solution)
+    from .export import write_scene
+
+    files = write_scene(eq, out, fmt=fmt, divisions=args.divisions, cell=args.cell)
+    for part, path in files.items():
+        print(f"{part}: {path}")
+    return 0
+
+
+def cmd_render(args) -> int:
+    """Off-screen 3D picture (pyvista) and/or 2D meridian plot (matplotlib)."""
+    from .outputs import ensure_parent_writable
+    from .solve import solve
+
+    if not args.png and not args.profile:
+        raise SceneError("render: give --png FILE and/or --profile FILE", "--png")
+    for key, path in (("--png", args.png), ("--profile", args.profile)):
+        if path:
+            ensure_parent_writable(path, key)
+    scene = _apply_method(_scene(args.scene), args)
+    eq = _solution(solve(scene), args.solution)
+    if args.png:
+        from .render import render_png
+
+        print(f"png: {render_png(eq, args.png)}")
+    if args.profile:
+        from .render import profile_png
+
+        print(f"profile: {profile_png(eq, args.profile)}")
+    return 0
+
+
+def cmd_converge(args) -> int:
+    """Convergence study: error against dofs and run time, CSV and two log-log plots."""
+    from .outputs import atomic_write_text, csv_text, ensure_output_dir
+    from .studies import converge, default_settings, plot_convergence
+
+    out = ensure_output_dir(args.out)
+    scene = _scene(args.scene)
+    study = converge(scene, default_settings(quick=args.quick), repeats=args.repeats,
+                     reference_elements=256 if args.quick else 1024)
+    atomic_write_text(out / "convergence.csv", csv_text(study.table()))
+    plot_convergence(study, out / "error_vs_dofs.png", out / "error_vs_time.png")
+    print(f"reference: {study.reference_note}")
+    print(f"{'method':>9} {'order':>5} {'elements':>8} {'tolerance':>9} {'dofs':>7} {'seconds':>9} "
+          f"{'err Pc':>9} {'err L':>9} {'err th_c':>9} {'err tau':>9}")
+    for r in study.rows:
+        if r["status"] != "ok":
+            print(f"{r['method']:>9} {r['order'] or '':>5} {r['elements'] or '':>8} {r['tolerance'] or '':>9} "
+                  f"  {r['status']}")
+            continue
+        print(f"{r['method']:>9} {r['order'] or '':>5} {r['elements'] or '':>8} "
+              f"{'' if r['tolerance'] is None else format(r['tolerance'], '.0e'):>9} {r['dofs']:>7} "
+              f"{r['seconds']:>9.4f} {r['err_internal_pressure_ratio']:>9.1e} {r['err_length']:>9.1e} "
+              f"{r['err_contact_angle']:>9.1e} {r['err_tension']:>9.1e}")
+    for k, v in study.orders.items():
+        print(f"observed order {k}: {v:.2f}")
+    print(f"wrote {out / 'convergence.csv'}, {out / 'error_vs_dofs.png'}, {out / 'error_vs_time.png'}")
+    return 0
+
+
+def cmd_stability(args) -> int:
+    """The stability matrix of stiff and extreme cases, as a markdown table."""
+    from .outputs import atomic_write_text
+    from .studies import is_acceptable, stability, stability_table
+
+    scene = _scene(args.scene)
+    if scene.shear_modulus == 0:
+        scene = scene.replace(shear_modulus=6e-3)  # the matrix is about the shear solvers
+    rows = stability(scene, quick=args.quick, time_limit=args.time_limit)
+    table = stability_table(rows)
+    print(table)
+    bad = [r for r in rows if not is_acceptable(r)]
+    print(f"{len(rows)} runs: {len(rows) - len(bad)} converged and verified or refused with a named error, "
+          f"{len(bad)} not")
+    if args.out:
+        atomic_write_text(args.out, table + "\n")
+    return 0 if not bad else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    parser = _Parser(prog="femcapsule", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="femcapsule", description="Mechanics of micropipette adhesion experiments: equilibrium "
+                     "shapes, tensions, contact angle and fracture energy of an aspirated capsule on a sphere.")
     parser.add_argument("--version", action="version", version=f"femcapsule {__version__}")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
     methods = ("auto", "cmc", "fe", "shooting", "bvp")
@@ -107,6 +208,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     p.add_argument("--method", choices=methods, help="override [solver] method")
     p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("export", help="write the revolved 3D capsule, sphere and pipette (VTK/XDMF via meshio)")
+    p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")
+    p.add_argument("--out", required=True, help="capsule file; sphere and pipette go beside it")
+    p.add_argument("--format", choices=("vtu", "vtk", "xdmf"), help="default: from the file suffix")
+    p.add_argument("--divisions", type=int, default=64, help="azimuthal divisions (default 64)")
+    p.add_argument("--cell", choices=("quad", "triangle"), default="quad")
+    p.add_argument("--solution", type=int, default=0, help="which equilibrium (0 = primary)")
+    p.add_argument("--method", choices=methods, help="override [solver] method")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("render", help="render the scene off-screen to PNG (pyvista) and/or plot the meridian")
+    p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")
+    p.add_argument("--png", help="3D picture, capsule coloured by tension")
+    p.add_argument("--profile", help="2D meridian plot (matplotlib)")
+    p.add_argument("--solution", type=int, default=0, help="which equilibrium (0 = primary)")
+    p.add_argument("--method", choices=methods, help="override [solver] method")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("converge", help="convergence study: error against dofs and run time for every method")
+    p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")
+    p.add_argument("--out", default="convergence", help="output directory (default ./convergence)")
+    p.add_argument("--quick", action="store_true", help="a small study (for tests)")
+    p.add_argument("--repeats", type=int, default=3, help="timing repeats, median reported")
+    p.set_defaults(func=cmd_converge)
+
+    p = sub.add_parser("stability", help="the matrix of stiff and extreme cases for every method")
+    p.add_argument("scene", nargs="?", help="base scene (default: embedded; mu = 6e-3 mN/m if fluid)")
+    p.add_argument("--quick", action="store_true", help="a smaller matrix (for CI)")
+    p.add_argument("--time-limit", type=float, default=60.0, help="seconds per run before it is stopped")
+    p.add_argument("--out", help="also write the markdown table to this file")
+    p.set_defaults(func=cmd_stability)
     return parser
 
 

@@ -1,0 +1,389 @@
+"""Numerical studies: convergence (error against cost) and the stability matrix.
+
+Both are loops over scenes and methods that call the same solvers as ``femcapsule.solve``;
+they never reach into a solver's internals.
+
+Convergence (``converge``): each method and setting (FE order 1 and 2 over element counts,
+shooting and solve_bvp over tolerances) is timed (median of ``repeats`` runs) and its relative
+error on P_c, L, theta_c and the rim tension measured against a reference: the exact fluid
+solution when mu = 0, otherwise a P2 finite-element solution with ``reference_elements``
+elements (checked against the shooting solver, the difference is reported).
+
+Stability (``stability``): a documented matrix of stiff and extreme cases (STABILITY_CASES); each
+method either converges to an answer verified against an independent check or raises a named,
+explained error; a per-run wall-clock limit turns a hang into a reported ``TimeLimit``.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import statistics
+import time
+import traceback
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import FemcapsuleError
+from .scene import Scene
+
+QUANTITIES = {
+    "internal_pressure_ratio": lambda e: e.internal_pressure_ratio,
+    "length": lambda e: e.length,
+    "contact_angle": lambda e: e.contact_angle,
+    "tension": lambda e: e.rim_tension,
+}
+CONVERGENCE_COLUMNS = (
+    "method", "order", "elements", "tolerance", "dofs", "seconds",
+    "err_internal_pressure_ratio", "err_length", "err_contact_angle", "err_tension", "status",
+)
+
+
+def _solver(method: str):
+    import importlib
+
+    return importlib.import_module(f"femcapsule.{method}")
+
+
+def relative_errors(eq, ref) -> dict:
+    """Relative error of each reported quantity of ``eq`` against ``ref`` (floored at 1e-16)."""
+    out = {}
+    for name, get in QUANTITIES.items():
+        r = get(ref)
+        out[f"err_{name}"] = max(abs(get(eq) - r) / max(abs(r), 1e-300), 1e-16)
+    return out
+
+
+def _dofs(eq) -> int:
+    info = eq.info
+    for key in ("dofs", "nodes", "evaluations", "steps"):
+        if info.get(key):
+            return int(info[key])
+    return int(len(eq.profile.a))
+
+
+@dataclass
+class ConvergenceStudy:
+    """Rows of a convergence study plus its reference and observed orders."""
+
+    rows: list
+    reference_method: str
+    reference_note: str
+    orders: dict = field(default_factory=dict)
+
+    def table(self) -> dict:
+        return {c: [row.get(c) for row in self.rows] for c in CONVERGENCE_COLUMNS}
+
+
+def default_settings(quick: bool = False) -> list[tuple[str, dict]]:
+    """The (method, options) runs of a convergence study."""
+    elements = [4, 8, 16, 32] if quick else [4, 8, 16, 32, 64, 128, 256]
+    runs = [("fe", {"order": k, "elements": n}) for k in (1, 2) for n in elements]
+    tols = [1e-4, 1e-6, 1e-8] if quick else [1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10, 1e-11]
+    runs += [("shooting", {"tol": t}) for t in tols]
+    btols = [1e-3, 1e-5] if quick else [1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8]
+    runs += [("bvp", {"tol": t}) for t in btols]
+    return runs
+
+
+def _timed(fn, repeats):
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return out, statistics.median(times)
+
+
+def observed_orders(rows, quantity="err_tension") -> dict:
+    """Least-squares slope of log(error) against log(elements) per FE order, on the points above
+    the round-off floor (error > 1e-12) -- the observed convergence order."""
+    orders = {}
+    for k in (1, 2):
+        pts = [(r["elements"], r[quantity]) for r in rows
+               if r["method"] == "fe" and r["order"] == k and r["status"] == "ok" and r[quantity] > 1e-12]
+        if len(pts) >= 3:
+            n, e = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+            orders[f"fe_p{k}"] = float(-np.polyfit(n, e, 1)[0])
+    return orders
+
+
+def converge(scene: Scene, runs=None, *, reference_elements: int = 1024, repeats: int = 3,
+             progress: bool = True) -> ConvergenceStudy:
+    """Error against degrees of freedom and run time for every method and setting in ``runs``.
+
+    Parameters
+    ----------
+    scene : Scene
+    runs : list of (method, options), optional
+        Default: :func:`default_settings`.
+    reference_elements : int
+        Elements of the P2 reference solution used when mu > 0.
+    repeats : int
+        Timing repeats (the median is reported).
+
+    Returns
+    -------
+    ConvergenceStudy
+        One row per run with the columns of CONVERGENCE_COLUMNS; a run that raised is kept with
+        ``status`` = the error's class name and message and no errors.
+    """
+    from .cmc import solve as cmc_solve
+
+    problem = scene.problem()
+    runs = runs if runs is not None else default_settings()
+    if problem.mu == 0 and not problem.pressureless:
+        reference = cmc_solve(problem)[0]
+        ref_method, note = "cmc", "exact fluid solution"
+    else:
+        reference = _solver("fe").solve(problem, order=2, elements=reference_elements)[0]
+        ref_method = "fe"
+        note = f"P2 finite elements, {reference_elements} elements per region"
+        try:
+            shoot = _solver("shooting").solve(problem, tol=1e-12)[0]
+            diff = max(relative_errors(shoot, reference).values())
+            note += f" (differs from shooting at tol 1e-12 by {diff:.1e})"
+        except FemcapsuleError as exc:
+            note += f" (shooting check failed: {exc})"
+    rows = []
+    iterator = runs
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(runs, desc="converge", unit="run", leave=False)
+    for method, options in iterator:
+        row = {"method": method, "order": options.get("order"), "elements": options.get("elements"),
+               "tolerance": options.get("tol"), "status": "ok"}
+        try:
+            sols, seconds = _timed(lambda: _solver(method).solve(problem, **options), repeats)
+            eq = _closest(sols, reference)
+            row.update(relative_errors(eq, reference), dofs=_dofs(eq), seconds=seconds)
+        except FemcapsuleError as exc:
+            row.update(status=f"{type(exc).__name__}: {exc}", dofs=None, seconds=None)
+        rows.append(row)
+    study = ConvergenceStudy(rows=rows, reference_method=ref_method, reference_note=note)
+    study.orders = observed_orders(rows)
+    return study
+
+
+def _closest(solutions, reference):
+    """The equilibrium of ``solutions`` nearest the reference (same family)."""
+    return min(solutions, key=lambda e: abs(e.internal_pressure_ratio - reference.internal_pressure_ratio))
+
+
+def plot_convergence(study: ConvergenceStudy, path_dofs, path_time):
+    """Two log-log PNGs: error of the rim tension against dofs and against seconds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .outputs import atomic_path
+
+    groups = {}
+    for r in study.rows:
+        if r["status"] != "ok":
+            continue
+        label = f"FE P{r['order']}" if r["method"] == "fe" else r["method"]
+        groups.setdefault(label, []).append(r)
+    for path, xkey, xlabel in ((path_dofs, "dofs", "degrees of freedom"), (path_time, "seconds", "run time (s)")):
+        fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=120)
+        for label, rows in groups.items():
+            rows = sorted(rows, key=lambda r: r[xkey])
+            err = [max(r[f"err_{q}"] for q in QUANTITIES) for r in rows]
+            ax.loglog([r[xkey] for r in rows], err, "o-", label=label)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("max relative error (Pc, L, theta_c, tau_c)")
+        title = "reference: " + study.reference_note
+        if study.orders:
+            title += "\n" + ", ".join(f"{k}: order {v:.2f}" for k, v in study.orders.items())
+        ax.set_title(title, fontsize=8)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png")
+        plt.close(fig)
+
+
+# ---- stability matrix ------------------------------------------------------------------
+@dataclass(frozen=True)
+class StabilityCase:
+    """One stiff or extreme configuration: changes applied to the base scene."""
+
+    name: str
+    description: str
+    changes: dict
+
+
+def _feasible_volume(scene: Scene, where: float) -> float:
+    """A volume inside the fluid model's feasible range of the lowest branch for the scene's
+    contact: ``where`` = 0 at its lower end, 1 at its upper end."""
+    from .cmc import feasible_volume_ranges
+
+    fluid = scene.replace(shear_modulus=0.0, solver={"method": "auto", "variant": "full"})
+    ranges = feasible_volume_ranges(fluid.problem())
+    if not ranges:
+        return scene.volume
+    _, lo, hi = ranges[0]  # the lowest branch: the rim before or just past the first neck
+    return (lo + where * (hi - lo)) * scene.pipette_radius**3
+
+
+def stability_cases(base: Scene, quick: bool = False) -> list[StabilityCase]:
+    """The documented matrix (STABILITY.md in the README): P_bar 0.05 .. 1e6, Dc 0.05 Rp ..
+    0.999 * 2 Rp, volume within 0.1 % of the feasible limits, thin necks, a nearly flat test
+    surface, Dp close to Dc, the biconcave reference, mu 1e-9 .. 1 mN/m."""
+    rp, pp = base.pipette_radius, base.suction
+    cases = []
+    pbars = [0.05, 1.0, 4.0, 1e3, 1e6] if not quick else [0.05, 4.0, 1e6]
+    for pbar in pbars:
+        cases.append(StabilityCase(f"P_bar={pbar:g}", "dimensionless suction Pp Rp / mu",
+                                   {"shear_modulus": pp * rp * 1e-3 / pbar}))
+    dcs = [0.05, 0.5, 1.0, 1.6, 1.998] if not quick else [0.05, 1.998]
+    for f in dcs:
+        cases.append(StabilityCase(f"Dc={f:g}Rp", "contact diameter / Rp (volume mid-range)",
+                                   {"contact_diameter": f * rp, "volume": ("feasible", 0.5)}))
+    for where, label in ((0.001, "Vmin+0.1%"), (0.999, "Vmax-0.1%")):
+        cases.append(StabilityCase(f"V={label}", "volume within 0.1 % of the feasible limits",
+                                   {"volume": ("feasible", where)}))
+    cases.append(StabilityCase("thin neck", "Dc = 0.1 Rp, volume near the top of its range",
+                               {"contact_diameter": 0.1 * rp, "volume": ("feasible", 0.9)}))
+    cases.append(StabilityCase("flat sphere", "nearly flat test surface, Dp = 1000 um",
+                               {"sphere_diameter": 1000.0, "volume": ("feasible", 0.5)}))
+    cases.append(StabilityCase("Dp~Dc", "Dp = 1.001 Dc (contact nearly a hemisphere)",
+                               {"sphere_diameter": 1.001 * base.contact_diameter, "volume": ("feasible", 0.5)}))
+    cases.append(StabilityCase("biconcave", "Evans-Fung biconcave reference shape", {"reference": "biconcave"}))
+    mus = [1e-9, 1e-6, 1e-3, 1e-1, 1.0] if not quick else [1e-9, 1.0]
+    for mu in mus:
+        cases.append(StabilityCase(f"mu={mu:g}", "shear modulus in mN/m", {"shear_modulus": mu}))
+    return cases
+
+
+def _case_scene(base: Scene, case: StabilityCase) -> Scene:
+    changes = dict(case.changes)
+    volume = changes.pop("volume", None)
+    scene = base.replace(**changes)
+    if volume is not None:
+        scene = scene.replace(volume=_feasible_volume(scene, volume[1]))
+    return scene
+
+
+def _run_one(queue, method, scene_dict, options):
+    """Child process: solve and send back the scalars (or the error)."""
+    try:
+        scene = Scene(**scene_dict)
+        t0 = time.perf_counter()
+        sols = _solver(method).solve(scene.problem(), **options)
+        seconds = time.perf_counter() - t0
+        eq = sols[0]
+        queue.put({"status": "ok", "seconds": seconds, "n": len(sols),
+                   "values": {k: float(f(eq)) for k, f in QUANTITIES.items()},
+                   "iterations": eq.info.get("iterations"), "residual": eq.info.get("residual"),
+                   "warnings": eq.warnings()})
+    except FemcapsuleError as exc:
+        queue.put({"status": type(exc).__name__, "message": str(exc)})
+    except Exception as exc:  # a bug: report it as such, never hide it
+        queue.put({"status": "BUG", "message": f"{type(exc).__name__}: {exc}",
+                   "trace": traceback.format_exc(limit=3)})
+
+
+def _run_limited(method, scene, options, time_limit):
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_run_one, args=(queue, method, _scene_fields(scene), options))
+    t0 = time.perf_counter()
+    proc.start()
+    try:
+        out = queue.get(timeout=time_limit)
+    except Exception:
+        out = {"status": "TimeLimit", "message": f"no answer within {time_limit:g} s (stopped)"}
+    proc.join(1.0)
+    if proc.is_alive():
+        proc.kill()
+        proc.join()
+    out.setdefault("seconds", time.perf_counter() - t0)
+    return out
+
+
+def _scene_fields(scene: Scene) -> dict:
+    import dataclasses
+
+    return {f.name: getattr(scene, f.name) for f in dataclasses.fields(scene)}
+
+
+STABILITY_METHODS = {"cmc": {}, "fe": {"order": 2, "elements": 64}, "shooting": {"tol": 1e-10}, "bvp": {"tol": 1e-6}}
+
+
+def stability(base: Scene, *, quick: bool = False, methods=None, time_limit: float = 60.0,
+              progress: bool = True) -> list[dict]:
+    """Run every case of the stability matrix with every applicable method.
+
+    Each row: case, description, method, status ("ok" or the error class), iterations,
+    residual, seconds, and for a converged run ``check``: the largest relative difference of
+    (P_c, L, theta_c, tau_c) against the independent check -- the exact fluid solution when
+    mu = 0, otherwise the other methods that converged (FE against shooting, shooting against
+    FE, bvp against shooting) -- or the error message.
+    """
+    methods = methods or list(STABILITY_METHODS)
+    cases = stability_cases(base, quick=quick)
+    rows = []
+    iterator = cases
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(cases, desc="stability", unit="case", leave=False)
+    for case in iterator:
+        try:
+            scene = _case_scene(base, case)
+        except FemcapsuleError as exc:
+            rows.append({"case": case.name, "description": case.description, "method": "-",
+                         "status": type(exc).__name__, "message": str(exc)})
+            continue
+        results = {}
+        for method in methods:
+            if method == "cmc" and scene.shear_modulus > 0:
+                continue
+            results[method] = _run_limited(method, scene, STABILITY_METHODS[method], time_limit)
+        check_order = {"cmc": [], "fe": ["cmc", "shooting"], "shooting": ["cmc", "fe"], "bvp": ["cmc", "shooting", "fe"]}
+        for method, out in results.items():
+            row = {"case": case.name, "description": case.description, "method": method,
+                   "status": out["status"], "iterations": out.get("iterations"),
+                   "residual": out.get("residual"), "seconds": out.get("seconds"),
+                   "message": out.get("message", "")}
+            if out["status"] == "ok":
+                for other in check_order[method]:
+                    ref = results.get(other)
+                    if ref and ref["status"] == "ok":
+                        diffs = [abs(out["values"][k] - ref["values"][k]) / max(abs(ref["values"][k]), 1e-300)
+                                 for k in QUANTITIES]
+                        row["check"] = max(diffs)
+                        row["check_against"] = other
+                        break
+                row["warnings"] = "; ".join(out.get("warnings", []))
+            rows.append(row)
+    return rows
+
+
+def stability_table(rows) -> str:
+    """Markdown table of a stability run."""
+    head = "| case | method | status | iterations | residual | time (s) | check | detail |\n|---|---|---|---|---|---|---|---|"
+    lines = [head]
+    for r in rows:
+        check = f"{r['check']:.1e} vs {r['check_against']}" if r.get("check") is not None else ""
+        detail = (r.get("message") or r.get("warnings") or "").replace("|", "/")
+        res = r.get("residual")
+        seconds = "" if r.get("seconds") is None else f"{r['seconds']:.3f}"
+        lines.append(
+            f"| {r['case']} | {r['method']} | {r['status']} | {r.get('iterations') or ''} | "
+            f"{'' if res is None else f'{res:.1e}'} | "
+            f"{seconds} | {check} | {detail[:160]} |"
+        )
+    return "\n".join(lines)
+
+
+def is_acceptable(row, tolerance: float = 1e-5) -> bool:
+    """The stability contract: converged and verified, or a named femcapsule error."""
+    if row["status"] == "ok":
+        return row.get("check") is None or (math.isfinite(row["check"]) and row["check"] <= tolerance)
+    return row["status"] in ("SceneError", "InfeasibleGeometry", "NotConverged")

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FemcapsuleError, SceneError
-from .result import CONTACT, Equilibrium
+from .result import Equilibrium
 
 # names of the point-data arrays of the capsule mesh (the file format's contract)
 POINT_DATA_NAMES = (
@@ -412,6 +412,16 @@ def format_from_path(path, fmt: str | None = None) -> str:
     return FORMATS[suffix]
 
 
+def _require_writer(fmt: str) -> None:
+    """Fail before any file is touched when the writer for ``fmt`` cannot work here."""
+    import importlib.util
+
+    if importlib.util.find_spec("meshio") is None:
+        raise ExportError("mesh export needs meshio: pip install 'meshio>=5.3,<6' (or femcapsule[export])")
+    if fmt == "xdmf" and importlib.util.find_spec("h5py") is None:
+        raise ExportError("xdmf export needs h5py (meshio's XDMF writer and reader import it): pip install h5py")
+
+
 def _write_meshio(mesh, path: Path, fmt: str) -> None:
     import meshio
 
@@ -519,12 +529,13 @@ def write_scene(equilibrium: Equilibrium, path, *, fmt: str | None = None, divis
     SceneError
         Unknown format/suffix, bad divisions or cell.
     ExportError
-        The equilibrium cannot be meshed.
+        The equilibrium cannot be meshed, or meshio (any format) or h5py (xdmf) is missing.
     OSError
         The directory is missing or not writable (nothing is changed then).
     """
     fmt = format_from_path(path, fmt)
     paths = scene_paths(path, fmt)
+    _require_writer(fmt)
     meshes = {
         "capsule": capsule_mesh(equilibrium, divisions, cell),
         "sphere": sphere_mesh(equilibrium, divisions, cell),
@@ -537,7 +548,8 @@ def write_scene(equilibrium: Equilibrium, path, *, fmt: str | None = None, divis
 
 
 __all__ = [
-    "POINT_DATA_NAMES", "ExportError", "Surface", "capsule_mesh", "sphere_mesh", "pipette_mesh", "write_scene",
-    "scene_paths", "surface_area", "enclosed_volume", "format_from_path", "atomic_write_all", "revolve_meridian",
-    "revolve_loop", "rim_height", "wall_exit_height", "sphere_centre_height",
+    "POINT_DATA_NAMES", "ExportError", "Surface", "atomic_write_all", "capsule_mesh", "capsule_surface",
+    "enclosed_volume", "format_from_path", "pipette_mesh", "pipette_surface", "revolve_loop", "revolve_meridian",
+    "rim_height", "scene_paths", "sphere_centre_height", "sphere_mesh", "sphere_surface", "surface_area",
+    "wall_exit_height", "write_scene",
 ]

@@ -1,0 +1,320 @@
+"""Pictures of an equilibrium scene: a 3D off-screen rendering (pyvista) and a 2D meridian plot.
+
+:func:`render_png` draws the capsule coloured by its meridional tension (with a scalar bar in
+mN/m), the bonded contact patch in a solid colour, the test sphere translucent grey and the
+pipette cut open along a plane through its axis (the half facing the camera removed) so that
+the aspirated part of the capsule is visible. :func:`profile_png` draws the meridian in the
+r-z plane with matplotlib (Agg, no display). Both write atomically (temporary file in the same
+directory, then ``os.replace``).
+
+Rendering needs an OpenGL context without a display. The vtk wheels from PyPI (9.4 and later)
+choose one at run time: an X display if there is one, otherwise EGL, otherwise OSMesa, through
+the system's libraries, which are not in the wheel. On Debian/Ubuntu either of
+
+* ``apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri`` (EGL with Mesa's software
+  rasteriser llvmpipe; what this project's machines use), or
+* ``apt-get install libosmesa6`` (OSMesa; the fallback VTK tries last, not exercised on this
+  project's machines)
+
+is enough; no X server or Xvfb is needed. Without any of them VTK crashes the process (a
+segmentation fault, not a Python exception), so :func:`render_png` first renders a tiny scene
+in a subprocess (once per process) and raises :class:`RenderError` with this advice if that
+fails.
+
+pyvista and vtk are imported only inside the functions here.
+"""
+
+from __future__ import annotations
+
+import functools
+import io
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FemcapsuleError
+from .export import (
+    PIPETTE_BEHIND_POLE,
+    PIPETTE_WALL,
+    atomic_write_all,
+    capsule_surface,
+    pipette_surface,
+    rim_height,
+    sphere_centre_height,
+    sphere_surface,
+    wall_exit_height,
+)
+from .result import CAP, CONTACT, CYLINDER, FREE, REGION_NAMES, Equilibrium
+
+INSTALL_HINT = (
+    "off-screen rendering needs an OpenGL library VTK can load without a display: on Debian/Ubuntu "
+    "'apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri' (EGL) or 'apt-get install libosmesa6' (OSMesa)"
+)
+BACKGROUND = (1.0, 1.0, 1.0)
+TENSION_COLORMAP = "viridis"
+CONTACT_COLOR = (0.70, 0.16, 0.16)
+SPHERE_COLOR = (0.62, 0.62, 0.62)
+GLASS_COLOR = (0.72, 0.80, 0.88)
+REGION_COLORS = {CAP: "tab:blue", CYLINDER: "tab:green", FREE: "tab:orange", CONTACT: "tab:red"}
+
+_PROBE = r"""
+import numpy as np, pyvista as pv
+p = pv.Plotter(off_screen=True, window_size=(64, 48))
+p.add_mesh(pv.Sphere(), color="red")
+img = p.screenshot(return_img=True)
+p.close()
+print("ok" if np.ptp(img) > 0 else "blank")
+"""
+
+
+class RenderError(FemcapsuleError):
+    """A picture cannot be made (no off-screen OpenGL, or the renderer produced a blank image)."""
+
+
+@functools.lru_cache(maxsize=1)
+def rendering_available() -> tuple[bool, str]:
+    """Whether VTK can render off-screen here: (ok, detail), probed once in a subprocess.
+
+    The probe runs in a child process because a missing OpenGL library makes VTK crash instead
+    of raising. Takes about a second (importing pyvista); the answer is cached per process.
+    """
+    try:
+        out = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=120,
+                             check=False)
+    except (OSError, subprocess.SubprocessError) as exc:
+        return False, f"probe could not run: {exc}"
+    if out.returncode == 0 and out.stdout.strip().endswith("ok"):
+        return True, "ok"
+    last = (out.stderr.strip().splitlines() or ["(no message)"])[-1]
+    return False, f"probe exited with status {out.returncode}: {last[:300]}"
+
+
+def _polydata(surface, keep_cells=None):
+    """pyvista.PolyData of a triangle Surface (optionally only some of its triangles)."""
+    import pyvista as pv
+
+    tri = surface.triangles if keep_cells is None else surface.triangles[keep_cells]
+    faces = np.column_stack([np.full(len(tri), 3, dtype=np.int64), tri]).ravel()
+    mesh = pv.PolyData(surface.points, faces)
+    for name, values in surface.point_data.items():
+        mesh.point_data[name] = values
+    return mesh.clean(tolerance=0.0) if keep_cells is not None else mesh
+
+
+def tension_range(equilibrium: Equilibrium) -> tuple[float, float]:
+    """Colour range (mN/m) of the meridional tension over the free membrane (cap, cylinder, free).
+
+    The bonded contact (tension not resolved, reported 0) is left out. A uniform tension (the
+    fluid case) gets a +-5 % band so that the colour bar is readable.
+    """
+    p = equilibrium.problem
+    prof = equilibrium.profile
+    values = prof.tau_m[prof.region != CONTACT] * p.tension_scale_mN_per_m
+    lo, hi = float(np.min(values)), float(np.max(values))
+    if hi - lo <= 1e-9 * max(abs(hi), abs(lo), 1e-300):
+        pad = 0.05 * abs(hi) if hi != 0 else 1e-3
+        lo, hi = lo - pad, hi + pad
+    return lo, hi
+
+
+def _silence_vtk_warnings():
+    """Lower VTK's stderr log to errors (the harmless 'bad X server connection' warning that
+    precedes the EGL fallback); returns a function restoring the previous cutoff."""
+    try:
+        from vtkmodules.vtkCommonCore import vtkLogger
+    except ImportError:  # pragma: no cover - older vtk
+        return lambda: None
+    previous = vtkLogger.GetCurrentVerbosityCutoff()
+    vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
+    return lambda: vtkLogger.SetStderrVerbosity(previous)
+
+
+def render_image(equilibrium: Equilibrium, *, window_size=(1200, 900), divisions: int = 96) -> np.ndarray:
+    """The 3D scene as an (height, width, 3) uint8 RGB array (see :func:`render_png`)."""
+    ok, detail = rendering_available()
+    if not ok:
+        raise RenderError(f"cannot render: {INSTALL_HINT} ({detail})")
+    import pyvista as pv
+
+    p = equilibrium.problem
+    rp = p.pipette_radius_um
+    capsule = capsule_surface(equilibrium, divisions, "triangle")
+    in_contact = (capsule.point_data["region"][capsule.triangles] == CONTACT).any(axis=1)
+    membrane = _polydata(capsule, ~in_contact)
+    contact = _polydata(capsule, in_contact)
+    sphere = _polydata(sphere_surface(equilibrium, divisions, "triangle"))
+    glass = _polydata(pipette_surface(equilibrium, divisions, "triangle"))
+    # cut the pipette along the plane y = 0 and keep the far half y <= 0 (the camera looks from
+    # +y); clip_closed_surface keeps the side the normal points to and closes the cut faces
+    try:
+        glass_half = glass.clip_closed_surface(normal=(0.0, -1.0, 0.0), origin=(0.0, 0.0, 0.0))
+    except (RuntimeError, ValueError):  # vtk found the tube not manifold: an open cut will do
+        glass_half = glass.clip(normal=(0.0, 1.0, 0.0), origin=(0.0, 0.0, 0.0), invert=True)
+
+    restore = _silence_vtk_warnings()
+    font_scale = max(0.4, window_size[1] / 900.0)  # pyvista's font sizes are in points, not relative
+
+    def font(points: float) -> int:
+        return max(6, round(points * font_scale))
+
+    plotter = pv.Plotter(off_screen=True, window_size=tuple(int(v) for v in window_size))
+    try:
+        plotter.set_background(BACKGROUND)
+        # no depth peeling: with Mesa's llvmpipe over EGL it drops translucent actors entirely;
+        # plain alpha blending of the few translucent actors here is good enough
+        clim = tension_range(equilibrium)
+        plotter.add_mesh(
+            membrane, scalars="tension_meridional_mN_per_m", cmap=TENSION_COLORMAP, clim=clim,
+            smooth_shading=True, ambient=0.2, show_scalar_bar=True,
+            scalar_bar_args=dict(title="meridional tension (mN/m)", vertical=True, position_x=0.84,
+                                 position_y=0.2, width=0.05, height=0.6, color="black", fmt="%.4g",
+                                 title_font_size=font(17), label_font_size=font(15), n_labels=5),
+        )
+        if contact.n_cells:
+            plotter.add_mesh(contact, color=CONTACT_COLOR, smooth_shading=True, ambient=0.2)
+        plotter.add_mesh(sphere, color=SPHERE_COLOR, opacity=0.35, smooth_shading=True)
+        plotter.add_mesh(glass_half, color=GLASS_COLOR, opacity=0.55)
+        d = equilibrium.to_dict()
+        plotter.add_text(
+            f"P_c/P_p = {d['internal_pressure_ratio']:.4g}    tension at rim {d['tension_rim_mN_per_m']:.4g} mN/m\n"
+            f"contact angle {d['contact_angle_deg']:.4g} deg    L = {d['length_um']:.4g} um    "
+            f"Dc = {2 * p.contact_radius * rp:.4g} um, Dp = {2 * p.sphere_radius * rp:.4g} um",
+            position="upper_left", font_size=font(11), color="black",
+        )
+        z_lo = -PIPETTE_BEHIND_POLE * rp
+        z_hi = (sphere_centre_height(equilibrium) + p.sphere_radius) * rp
+        centre = np.array([0.0, 0.0, 0.5 * (z_lo + z_hi)])
+        span = z_hi - z_lo
+        # a scale bar under the pipette over 5 um (added before the camera is set: adding
+        # actors may reset the camera)
+        x_ruler = -(1.0 + PIPETTE_WALL) * rp * 1.25
+        plotter.add_ruler((x_ruler, 0.0, z_lo), (x_ruler, 0.0, z_lo + 5.0), title="um", number_labels=2,
+                          label_format="%.0f", font_size_factor=0.5, label_color="black", tick_color="black")
+        # side view: z (pipette -> sphere) to the right, x up, from +y, a little above and ahead
+        direction = np.array([0.45, 1.0, 0.2])
+        direction /= np.linalg.norm(direction)
+        plotter.camera_position = [tuple(centre + 2.2 * span * direction), tuple(centre), (1.0, 0.0, 0.0)]
+        plotter.camera.view_angle = 30.0
+        plotter.reset_camera()
+        plotter.camera.zoom(1.1)
+        # pan so the scene sits left of the colour bar (the right ~18 % of the frame)
+        shift = np.array([0.0, 0.0, 0.1 * span])
+        plotter.camera.position = tuple(np.add(plotter.camera.position, shift))
+        plotter.camera.focal_point = tuple(np.add(plotter.camera.focal_point, shift))
+        plotter.reset_camera_clipping_range()
+        image = plotter.screenshot(return_img=True)
+    finally:
+        plotter.close()
+        restore()
+    image = np.asarray(image)[..., :3]
+    if image.size == 0 or np.ptp(image) == 0:
+        raise RenderError(f"renderer produced a blank image; {INSTALL_HINT}")
+    return image
+
+
+def _png_bytes_of_array(image: np.ndarray) -> bytes:
+    from matplotlib.image import imsave
+
+    buffer = io.BytesIO()
+    imsave(buffer, image, format="png")
+    return buffer.getvalue()
+
+
+def _write_bytes_atomically(path, data: bytes) -> Path:
+    path = Path(path)
+    atomic_write_all([(path, lambda tmp: tmp.write_bytes(data))])
+    return path
+
+
+def render_png(equilibrium: Equilibrium, path, *, window_size=(1200, 900), divisions: int = 96) -> Path:
+    """Render the scene off-screen to a PNG file, atomically.
+
+    Parameters
+    ----------
+    equilibrium : Equilibrium
+    path : str or Path
+        Destination PNG; replaced atomically (an existing file is untouched on failure).
+    window_size : (width, height) in pixels
+    divisions : int
+        Azimuthal divisions of the meshes.
+
+    Returns
+    -------
+    Path of the written file.
+
+    Raises
+    ------
+    RenderError
+        No off-screen OpenGL context is available (message says which system package to
+        install) or the renderer returned a blank image.
+    """
+    image = render_image(equilibrium, window_size=window_size, divisions=divisions)
+    return _write_bytes_atomically(path, _png_bytes_of_array(image))
+
+
+def profile_figure(equilibrium: Equilibrium):
+    """The meridian plot as a matplotlib Figure (no pyplot, Agg canvas).
+
+    z horizontal (pipette on the left, sphere on the right), r vertical and mirrored to -r,
+    both in micrometres with equal aspect; regions coloured; pipette walls and the sphere
+    drawn.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle, Rectangle
+
+    p = equilibrium.problem
+    rp = p.pipette_radius_um
+    prof = equilibrium.full_profile()
+    fig = Figure(figsize=(9.0, 4.8), dpi=120)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    z_back = -PIPETTE_BEHIND_POLE * rp
+    z_mouth = wall_exit_height(equilibrium) * rp
+    for sign in (1.0, -1.0):
+        lower = rp if sign > 0 else -(1.0 + PIPETTE_WALL) * rp
+        ax.add_patch(Rectangle((z_back, lower), z_mouth - z_back, PIPETTE_WALL * rp, facecolor="0.8",
+                               edgecolor="0.35", linewidth=0.8, label="pipette" if sign > 0 else None))
+    zc = sphere_centre_height(equilibrium) * rp
+    ax.add_patch(Circle((zc, 0.0), p.sphere_radius * rp, facecolor="0.9", edgecolor="0.45", linewidth=0.8,
+                        label="test sphere"))
+    for region in (CAP, CYLINDER, FREE, CONTACT):
+        idx = np.flatnonzero(prof.region == region)
+        if not idx.size:
+            continue
+        # extend each region by one sample so the drawn meridian has no gaps at junctions
+        idx = np.arange(idx[0], min(idx[-1] + 2, prof.region.size))
+        z, r = prof.z[idx] * rp, prof.r[idx] * rp
+        for sign in (1.0, -1.0):
+            ax.plot(z, sign * r, color=REGION_COLORS[region], linewidth=2.0,
+                    label=REGION_NAMES[region] if sign > 0 else None)
+    ax.axhline(0.0, color="0.6", linewidth=0.6, linestyle="--")
+    ax.axvline(rim_height(equilibrium) * rp, color="0.6", linewidth=0.6, linestyle=":")
+    ax.set_aspect("equal")
+    ax.set_xlabel("z (um)")
+    ax.set_ylabel("r (um)")
+    d = equilibrium.to_dict()
+    ax.set_title(
+        f"{equilibrium.method}: P_c/P_p = {d['internal_pressure_ratio']:.4g}, tension at rim "
+        f"{d['tension_rim_mN_per_m']:.4g} mN/m, contact angle {d['contact_angle_deg']:.4g} deg",
+        fontsize=9,
+    )
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), fontsize=8, ncol=6, frameon=False)
+    ax.margins(0.05)
+    ax.autoscale_view()
+    fig.tight_layout()
+    return fig
+
+
+def profile_png(equilibrium: Equilibrium, path, *, dpi: int = 120) -> Path:
+    """Write :func:`profile_figure` as a PNG file, atomically; returns the path."""
+    fig = profile_figure(equilibrium)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=dpi)
+    return _write_bytes_atomically(path, buffer.getvalue())
+
+
+__all__ = ["INSTALL_HINT", "RenderError", "profile_figure", "profile_png", "render_image", "render_png",
+           "rendering_available", "tension_range"]

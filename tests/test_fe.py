@@ -1,0 +1,354 @@
+"""The finite-element solver femcapsule.fe: convergence, equilibrium checks, Newton, variants.
+
+References: the analytic fluid solution (femcapsule.cmc, exact to ~1e-13) for mu = 0; a much finer
+P2 mesh for mu > 0; finite differences for the Jacobian; scikit-fem's own assembly of the forms.
+"""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from skfem import CellBasis, asm
+
+from femcapsule import cmc, fe
+from femcapsule.errors import InfeasibleGeometry, NotConverged
+from femcapsule.geometry import Problem
+from femcapsule.result import CAP, CYLINDER, FREE
+
+# the default red cell of the brief (mu = 2 mu_dim / (Pp Rp) = 0.48)
+RED_CELL = Problem(area=135 / 6.25, volume=130 / 15.625, contact_radius=0.6, sphere_radius=1.2,
+                   mu=2 * 6e-3 / (10 * 2.5 * 1e-3), pipette_radius_um=2.5, suction_Pa=10)
+FLUID = replace(RED_CELL, mu=0.0)
+# observed orders of the scalars must lie in these bands around cG(k)'s 2k
+ORDER_BANDS = {1: (1.85, 2.2), 2: (3.7, 4.3)}
+
+
+def scalars(e):
+    """P_c, L, theta_c, rim tension."""
+    return np.array([e.internal_pressure_ratio, e.length, e.contact_angle, e.rim_tension])
+
+
+def observed_orders(errors):
+    errors = np.asarray(errors)
+    return np.log2(errors[:-1] / errors[1:])
+
+
+# ---------------------------------------------------------------------------------------------
+# convergence
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("order,elements", [(1, (32, 64, 128)), (2, (16, 32, 64, 128, 256))])
+def test_fluid_limit_converges_to_cmc(order, elements):
+    """mu = 0 through the FE path -> cmc's exact P_c, L, theta_c, rim tension at rate 2k.
+
+    Bands: ORDER_BANDS (theory 2 for P1, 4 for P2, superconvergence of cG(k) at the vertices).
+    Finest P2 mesh (256 elements per region): relative error <= 1e-9 on all four (observed ~8e-11).
+    """
+    exact = scalars(cmc.solve(FLUID)[0])
+    errors = [np.abs(scalars(fe.solve(FLUID, order=order, elements=n)[0]) - exact) / np.abs(exact)
+              for n in elements]
+    rates = observed_orders(errors)
+    lo, hi = ORDER_BANDS[order]
+    assert np.all((rates[-1] >= lo) & (rates[-1] <= hi)), rates
+    if order == 2:
+        assert np.max(errors[-1]) <= 1e-9, errors[-1]
+    else:
+        assert np.max(errors[-1]) <= 1e-4, errors[-1]
+
+
+@pytest.fixture(scope="module")
+def red_cell_reference():
+    """P2 with 1024 elements per region: error ~1e-13, far below the meshes it judges."""
+    return fe.solve(RED_CELL, order=2, elements=1024)[0]
+
+
+@pytest.mark.parametrize("order,elements", [(1, (32, 64, 128)), (2, (16, 32, 64))])
+def test_shear_convergence_orders(order, elements, red_cell_reference):
+    """mu = 0.48: observed orders of P_c, L, theta_c, rim tension within ORDER_BANDS of 2k."""
+    best = scalars(red_cell_reference)
+    errors = [np.abs(scalars(fe.solve(RED_CELL, order=order, elements=n)[0]) - best) / np.abs(best)
+              for n in elements]
+    rates = observed_orders(errors)
+    lo, hi = ORDER_BANDS[order]
+    assert np.all((rates >= lo) & (rates <= hi)), rates
+    # and shear matters: the FE answer is far from the fluid one compared with its error
+    assert abs(red_cell_reference.internal_pressure_ratio - cmc.solve(FLUID)[0].internal_pressure_ratio) > 0.1
+
+
+# ---------------------------------------------------------------------------------------------
+# equilibrium checks on the computed shape
+# ---------------------------------------------------------------------------------------------
+def check_equilibrium(e, order, tol=1e-10):
+    """Axial force balance, constraints, tangency and the shear law, to solver tolerance.
+
+    The first integrals hold exactly at the element vertices (every `order`-th node of a region's
+    profile) by construction of the weak axial balance; elsewhere they hold to discretisation
+    accuracy. Volume is recomputed with a much higher quadrature (skfem Functional).
+    """
+    p = e.problem
+    prof = e.profile
+    pc = e.internal_pressure_ratio
+    cap, cyl, free = prof.select(CAP), prof.select(CYLINDER), prof.select(FREE)
+    # axial force balance (first integrals) at the vertices
+    if e.info["cap_model"] == "free":
+        v = slice(None, None, order)
+        assert np.max(np.abs(cap.tau_m[v] * np.sin(cap.theta[v]) - (pc + 1.0) * cap.r[v])) <= tol
+    v = slice(None, None, order)
+    assert np.max(np.abs(free.r[v] * free.tau_m[v] * np.sin(free.theta[v]) - pc * free.r[v] ** 2 - 1.0)) <= tol
+    # cylinder: uniform meridional tension P_c + 1, on the wall
+    assert cyl.a.size >= 2
+    assert np.allclose(cyl.tau_m, pc + 1.0, rtol=0, atol=tol)
+    assert np.allclose(cyl.r, 1.0) and np.allclose(cyl.theta, 0.5 * math.pi)
+    # tangency where the membrane meets and leaves the wall; the rim on the contact circle
+    assert abs(cap.r[-1] - 1.0) <= tol and abs(cap.theta[-1] - 0.5 * math.pi) <= tol
+    assert abs(free.r[0] - 1.0) <= tol and abs(free.theta[0] - 0.5 * math.pi) <= tol
+    assert abs(free.r[-1] - p.contact_radius) <= tol
+    assert abs(free.tau_m[0] - (pc + 1.0)) <= tol  # tension continuous with the cylinder
+    # pole: on the axis, isotropic
+    assert abs(cap.r[0]) <= tol and abs(cap.theta[0]) <= tol and cap.a[0] == 0.0
+    assert abs(cap.tau_m[0] - cap.tau_phi[0]) <= tol
+    # area: the material coordinate partitions A exactly, continuous across the regions
+    assert abs(e.cap_area + 2 * math.pi * e.cylinder_length + e.free_area + p.contact_area - p.area) <= 1e-12 * p.area
+    assert abs(cap.a[-1] - e.cap_area) <= 1e-12 and abs(free.a[0] - e.wall_exit) <= 1e-12
+    assert abs(free.a[-1] - p.rim_area) <= 1e-12 and np.all(np.diff(prof.a) >= 0)
+    # height continuity and bookkeeping
+    assert abs(free.z[0] - (e.cap_length + e.cylinder_length)) <= 1e-12
+    assert abs(free.z[-1] - free.z[0] - e.free_length) <= 1e-12
+    # volume constraint (not for the pressure-less variant, where the volume is free)
+    if not p.pressureless:
+        assert abs(e.total_volume - p.volume) <= tol * p.volume
+    else:
+        assert pc == 0.0
+    # the volume integrals are quadrature-converged: recompute them with 12th-order Gauss
+    disc = fe.discretization(order, e.info["elements"])
+    fine = CellBasis(disc.mesh, disc.trial.elem, intorder=12)
+    regions = [("free", free, e.wall_exit, p.rim_area, e.free_volume)]
+    if e.info["cap_model"] == "free":
+        regions.append(("cap", cap, 0.0, e.cap_area, e.cap_volume))
+    for kind, part, a0, a1, volume in regions:
+        nodal = {}
+        for name in ("r", "theta", "tau_m"):
+            values = np.empty(disc.ndof)
+            values[disc.node_order] = getattr(part, name)
+            nodal[name] = fine.interpolate(values)
+        *_, vol_form = fe.skfem_forms(kind, a0, a1, 0.0, p.mu, p.reference)
+        assert abs(asm(vol_form, fine, r=nodal["r"], theta=nodal["theta"], tau=nodal["tau_m"]) - volume) <= 1e-12
+    # kinematics of the law at every node: lambda_m lambda_phi = 1, lambda_phi = r / r0, shear law
+    assert np.allclose(prof.lambda_m * prof.lambda_phi, 1.0, rtol=1e-14)
+    off_pole = prof.a > 0
+    r0 = p.reference.radius(prof.a[off_pole])
+    assert np.allclose(prof.lambda_phi[off_pole], prof.r[off_pole] / r0, rtol=1e-11)
+    assert np.allclose(prof.tau_m - prof.tau_phi, p.mu * (prof.lambda_m**2 - prof.lambda_phi**2), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_red_cell_satisfies_equilibrium_checks(order):
+    e = fe.solve(RED_CELL, order=order, elements=32)[0]
+    check_equilibrium(e, order)
+    assert e.method == "fe" and e.warnings() == []
+    info = e.info
+    assert info["order"] == order and info["elements"] == 32 and info["cap_model"] == "free"
+    assert info["dofs"] == 2 * 3 * (order * 32 + 1) + 3
+    assert info["residual"] <= 1e-11 and info["iterations"] >= 1 and isinstance(info["history"], list)
+    assert {"stage", "iteration", "residual", "step"} <= set(info["history"][0])
+
+
+def test_biconcave_reference_solves_and_checks():
+    """Evans-Fung reference: solves, passes every check, and differs from the sphere reference."""
+    p = replace(RED_CELL, reference_kind="biconcave", reference=None)
+    e = fe.solve(p, order=2, elements=32)[0]
+    check_equilibrium(e, 2)
+    sphere = fe.solve(RED_CELL, order=2, elements=32)[0]
+    assert abs(e.rim_tension - sphere.rim_tension) > 1e-3
+
+
+def test_pressureless_variant_solves_and_checks():
+    """P_c = 0 with the volume free (needs enough shear: mu = 2 here, P_bar = 1)."""
+    p = replace(RED_CELL, mu=2.0, pressureless=True)
+    e = fe.solve(p, order=2, elements=32)[0]
+    check_equilibrium(e, 2)
+    # independent of the scene's volume (it is not a constraint)
+    other = fe.solve(replace(p, volume=0.9 * p.volume), order=2, elements=32)[0]
+    assert abs(other.rim_tension - e.rim_tension) <= 1e-9
+    assert abs(other.total_volume - e.total_volume) <= 1e-9
+
+
+def test_infeasible_geometry_is_reported():
+    """Lcyl < 0 (cannot seal) and P_c <= -1 on a converged state raise InfeasibleGeometry; the
+    pressure-less variant without shear is refused; no fluid start at all is cmc's message."""
+    disc = fe.discretization(2, 4)
+    state = fe.state_from_equilibrium(cmc.solve(FLUID)[0], disc, RED_CELL)
+    fe._check_feasible(RED_CELL, state, None)  # the red cell seals: no error
+    unsealed = state.copy()
+    unsealed.a_t = unsealed.a_cap - 0.1
+    with pytest.raises(InfeasibleGeometry, match="cannot seal"):
+        fe._check_feasible(RED_CELL, unsealed, None)
+    slack = state.copy()
+    slack.pc = -1.0
+    with pytest.raises(InfeasibleGeometry, match="<= -1"):
+        fe._check_feasible(RED_CELL, slack, None)
+    with pytest.raises(InfeasibleGeometry, match="mu > 0"):
+        fe.solve(replace(FLUID, pressureless=True))
+    with pytest.raises(InfeasibleGeometry, match="cannot seal"):
+        fe.solve(replace(RED_CELL, volume=110 / 15.625, contact_radius=0.3), order=2, elements=8)
+
+
+# ---------------------------------------------------------------------------------------------
+# cap models
+# ---------------------------------------------------------------------------------------------
+def test_hemisphere_cap_equals_free_cap_without_shear_and_differs_with_shear():
+    """mu = 0: both cap models converge to cmc (agree to their discretisation error, < 1e-7 here).
+    mu = 0.48: they differ by far more than the discretisation error (estimated from N vs 2N)."""
+    exact = scalars(cmc.solve(FLUID)[0])
+    free0 = scalars(fe.solve(FLUID, order=2, elements=64)[0])
+    hemi0_eq = fe.solve(FLUID, order=2, elements=64, cap="hemisphere")[0]
+    hemi0 = scalars(hemi0_eq)
+    assert np.max(np.abs(free0 - exact) / exact) <= 1e-7
+    assert np.max(np.abs(hemi0 - exact) / exact) <= 1e-7
+    assert np.max(np.abs(hemi0 - free0) / exact) <= 1e-7
+    assert hemi0_eq.info["cap_model"] == "hemisphere" and hemi0_eq.cap_area == 2 * math.pi
+    check_equilibrium(hemi0_eq, 2)
+
+    free = scalars(fe.solve(RED_CELL, order=2, elements=32)[0])
+    free_fine = scalars(fe.solve(RED_CELL, order=2, elements=64)[0])
+    hemi_eq = fe.solve(RED_CELL, order=2, elements=32, cap="hemisphere")[0]
+    hemi = scalars(hemi_eq)
+    discretisation = np.abs(free - free_fine)
+    assert np.all(np.abs(hemi - free) > 100 * discretisation)
+    assert abs(hemi[0] - free[0]) / free[0] > 1e-4
+    cap = hemi_eq.profile.select(CAP)
+    assert np.allclose(cap.r**2 + (1 - cap.z) ** 2, 1.0, atol=1e-14)  # the seed's hemisphere
+    check_equilibrium(hemi_eq, 2)
+
+
+# ---------------------------------------------------------------------------------------------
+# Newton, Jacobian, forms
+# ---------------------------------------------------------------------------------------------
+def test_newton_converges_quadratically():
+    """Direct start from the fluid solution at mu = 0.48: undamped steps with r_{k+1} / r_k^2 <= 5
+    once r_k < 0.5 (above the round-off floor 1e-13), within 8 iterations."""
+    e = fe.solve(RED_CELL, order=2, elements=32)[0]
+    hist = e.info["history"]
+    assert len({h["stage"] for h in hist}) == 1  # no continuation needed
+    res = [h["residual"] for h in hist]
+    assert res[-1] <= 1e-11 and len(res) <= 9
+    checked = 0
+    for k in range(len(res) - 1):
+        if res[k] < 0.5 and res[k + 1] > 1e-13:
+            assert hist[k]["damping"] == 1.0
+            assert res[k + 1] / res[k] ** 2 <= 5.0, res
+            checked += 1
+    assert checked >= 2, res
+
+
+@pytest.mark.parametrize("order,cap,variant", [(1, "free", {}), (2, "free", {}), (2, "hemisphere", {}),
+                                               (2, "free", {"pressureless": True, "reference_kind": "biconcave"})])
+def test_jacobian_matches_finite_differences(order, cap, variant):
+    """The assembled Jacobian [[A, B], [C, D]] equals central differences (step 1e-6) at a
+    perturbed, non-equilibrium state, to 1e-6 relative (truncation ~1e-10, round-off ~1e-9)."""
+    p = replace(RED_CELL, reference=None, **variant)
+    disc = fe.discretization(order, 5)
+    system = fe.System(p, disc, cap, p.mu, pc_fixed=0.0 if p.pressureless else None)
+    state = fe.state_from_equilibrium(cmc.solve(replace(FLUID, reference=None))[0], disc, p)
+    if cap == "hemisphere":
+        state.a_cap = 2 * math.pi
+    rng = np.random.default_rng(1)
+    for name in state.fields:
+        state.fields[name] += 0.02 * rng.standard_normal(state.fields[name].shape)
+    ev = system.evaluate(state)
+    jac = system.full_jacobian(ev)
+    u, s = system.pack(state)
+    x = np.concatenate([u, s])
+
+    def residual(y):
+        out = system.evaluate(system.unpack(y[:u.size], y[u.size:], state), jacobian=False)
+        return np.concatenate([out["field"], out["scalar"]])
+
+    step = 1e-6
+    fd = np.empty_like(jac)
+    for i in range(x.size):
+        dx = np.zeros_like(x)
+        dx[i] = step
+        fd[:, i] = (residual(x + dx) - residual(x - dx)) / (2 * step)
+    assert np.max(np.abs(jac - fd)) <= 1e-6 * np.max(np.abs(jac))
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_vectorised_assembly_equals_skfem_forms(order):
+    """Rows (K), (N), the interior part of (F) and the volume, assembled by scikit-fem's asm from
+    the LinearForm/Functional statement, equal the vectorised assembly to round-off (1e-12)."""
+    disc = fe.discretization(order, 7)
+    state = fe.state_from_equilibrium(cmc.solve(FLUID)[0], disc, RED_CELL)
+    state.fields["free"][2] += 0.1 * np.sin(5 * disc.nodes)  # any non-equilibrium fields
+    for kind, fields, a0, a1, p in (("cap", state.fields["cap"], 0.0, state.a_cap, 2 * (state.pc + 1)),
+                                    ("free", state.fields["free"], state.a_t, RED_CELL.rim_area, 2 * state.pc)):
+        terms = fe.region_terms(disc, kind, fields, a0, a1, p, RED_CELL.mu, RED_CELL.reference)
+        kin, normal, axial_interior, volume = fe.skfem_forms(kind, a0, a1, p, RED_CELL.mu, RED_CELL.reference)
+        w = {n: disc.trial.interpolate(f) for n, f in zip(("r", "theta", "tau"), fields)}
+        assert np.max(np.abs(asm(kin, disc.test, **w) / disc.h - terms.res[0])) <= 1e-12
+        assert np.max(np.abs(asm(normal, disc.test, **w) / disc.h - terms.res[1])) <= 1e-12
+        # (F) = exact end terms + interior part
+        f_nodes = fields[0] * fields[2] * np.sin(fields[1]) - 0.5 * p * fields[0] ** 2
+        ends = (np.outer(disc.psi_ends[:, 1], f_nodes[disc.udofs[1]])
+                - np.outer(disc.psi_ends[:, 0], f_nodes[disc.udofs[0]]))
+        axial = asm(axial_interior, disc.test, **w)
+        axial[disc.vdofs] += ends
+        assert np.max(np.abs(axial / disc.h - terms.res[2])) <= 1e-12
+        assert abs(asm(volume, disc.trial, **w) - terms.volume) <= 1e-12
+
+
+# ---------------------------------------------------------------------------------------------
+# starts, several equilibria, errors
+# ---------------------------------------------------------------------------------------------
+def test_initial_guess_from_another_equilibrium():
+    """Starting from a neighbouring mu's FE solution gives the same equilibrium as the fluid start."""
+    near = fe.solve(replace(RED_CELL, mu=0.3), order=2, elements=32)[0]
+    from_near = fe.solve(RED_CELL, order=2, elements=32, initial=near)[0]
+    default = fe.solve(RED_CELL, order=2, elements=32)[0]
+    assert np.allclose(scalars(from_near), scalars(default), rtol=1e-10, atol=0)
+
+
+def test_several_fluid_equilibria_are_continued_each():
+    """Two fluid equilibria (both past the first neck): mu = 0 returns both, ordered by free area,
+    each close to its cmc counterpart; at mu = 0.2 the narrow-neck one has pinched off (P_c grows
+    without bound near mu ~ 0.11) and one equilibrium is left, without duplicates."""
+    p0 = Problem(area=25.6, volume=9.743696506349002, contact_radius=0.5, sphere_radius=1.2)
+    fluid = cmc.solve(p0)
+    assert len(fluid) == 2
+    found = fe.solve(p0, order=2, elements=128)
+    assert len(found) == 2 and found[0].free_area < found[1].free_area
+    for e, c in zip(found, fluid):  # the narrow neck (r = 0.19) is the hard part: ~3e-5 at 128
+        assert abs(e.internal_pressure_ratio - c.internal_pressure_ratio) <= 1e-4 * c.internal_pressure_ratio
+        assert e.info["branch"] == c.info["branch"]
+    sheared = fe.solve(replace(p0, mu=0.2), order=2, elements=32)
+    assert len(sheared) == 1
+    check_equilibrium(sheared[0], 2)
+
+
+def test_not_converged_carries_history():
+    with pytest.raises(NotConverged) as info:
+        fe.solve(RED_CELL, order=2, elements=16, max_iterations=1, tol=1e-15)
+    assert len(info.value.history) >= 1 and all(np.isfinite(info.value.history))
+
+
+def test_invalid_arguments():
+    with pytest.raises(ValueError):
+        fe.solve(RED_CELL, order=3)
+    with pytest.raises(ValueError):
+        fe.solve(RED_CELL, cap="cone")
+    with pytest.raises(ValueError):
+        fe.solve(RED_CELL, elements=0)
+
+
+def test_profile_layout():
+    """Cap, cylinder (>= 2 points) and free region at the nodes, in order along a, with all fields."""
+    e = fe.solve(RED_CELL, order=2, elements=8)[0]
+    prof = e.profile
+    counts = [int(np.sum(prof.region == code)) for code in (CAP, CYLINDER, FREE)]
+    assert counts[0] == 17 and counts[1] >= 2 and counts[2] == 17
+    assert np.all(np.diff(prof.region) >= 0)
+    assert np.all(np.diff(prof.z) >= -1e-15) and np.all(np.diff(prof.s) >= -1e-15)
+    for name in ("tau_m", "tau_phi", "lambda_m", "lambda_phi"):
+        assert np.all(np.isfinite(getattr(prof, name)))
+    assert e.free_reach >= e.free_length - 1e-15
+    assert abs(e.rim_angle - prof.theta[-1]) == 0.0 and abs(e.rim_tension - prof.tau_m[-1]) == 0.0

@@ -123,7 +123,7 @@ class SolverSettings:
     order: int = 2
     elements: int = 64
     cap: str = "free"
-    tolerance: float = 1e-10
+    tolerance: float | None = None  # None: each method's own default
     variant: str = "full"
 
 
@@ -360,7 +360,7 @@ def _settings(cls, table: dict, prefix: str, allowed: dict):
         if key not in allowed:
             raise SceneError(f"unknown key {name}; allowed in [{prefix}]: {', '.join(allowed)}", name)
         rule = allowed[key]
-        expected = type(getattr(defaults, key))
+        expected = float if key == "tolerance" else type(getattr(defaults, key))
         if isinstance(rule, tuple):
             if value not in rule or isinstance(value, bool):
                 shown = ", ".join(repr(v) if isinstance(v, str) else str(v) for v in rule)

@@ -11,11 +11,14 @@ from .scene import METHODS, Scene
 
 def _method_options(scene: Scene, method: str) -> dict:
     s = scene.solver
+    options = {}
     if method == "fe":
-        return {"order": s.order, "elements": s.elements, "cap": s.cap}
-    if method in ("shooting", "bvp"):
-        return {"cap": s.cap}
-    return {}
+        options = {"order": s.order, "elements": s.elements, "cap": s.cap}
+    elif method in ("shooting", "bvp"):
+        options = {"cap": s.cap}
+    if s.tolerance is not None and method != "cmc":
+        options["tol"] = s.tolerance
+    return options
 
 
 def solve(scene: Scene, method: str | None = None, **options) -> Result:

@@ -205,8 +205,8 @@ def test_area_too_small_to_seal():
 
 
 def test_solve_through_scene_api():
-    result = solve(Scene.default())
-    assert result.method == "cmc"
+    result = solve(Scene.default().replace(shear_modulus=0.0))
+    assert result.method == "cmc"  # "auto" picks the exact fluid solver for mu = 0
     assert result.primary is result.solutions[0]
     d = result.primary.to_dict()
     assert d["tension_rim_bar"] == pytest.approx(d["internal_pressure_ratio"] + 1, rel=1e-14)

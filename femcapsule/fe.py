@@ -856,6 +856,7 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
     """
     t, dt = 0.0, first_step
     prev = None  # (t, u, sc) of the previous converged point
+    prev_lcyl = None
     ev = None
     while t < 1.0:
         t_next = min(1.0, t + dt)
@@ -871,14 +872,37 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
         except NotConverged as exc:
             dt *= 0.5
             if dt < min_step:
+                _raise_if_seal_lost(system, state, t, t_next, prev, prev_lcyl, describe)
                 raise NotConverged(
                     f"FE continuation stalled at {describe(t)} (P_c = {state.pc:.6g}; next step to "
                     f"{describe(t_next)} failed: {exc})", history=exc.history) from None
             continue
         prev = (t, *system.pack(state))
+        prev_lcyl = _cylinder_length(state)
         state, t = new_state, t_next
         dt = min(2.0 * dt, 1.0)
     return state, ev
+
+
+def _cylinder_length(state: State) -> float:
+    return (state.a_t - state.a_cap) / TWO_PI
+
+
+def _raise_if_seal_lost(system: System, state: State, t, t_next, prev, prev_lcyl, describe) -> None:
+    """A continuation that stalls while the cylinder shrinks to nothing has met the end of the
+    sealed family (Lcyl = 0): beyond it the capsule cannot seal in the pipette. Say so, as
+    InfeasibleGeometry, instead of a bare convergence failure."""
+    lcyl = _cylinder_length(state)
+    predicted = lcyl
+    if prev is not None and prev_lcyl is not None and t > prev[0]:
+        predicted = lcyl + (lcyl - prev_lcyl) * (t_next - t) / (t - prev[0])
+    if predicted < 0 or lcyl < 1e-2:
+        rp = system.problem.pipette_radius_um
+        raise InfeasibleGeometry(
+            f"no equilibrium: the capsule cannot seal in the pipette: following the equilibrium from the fluid "
+            f"solution, the cylinder on the pipette wall shrinks to zero length (Lcyl = {lcyl * rp:.3g} um at "
+            f"{describe(t)}) before the target is reached (contact diameter "
+            f"{2 * system.problem.contact_radius * rp:.4g} um)")
 
 
 def _check_feasible(problem: Problem, state: State, ev) -> None:

@@ -5,6 +5,7 @@ P2 mesh for mu > 0; finite differences for the Jacobian; scikit-fem's own assemb
 """
 
 import math
+from pathlib import Path
 from dataclasses import replace
 
 import numpy as np
@@ -352,3 +353,18 @@ def test_profile_layout():
         assert np.all(np.isfinite(getattr(prof, name)))
     assert e.free_reach >= e.free_length - 1e-15
     assert abs(e.rim_angle - prof.theta[-1]) == 0.0 and abs(e.rim_tension - prof.tau_m[-1]) == 0.0
+
+
+def test_family_that_loses_its_seal_is_reported_as_infeasible():
+    """Seed Fig. 1 cell at Dc = 3 um: sealed as a fluid, but the cylinder shrinks as mu grows
+    (checked along the way) and the FE solver says plainly that the capsule cannot seal."""
+    import dataclasses
+
+    from femcapsule import InfeasibleGeometry, Scene
+
+    scene = Scene.from_toml(Path(__file__).parent.parent / "examples" / "fig1_cell.toml").replace(contact_diameter=3.0)
+    problem = scene.problem()
+    lengths = [fe.solve(dataclasses.replace(problem, mu=mu))[0].cylinder_length for mu in (0.0, 0.1, 0.2)]
+    assert lengths[0] > lengths[1] > lengths[2] > 0
+    with pytest.raises(InfeasibleGeometry, match="cannot seal"):
+        fe.solve(problem)

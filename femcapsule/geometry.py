@@ -36,7 +36,7 @@ def sphere_volume_for_area(area: float) -> float:
 class SphereReference:
     """Stress-free sphere of area ``A`` (dimensionless), material coordinate from one pole.
 
-    ``r0(a)**2 = (a / pi) (1 - a / A)`` exactly.
+    ``r0(a)**2 = a (A - a) / (pi A)`` exactly.
     """
 
     name = "sphere"
@@ -47,7 +47,8 @@ class SphereReference:
     def radius_squared(self, a):
         """r0(a)**2 for cumulative area ``a`` (array-like), exact."""
         a = np.asarray(a, dtype=float)
-        return (a / math.pi) * (1.0 - a / self.area)
+        # a (A - a) / (pi A): no cancellation near the far pole a -> A
+        return a * (self.area - a) / (math.pi * self.area)
 
     def d_radius_squared(self, a):
         """d(r0**2)/da, exact."""

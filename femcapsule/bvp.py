@@ -1,0 +1,339 @@
+"""Collocation solver: the shear-membrane equilibrium as one ``scipy.integrate.solve_bvp`` problem.
+
+The baseline a user would reach for, kept as a second independent check of the shooting and
+finite-element solvers. The equations, state variables, pole series and unknowns are those of
+:mod:`femcapsule.shooting` (see its docstring; dimensionless as in :mod:`femcapsule.geometry`);
+what differs is the numerics: 4th-order Lobatto IIIA collocation with adaptive mesh refinement
+(``solve_bvp``) instead of Runge-Kutta shooting, and a vectorised right-hand side written
+separately here.
+
+Formulation
+-----------
+Each region is mapped to ``t in [0, 1]`` and the regions are stacked into one system:
+
+* cap (rows 0-5, ``(r, theta, z, T, V, s)``): ``u = u0 + (sqrt(a_cap) - u0) t`` with
+  ``u = sqrt(a)`` and ``u0 = shooting.POLE_START``; at ``t = 0`` the state equals the pole series,
+  at ``t = 1`` ``r = 1``, ``theta = pi/2``;
+* free region (rows 6-11, same variables): ``a = a_t + (a_rim - a_t) t``; at ``t = 0``
+  ``r = 1, theta = pi/2, z = V = s = 0, T = P_c + 1``, at ``t = 1`` ``r = rc``;
+* volume: ``V_cap + (a_t - a_cap)/2 + V_free - indent_volume = V`` (relative).
+
+Unknown parameters ``p = (P_c, tau_0, a_cap, a_t)`` (``P_c`` dropped for ``pressureless``,
+``tau_0, a_cap`` and the cap rows dropped for ``cap="hemisphere"``), so there are always
+``n + k`` boundary conditions. The initial guess is the fluid solution (:mod:`femcapsule.cmc`)
+interpolated on a uniform mesh; if the direct solve at the target ``mu`` fails, ``mu`` is
+continued from 0 in up to ``MAX_CONTINUATION_STEPS`` halving steps, each started from the previous
+solution. The pressure-less variant is reached from the volume-constrained solution by lowering
+the fixed ``P_c`` to 0 the same way.
+
+Accuracy: ``solve_bvp``'s relative collocation residual ``tol`` (default 1e-8) and boundary
+residual ``bc_tol = tol / 10``; the scalars are then accurate to about ``10 tol`` relative.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+from scipy.integrate import solve_bvp
+
+from . import cmc, shooting
+from .errors import InfeasibleGeometry, NotConverged
+from .geometry import Problem
+from .result import CAP, CYLINDER, FREE, Equilibrium, Profile
+
+METHOD = "bvp"
+HALF_PI = 0.5 * math.pi
+HEMISPHERE_AREA = 2.0 * math.pi
+HEMISPHERE_VOLUME = 2.0 * math.pi / 3.0
+INITIAL_NODES = 41
+MAX_CONTINUATION_STEPS = 40
+DIRECT_MAX_NODES = 5000
+
+
+def _region_rhs(x, y, pressure_jump, mu, ref, use_u):
+    """d y / d x for one region, vectorised over nodes (y: (6, m)); x is u (cap) or a (free)."""
+    r, theta, big_t = y[0], y[1], y[3]
+    a = x * x if use_u else x
+    lam2 = r * r / ref.radius_squared_array(a)
+    tau_m = big_t / r
+    tau_phi = tau_m - mu * (1.0 / lam2 - lam2)
+    sn, cs = np.sin(theta), np.cos(theta)
+    k_m = (2.0 * pressure_jump - tau_phi * sn / r) / tau_m
+    g = x / (math.pi * r) if use_u else 1.0 / (2.0 * math.pi * r)  # ds/dx
+    dv = x * r * sn if use_u else 0.5 * r * sn
+    return np.vstack([g * cs, g * k_m, g * sn, g * tau_phi * cs, dv, g])
+
+
+class _System:
+    """The stacked BVP for one problem, cap model and parameter set."""
+
+    def __init__(self, problem: Problem, cap: str, mu: float, fixed_pressure):
+        self.problem = problem
+        self.cap = cap
+        self.mu = mu
+        self.fixed_pressure = fixed_pressure
+        self.ref = shooting.ReferenceMap(problem.reference, problem.area)
+        self.u0 = shooting.POLE_START
+        self.n_rows = 12 if cap == "free" else 6
+
+    # p <-> (P_c, tau_0, a_cap, a_t)
+    def unpack(self, p):
+        p = list(p)
+        p_c = self.fixed_pressure if self.fixed_pressure is not None else p.pop(0)
+        if self.cap == "free":
+            pole_tension, a_cap = p.pop(0), p.pop(0)
+        else:
+            pole_tension, a_cap = p_c + 1.0, HEMISPHERE_AREA
+        return p_c, pole_tension, a_cap, p.pop(0)
+
+    def pack(self, p_c, pole_tension, a_cap, a_t):
+        p = [] if self.fixed_pressure is not None else [p_c]
+        if self.cap == "free":
+            p += [pole_tension, a_cap]
+        return np.array(p + [a_t])
+
+    def rhs(self, t, y, p):
+        p_c, _, a_cap, a_t = self.unpack(p)
+        a_rim = self.problem.rim_area
+        free_rows = slice(6, 12) if self.cap == "free" else slice(0, 6)
+        parts = []
+        if self.cap == "free":
+            big_u = math.sqrt(max(a_cap, 4.0 * self.u0**2))
+            u = self.u0 + (big_u - self.u0) * t
+            parts.append(_region_rhs(u, y[0:6], p_c + 1.0, self.mu, self.ref, True) * (big_u - self.u0))
+        a = a_t + (a_rim - a_t) * t
+        parts.append(_region_rhs(a, y[free_rows], p_c, self.mu, self.ref, False) * (a_rim - a_t))
+        return np.vstack(parts)
+
+    def bc(self, ya, yb, p):
+        p_c, pole_tension, a_cap, a_t = self.unpack(p)
+        out = []
+        if self.cap == "free":
+            start = shooting.pole_series(self.u0, p_c + 1.0, pole_tension, self.mu, self.ref.pole_curvature_squared)
+            out += list(ya[0:6] - start) + [yb[0] - 1.0, yb[1] - HALF_PI]
+            free_a, free_b = ya[6:12], yb[6:12]
+            cap_volume = yb[4]
+        else:
+            free_a, free_b = ya[0:6], yb[0:6]
+            cap_volume = HEMISPHERE_VOLUME
+        out += [free_a[0] - 1.0, free_a[1] - HALF_PI, free_a[2], free_a[3] - (p_c + 1.0), free_a[4], free_a[5]]
+        out.append(free_b[0] - self.problem.contact_radius)
+        if self.fixed_pressure is None:
+            total = cap_volume + 0.5 * (a_t - a_cap) + free_b[4] - self.problem.indent_volume
+            out.append((total - self.problem.volume) / self.problem.volume)
+        return np.array(out)
+
+
+def _fluid_guess(system: _System, fluid_eq: Equilibrium, nodes: int):
+    """Mesh, state and parameters of a fluid equilibrium, interpolated (the user's natural start)."""
+    p_c = fluid_eq.internal_pressure_ratio
+    tension = p_c + 1.0
+    t = np.linspace(0.0, 1.0, nodes)
+    rows = []
+    if system.cap == "free":
+        u = system.u0 + (math.sqrt(HEMISPHERE_AREA) - system.u0) * t
+        cos_phi = 1.0 - u * u / HEMISPHERE_AREA  # hemisphere of radius 1: a = 2 pi (1 - cos phi)
+        phi = np.arccos(np.clip(cos_phi, -1.0, 1.0))
+        z = 1.0 - cos_phi
+        rows.append(np.vstack([np.sin(phi), phi, z, np.sin(phi) * tension, math.pi * z * z * (1.0 - z / 3.0), phi]))
+    free = fluid_eq.profile.select(FREE)
+    a_t = fluid_eq.wall_exit
+    a = a_t + (system.problem.rim_area - a_t) * t
+    r = np.interp(a, free.a, free.r)
+    theta = np.interp(a, free.a, free.theta)
+    z = np.interp(a, free.a, free.z - free.z[0])
+    s = np.interp(a, free.a, free.s - free.s[0])
+    dv = 0.5 * r * np.sin(theta)
+    volume = np.concatenate([[0.0], np.cumsum(0.5 * (dv[1:] + dv[:-1]) * np.diff(a))])
+    rows.append(np.vstack([r, theta, z, r * tension, volume, s]))
+    return t, np.vstack(rows), system.pack(p_c, tension, HEMISPHERE_AREA, a_t)
+
+
+def _run(system, mesh, y, p, tol, max_nodes, deadline):
+    if time.monotonic() > deadline:
+        raise NotConverged("bvp: time limit reached")
+    with np.errstate(all="ignore"):
+        sol = solve_bvp(system.rhs, system.bc, mesh, y, p=p, tol=tol, bc_tol=tol / 10.0, max_nodes=max_nodes)
+    ok = sol.status == 0 and np.all(np.isfinite(sol.y)) and np.all(np.isfinite(sol.p))
+    return sol, ok
+
+
+def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, history, first_step=1.0):
+    """Move a parameter from its start value (s = 0) to the target (s = 1) by halving steps.
+
+    ``setter(s)`` sets the parameter of ``system``; each step starts from the last solution.
+    """
+    s_done, step, sol = 0.0, first_step, sol_start
+    for _ in range(MAX_CONTINUATION_STEPS):
+        s_new = min(1.0, s_done + step)
+        setter(s_new)
+        trial, ok = _run(system, sol.x, sol.sol(sol.x), sol.p, tol, max_nodes, deadline)
+        history.append(float(np.max(trial.rms_residuals)) if trial.rms_residuals.size else math.nan)
+        if ok:
+            s_done, sol = s_new, trial
+            if s_done >= 1.0:
+                return sol
+            step *= 2.0
+        else:
+            step *= 0.5
+    raise NotConverged(f"bvp: continuation stalled at {s_done:.4g} of the parameter path ({trial.message})", history)
+
+
+def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: int = 20000,
+          time_limit: float = 300.0, profile_points: int = 201) -> list[Equilibrium]:
+    """Equilibria of ``problem`` by collocation (``scipy.integrate.solve_bvp``).
+
+    Parameters
+    ----------
+    problem : Problem
+        Dimensionless problem (any ``mu >= 0``, reference shape, ``pressureless`` flag).
+    tol : float
+        ``solve_bvp`` relative residual tolerance (boundary conditions: ``tol / 10``).
+    cap : "free" or "hemisphere"
+        As in :func:`femcapsule.shooting.solve`.
+    max_nodes : int
+        Mesh size limit of ``solve_bvp``.
+    time_limit : float
+        Wall-clock seconds for the whole call (NotConverged when exceeded).
+    profile_points : int
+        Samples of the cap and of the free region in the returned profile.
+
+    Returns
+    -------
+    list of Equilibrium
+        One per fluid equilibrium it could be continued from, distinct, ordered by free area.
+        ``info``: iterations (solve_bvp calls), residual (max rms collocation residual), tolerance,
+        nodes, history, cap_model, pole_tension, branch.
+
+    Raises
+    ------
+    InfeasibleGeometry
+        No fluid start (mu = 0 without a sealed equilibrium), Lcyl < 0 or P_c <= -1 at the solution.
+    NotConverged
+        solve_bvp failed at every continuation step tried, or the time limit was reached.
+    """
+    if cap not in shooting.CAP_MODELS:
+        raise ValueError(f"cap must be one of {shooting.CAP_MODELS}, got {cap!r}")
+    deadline = time.monotonic() + time_limit
+    if problem.pressureless and problem.mu == 0.0:
+        raise InfeasibleGeometry("no equilibrium: the pressure-less state (Pc = 0) needs a shear modulus mu > 0")
+    fluid = replace(problem, mu=0.0, pressureless=False, reference=problem.reference)
+    starts = cmc.solve(fluid)  # InfeasibleGeometry propagates: no fluid start
+    equilibria, failures = [], []
+    for branch, fluid_eq in enumerate(starts):
+        history: list[float] = []
+        system = _System(problem, cap, problem.mu, None)
+        try:
+            mesh, y, p = _fluid_guess(system, fluid_eq, INITIAL_NODES)
+            # the direct attempt may fail by mesh growth: cap it so that failing is cheap
+            sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
+            calls = 1
+            if not ok:
+                system.mu = 0.0
+                sol, ok = _run(system, mesh, y, p, tol, max_nodes, deadline)
+                if not ok:
+                    raise NotConverged(f"bvp: no convergence even at mu = 0 ({sol.message})", history)
+
+                def set_mu(s):
+                    system.mu = s * problem.mu
+
+                sol = _continue(system, set_mu, sol, tol, max_nodes, deadline, history, first_step=0.5)
+            if problem.pressureless:
+                p_c, pole_tension, a_cap, a_t = system.unpack(sol.p)
+                start_pressure = p_c
+                system.fixed_pressure = p_c
+                sol = _as_fixed_pressure(system, sol)
+
+                def set_pressure(s):
+                    system.fixed_pressure = (1.0 - s) * start_pressure
+
+                sol = _continue(system, set_pressure, sol, tol, max_nodes, deadline, history)
+            calls += len(history)
+        except NotConverged as exc:
+            failures.append(exc)
+            continue
+        x = system.unpack(sol.p)
+        shooting._check_feasible(problem, x)
+        if any(np.allclose(x, e.info["unknowns"], rtol=1e-6, atol=1e-8) for e in equilibria):
+            continue
+        equilibria.append(_equilibrium(system, sol, dict(
+            iterations=calls, residual=float(np.max(sol.rms_residuals)), tolerance=tol, nodes=int(sol.x.size),
+            history=history, cap_model=cap, branch=branch), profile_points))
+    if not equilibria:
+        raise NotConverged(str(failures[0]), failures[0].history)
+    equilibria.sort(key=lambda e: e.free_area)
+    return equilibria
+
+
+def _as_fixed_pressure(system, sol):
+    """The same solution with P_c moved from the parameters into the (now fixed) system."""
+
+    class _Shifted:
+        pass
+
+    shifted = _Shifted()
+    shifted.x, shifted.p, shifted.sol = sol.x, sol.p[1:], sol.sol
+    return shifted
+
+
+def _region_profile(system, a, r, z, theta, s, tau_m, code):
+    r0sq = system.ref.radius_squared_array(a)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam_phi = np.where(r0sq > 0, r / np.sqrt(np.where(r0sq > 0, r0sq, 1.0)), 1.0)
+    tau_phi = tau_m - system.mu * (lam_phi**-2 - lam_phi**2)
+    return Profile(a=a, s=s, r=r, z=z, theta=theta, tau_m=tau_m, tau_phi=tau_phi, lambda_m=1.0 / lam_phi,
+                   lambda_phi=lam_phi, region=np.full(np.shape(a), code))
+
+
+def _equilibrium(system: _System, sol, info, points) -> Equilibrium:
+    problem = system.problem
+    p_c, pole_tension, a_cap, a_t = system.unpack(sol.p)
+    t = np.linspace(0.0, 1.0, points)
+    y = sol.sol(t)
+    y[:, 0], y[:, -1] = sol.y[:, 0], sol.y[:, -1]
+    parts = []
+    if system.cap == "free":
+        u = system.u0 + (math.sqrt(a_cap) - system.u0) * t
+        cap_y = np.hstack([np.zeros((6, 1)), y[0:6]])
+        a = np.concatenate([[0.0], u * u])
+        tau_m = np.concatenate([[pole_tension], cap_y[3, 1:] / cap_y[0, 1:]])
+        prof = _region_profile(system, a, cap_y[0], cap_y[2], cap_y[1], cap_y[5], tau_m, CAP)
+        prof.lambda_phi[0] = prof.lambda_m[0] = 1.0
+        prof.tau_phi[0] = pole_tension
+        parts.append(prof)
+        end = sol.y[0:6, -1]
+        cap_volume, cap_length, s_cap = float(end[4]), float(end[2]), float(end[5])
+        free_y, free_end = y[6:12], sol.y[6:12, -1]
+    else:
+        phi = np.linspace(0.0, HALF_PI, points)
+        prof = _region_profile(system, HEMISPHERE_AREA * (1.0 - np.cos(phi)), np.sin(phi), 1.0 - np.cos(phi), phi,
+                               phi, np.full(phi.shape, p_c + 1.0), CAP)
+        prof.lambda_phi[0] = prof.lambda_m[0] = 1.0
+        prof.tau_phi[0] = p_c + 1.0
+        parts.append(prof)
+        cap_volume, cap_length, s_cap = HEMISPHERE_VOLUME, 1.0, HALF_PI
+        free_y, free_end = y[0:6], sol.y[0:6, -1]
+    lcyl = (a_t - a_cap) / (2.0 * math.pi)
+    if lcyl > 0:
+        a = np.linspace(a_cap, a_t, 33)
+        zc = cap_length + (a - a_cap) / (2.0 * math.pi)
+        parts.append(_region_profile(system, a, np.ones_like(a), zc, np.full(a.shape, HALF_PI), s_cap + (zc - cap_length),
+                                     np.full(a.shape, p_c + 1.0), CYLINDER))
+    a = a_t + (problem.rim_area - a_t) * t
+    z_t, s_t = cap_length + lcyl, s_cap + lcyl
+    parts.append(_region_profile(system, a, free_y[0], z_t + free_y[2], free_y[1], s_t + free_y[5],
+                                 free_y[3] / free_y[0], FREE))
+    # the farthest reach: the largest z on a fine resampling of the collocation polynomial
+    fine = sol.sol(np.linspace(0.0, 1.0, 20 * points + 1))[(6 if system.cap == "free" else 0) + 2]
+    free_reach = max(float(np.max(fine)), float(free_end[2]))
+    info = dict(info, pole_tension=float(pole_tension) if system.cap == "free" else None,
+                unknowns=np.array([p_c, pole_tension, a_cap, a_t], dtype=float), wall_exit=float(a_t))
+    return Equilibrium(
+        problem=problem, method=METHOD, internal_pressure_ratio=float(p_c), cap_area=float(a_cap),
+        cap_volume=cap_volume, cap_length=cap_length, free_area=float(problem.rim_area - a_t),
+        free_volume=float(free_end[4]), free_length=float(free_end[2]), free_reach=free_reach,
+        rim_angle=float(free_end[1]), rim_tension=float(free_end[3] / free_end[0]),
+        profile=Profile.concatenate(parts), info=info)

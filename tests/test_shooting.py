@@ -1,0 +1,219 @@
+"""Tests of the shooting solver against independent references.
+
+References: the exact fluid solution (cmc, ~1e-13), the reference shapes of geometry.py, the
+axial-force first integrals (not imposed by the solver: it integrates the tangential balance),
+quadratures of the returned profile, and self-convergence in the integrator tolerance. The
+agreement with the collocation solver is tested in test_bvp.py.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import simpson, solve_ivp
+
+from femcapsule import cmc, shooting
+from femcapsule.errors import InfeasibleGeometry, NotConverged
+from femcapsule.geometry import Problem
+from femcapsule.result import CAP, FREE
+
+RED_CELL = dict(area=135 / 6.25, volume=130 / 15.625, contact_radius=0.6, sphere_radius=1.2,
+                pipette_radius_um=2.5, suction_Pa=10)
+RED_CELL_MU = 2 * 6e-3 / (10 * 2.5 * 1e-3)
+
+
+def scalars(eq):
+    """P_c, L, theta_c, rim tension."""
+    return np.array([eq.internal_pressure_ratio, eq.length, eq.contact_angle, eq.rim_tension])
+
+
+def unknowns_of(eq):
+    return np.array([eq.internal_pressure_ratio, eq.internal_pressure_ratio + 1.0, eq.cap_area, eq.wall_exit])
+
+
+@pytest.fixture(scope="module")
+def red_cell():
+    problem = Problem(mu=RED_CELL_MU, **RED_CELL)
+    return problem, shooting.solve(problem)
+
+
+# ---- building blocks -------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ["sphere", "biconcave"])
+def test_reference_map_matches_reference_shape(kind):
+    problem = Problem(mu=0.0, reference_kind=kind, **RED_CELL)
+    ref = shooting.ReferenceMap(problem.reference, problem.area)
+    # a in [1e-3, 0.95 A]: near the poles the reference's own r0^2 loses relative digits (sphere:
+    # cancellation in 1 - a/A; disc: absolute accuracy of its a(t) series), so there the map is
+    # checked against the two-term pole expansion instead
+    a = np.linspace(1e-3, 0.95 * problem.area, 997)
+    exact = problem.reference.radius_squared(a)
+    assert np.max(np.abs(ref.radius_squared_array(a) / exact - 1.0)) < 1e-12
+    small = np.array([1e-10, 1e-8, 1e-6])
+    expansion = small / math.pi * (1 - ref.pole_curvature_squared * small / (4 * math.pi))
+    np.testing.assert_allclose(ref.radius_squared_array(small), expansion, rtol=1e-12)
+    assert abs(ref.radius_squared(3.3) / problem.reference.radius_squared(3.3) - 1.0) < 1e-12
+    # pole curvature from the reference's exact slope d(r0^2)/da = 1/pi - kappa^2 a / (2 pi^2) + O(a^2)
+    h = 1e-4
+    d1, d2 = problem.reference.d_radius_squared(np.array([h, 2 * h]))
+    slope = (4 * (d1 - 1 / math.pi) - (d2 - 1 / math.pi)) / (2 * h)  # Richardson, O(h^2)
+    assert ref.pole_curvature_squared == pytest.approx(-2 * math.pi**2 * slope, rel=1e-5)
+    if kind == "sphere":
+        assert ref.pole_curvature_squared == pytest.approx(4 * math.pi / problem.area, rel=1e-14)
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.48, 3.0])
+def test_pole_series_has_fifth_order_error(mu):
+    """The series at u1 vs integrating the ODE (rtol 1e-13) from u0 = 1e-4 up to u1.
+
+    r, theta, T are exact to O(s^5) (z to O(s^6)): halving s must cut their error ~32 times; a
+    wrong s^3 coefficient would cut it only 8 times and give errors ~1e-6 instead of ~1e-10.
+    """
+    problem = Problem(mu=mu, reference_kind="biconcave", **RED_CELL)
+    ref = shooting.ReferenceMap(problem.reference, problem.area)
+    jump, pole_tension, u0 = 2.3, 1.7, 1e-4
+    y0 = shooting.pole_series(u0, jump, pole_tension, mu, ref.pole_curvature_squared)
+    errors = []
+    for u1 in (0.06, 0.03):
+        sol = solve_ivp(shooting._cap_rhs, (u0, u1), y0, method="DOP853", rtol=1e-13, atol=1e-18,
+                        args=(jump, mu, ref, [10**6]))
+        series = shooting.pole_series(u1, jump, pole_tension, mu, ref.pole_curvature_squared)
+        errors.append(np.abs(sol.y[:, -1] - series))
+        assert abs(sol.y[4, -1] / series[4] - 1) < 4 * u1**2  # volume: leading term, O(s^2) relative
+    coarse, fine = errors
+    rows = [0, 1, 3, 5]  # r, theta, T, s
+    assert np.all(coarse[rows] < 3e-7) and np.all(fine[rows] < 1e-8)
+    assert np.all(coarse[rows] / fine[rows] > 20)
+
+
+# ---- mu = 0: the exact fluid solution ----------------------------------------------------------
+def test_fluid_residual_vanishes_at_the_exact_solution():
+    problem = Problem(mu=0.0, **RED_CELL)
+    exact = cmc.solve(problem)[0]
+    residual, _ = shooting.Shooter(problem, rtol=1e-12).residual(unknowns_of(exact))
+    assert np.max(np.abs(residual)) < 2e-12
+
+
+@pytest.mark.parametrize("cap", ["free", "hemisphere"])
+def test_fluid_solution_from_a_perturbed_start(cap):
+    problem = Problem(mu=0.0, **RED_CELL)
+    exact = cmc.solve(problem)[0]
+    start = unknowns_of(exact) * np.array([1.1, 0.9, 1.05, 0.97])
+    eq = shooting.solve(problem, cap=cap, initial=start)[0]
+    assert eq.info["iterations"] >= 3  # it did have to converge
+    np.testing.assert_allclose(scalars(eq), scalars(exact), rtol=1e-9)
+    assert eq.info["pole_tension"] == (pytest.approx(exact.rim_tension, rel=1e-9) if cap == "free" else None)
+    assert eq.cap_area == pytest.approx(2 * math.pi, rel=1e-9)
+    assert eq.cap_length == pytest.approx(1.0, rel=1e-9)
+    assert eq.free_area == pytest.approx(exact.free_area, rel=1e-9)
+    assert eq.free_volume == pytest.approx(exact.free_volume, rel=1e-9)
+    assert eq.free_length == pytest.approx(exact.free_length, rel=1e-9)
+    assert eq.rim_angle == pytest.approx(exact.rim_angle, rel=1e-9)
+
+
+def test_fluid_finds_every_equilibrium():
+    """rc = 0.3: two fluid equilibria past the first neck; both are found and ordered."""
+    problem = Problem(mu=0.0, **dict(RED_CELL, contact_radius=0.3))
+    exact = cmc.solve(problem)
+    found = shooting.solve(problem)
+    assert len(found) == len(exact) == 2
+    for eq, ref in zip(found, exact):
+        np.testing.assert_allclose(scalars(eq), scalars(ref), rtol=1e-9)
+
+
+# ---- mu > 0: bookkeeping along the profile ---------------------------------------------------------
+def check_profile(problem, eq, tol):
+    p_c = eq.internal_pressure_ratio
+    prof = eq.profile
+    cap, free = prof.select(CAP), prof.select(FREE)
+    # axial-force first integrals: not imposed, they follow from the integrated balances
+    np.testing.assert_allclose(cap.tau_m[1:] * np.sin(cap.theta[1:]), (p_c + 1) * cap.r[1:], rtol=0, atol=tol)
+    np.testing.assert_allclose(free.r * free.tau_m * np.sin(free.theta), p_c * free.r**2 + 1, rtol=0, atol=tol)
+    # the shear law and incompressibility in the reported fields
+    np.testing.assert_allclose(prof.tau_m - prof.tau_phi, problem.mu * (prof.lambda_m**2 - prof.lambda_phi**2),
+                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(prof.lambda_m * prof.lambda_phi, 1.0, rtol=1e-13)
+    # conditions at the junctions and at the rim
+    assert free.r[0] == pytest.approx(1.0, abs=tol) and free.theta[0] == pytest.approx(math.pi / 2, abs=tol)
+    assert free.r[-1] == pytest.approx(problem.contact_radius, abs=tol)
+    assert cap.r[-1] == pytest.approx(1.0, abs=tol) and cap.theta[-1] == pytest.approx(math.pi / 2, abs=tol)
+    assert eq.rim_tension == pytest.approx(free.tau_m[-1], rel=1e-14)
+    # volume constraint and the region volumes recomputed by quadrature of r sin(theta)/2 over a
+    if not problem.pressureless:
+        assert eq.total_volume == pytest.approx(problem.volume, rel=tol)
+    assert simpson(free.r * np.sin(free.theta) / 2, x=free.a) == pytest.approx(eq.free_volume, rel=1e-8)
+    # arc length: ds/da = 1 / (2 pi r) checked through the area, int 2 pi r ds = a
+    assert simpson(2 * math.pi * free.r, x=free.s) == pytest.approx(eq.free_area, rel=1e-8)
+    # lengths: L from the profile's extreme points
+    assert eq.length == pytest.approx(prof.z.max() - prof.z.min(), rel=1e-6)
+
+
+@pytest.mark.parametrize("mu, kind", [(0.05, "sphere"), (RED_CELL_MU, "sphere"), (2.0, "sphere"),
+                                      (RED_CELL_MU, "biconcave")])
+def test_sheared_equilibrium_bookkeeping(mu, kind):
+    problem = Problem(mu=mu, reference_kind=kind, **RED_CELL)
+    eq = shooting.solve(problem, profile_points=2001)[0]
+    assert eq.info["residual"] <= 1e-10
+    check_profile(problem, eq, 1e-9)
+
+
+def test_red_cell_self_convergence(red_cell):
+    """tol 1e-10 (rtol 1e-12) against tol 1e-12 (rtol 3e-14): the scalars agree to 1e-9."""
+    problem, eqs = red_cell
+    assert len(eqs) == 1
+    tight = shooting.solve(problem, tol=1e-12)[0]
+    np.testing.assert_allclose(scalars(eqs[0]), scalars(tight), rtol=1e-9)
+    assert eqs[0].info["cap_model"] == "free" and eqs[0].info["tolerance"] == 1e-10
+    assert eqs[0].warnings() == []
+
+
+def test_red_cell_shear_moves_away_from_fluid(red_cell):
+    """Shear lowers P_c and raises theta_c here (physics.md): a check that mu enters at all."""
+    problem, eqs = red_cell
+    fluid = cmc.solve(Problem(mu=0.0, **RED_CELL))[0]
+    assert eqs[0].internal_pressure_ratio < fluid.internal_pressure_ratio - 0.1
+    assert eqs[0].contact_angle > fluid.contact_angle
+
+
+def test_pressureless():
+    problem = Problem(mu=2.0, pressureless=True, **RED_CELL)
+    eq = shooting.solve(problem, profile_points=2001)[0]
+    assert eq.internal_pressure_ratio == 0.0
+    check_profile(problem, eq, 1e-9)
+
+
+def test_hemisphere_cap_keeps_cap_fixed():
+    problem = Problem(mu=RED_CELL_MU, **RED_CELL)
+    eq = shooting.solve(problem, cap="hemisphere", profile_points=2001)[0]
+    assert eq.cap_area == 2 * math.pi and eq.cap_volume == pytest.approx(2 * math.pi / 3, rel=1e-15)
+    assert eq.info["cap_model"] == "hemisphere"
+    check_profile(problem, eq, 1e-9)
+
+
+# ---- errors ------------------------------------------------------------------------------------
+def test_infeasible_fluid_volume():
+    with pytest.raises(InfeasibleGeometry, match="cannot seal"):
+        shooting.solve(Problem(mu=0.0, **dict(RED_CELL, volume=10.0)))
+
+
+def test_infeasible_sheared_volume():
+    with pytest.raises(InfeasibleGeometry, match="cannot take the volume"):
+        shooting.solve(Problem(mu=RED_CELL_MU, **dict(RED_CELL, volume=10.0)))
+
+
+def test_pressureless_needs_shear():
+    with pytest.raises(InfeasibleGeometry, match="shear modulus"):
+        shooting.solve(Problem(mu=0.0, pressureless=True, **RED_CELL))
+
+
+def test_one_iteration_is_not_enough():
+    problem = Problem(mu=RED_CELL_MU, **RED_CELL)
+    with pytest.raises(NotConverged) as info:
+        shooting.solve(problem, max_iterations=1)
+    assert info.value.history and "max_iterations" in str(info.value)
+    with pytest.raises(NotConverged):
+        shooting.solve(problem, max_iterations=1, initial=[1.5, 2.5, 6.0, 11.0])
+
+
+def test_bad_cap_model():
+    with pytest.raises(ValueError, match="cap"):
+        shooting.solve(Problem(mu=0.0, **RED_CELL), cap="cone")

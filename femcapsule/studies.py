@@ -279,6 +279,7 @@ def _run_one(queue, method, scene_dict, options):
         eq = sols[0]
         queue.put({"status": "ok", "seconds": seconds, "n": len(sols),
                    "values": {k: float(f(eq)) for k, f in QUANTITIES.items()},
+                   "all_values": [{k: float(f(e)) for k, f in QUANTITIES.items()} for e in sols],
                    "iterations": eq.info.get("iterations"), "residual": eq.info.get("residual"),
                    "warnings": eq.warnings()})
     except FemcapsuleError as exc:
@@ -312,7 +313,8 @@ def _scene_fields(scene: Scene) -> dict:
     return {f.name: getattr(scene, f.name) for f in dataclasses.fields(scene)}
 
 
-STABILITY_METHODS = {"cmc": {}, "fe": {"order": 2, "elements": 64}, "shooting": {"tol": 1e-10}, "bvp": {"tol": 1e-6}}
+STABILITY_METHODS = {"cmc": {}, "fe": {"order": 2, "elements": 64}, "shooting": {"tol": 1e-10},
+                     "bvp": {"tol": 1e-6, "time_limit": 20.0}}
 
 
 def stability(base: Scene, *, quick: bool = False, methods=None, time_limit: float = 60.0,
@@ -355,9 +357,11 @@ def stability(base: Scene, *, quick: bool = False, methods=None, time_limit: flo
                 for other in check_order[method]:
                     ref = results.get(other)
                     if ref and ref["status"] == "ok":
-                        diffs = [abs(out["values"][k] - ref["values"][k]) / max(abs(ref["values"][k]), 1e-300)
-                                 for k in QUANTITIES]
-                        row["check"] = max(diffs)
+                        # the other method's equilibrium of the same family: the nearest one
+                        row["check"] = min(
+                            max(abs(out["values"][k] - other_values[k]) / max(abs(other_values[k]), 1e-300)
+                                for k in QUANTITIES)
+                            for other_values in ref["all_values"])
                         row["check_against"] = other
                         break
                 row["warnings"] = "; ".join(out.get("warnings", []))

@@ -318,7 +318,7 @@ STABILITY_METHODS = {"cmc": {}, "fe": {"order": 2, "elements": 64}, "shooting": 
 
 
 def stability(base: Scene, *, quick: bool = False, methods=None, time_limit: float = 60.0,
-              progress: bool = True) -> list[dict]:
+              progress: bool = True, cases=None) -> list[dict]:
     """Run every case of the stability matrix with every applicable method.
 
     Each row: case, description, method, status ("ok" or the error class), iterations,
@@ -328,7 +328,7 @@ def stability(base: Scene, *, quick: bool = False, methods=None, time_limit: flo
     FE, bvp against shooting) -- or the error message.
     """
     methods = methods or list(STABILITY_METHODS)
-    cases = stability_cases(base, quick=quick)
+    cases = stability_cases(base, quick=quick) if cases is None else cases
     rows = []
     iterator = cases
     if progress:

@@ -188,6 +188,37 @@ def cmd_stability(args) -> int:
     return 0 if not bad else 1
 
 
+def cmd_sequence(args) -> int:
+    """Follow one equilibrium family as the contact shrinks (or the suction changes)."""
+    from .analysis import parse_values, sequence
+    from .outputs import json_text
+
+    scene = _apply_method(_scene(args.scene), args)
+    diameters = parse_values(args.contact_diameters, "--contact-diameters")
+    suctions = parse_values(args.suctions, "--suctions") if args.suctions else None
+    result = sequence(scene, diameters, suctions=suctions, after_end=args.after_end)
+    if args.json:
+        sys.stdout.write(json_text(result.to_dict()))
+    else:
+        print(result.summary_table())
+    return 0
+
+
+def cmd_fit(args) -> int:
+    """Estimate A and V from a detachment experiment, then analyse every step."""
+    from .analysis import fit_experiment
+    from .outputs import json_text
+
+    fit = fit_experiment(args.experiment, pipette_radius=args.pipette_radius, sphere_diameter=args.sphere_diameter,
+                         shear_modulus=args.shear_modulus or 0.0, method=args.method, reference=args.reference,
+                         out=args.out)
+    if args.json:
+        sys.stdout.write(json_text(fit.to_dict()))
+    else:
+        print(fit.summary_table())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -208,6 +239,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     p.add_argument("--method", choices=methods, help="override [solver] method")
     p.set_defaults(func=cmd_solve)
+
+    from .sweep import add_parser as add_sweep_parser
+
+    add_sweep_parser(sub)
 
     p = sub.add_parser("export", help="write the revolved 3D capsule, sphere and pipette (VTK/XDMF via meshio)")
     p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")
@@ -240,6 +275,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-limit", type=float, default=60.0, help="seconds per run before it is stopped")
     p.add_argument("--out", help="also write the markdown table to this file")
     p.set_defaults(func=cmd_stability)
+
+    p = sub.add_parser("sequence", help="follow one equilibrium family as the contact shrinks (seed Fig. 4)")
+    p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")
+    p.add_argument("--contact-diameters", required=True,
+                   help="um: start:stop:count (ends included) or a comma list, e.g. 4.5:1.0:40")
+    p.add_argument("--suctions", help="Pa, one per contact (same syntax); default: the scene's suction")
+    p.add_argument("--after-end", choices=("stop", "restart"), default="stop",
+                   help="when the family ends: stop, or start a new family at the next feasible step")
+    p.add_argument("--method", choices=methods, help="override [solver] method")
+    p.add_argument("--json", action="store_true", help='print {"steps": [...], "events": [...]} on stdout')
+    p.set_defaults(func=cmd_sequence)
+
+    p = sub.add_parser("fit", help="estimate area and volume from a detachment experiment CSV, analyse each step")
+    p.add_argument("experiment", help="CSV with columns suction_<unit>, contact_diameter_um, length_um")
+    p.add_argument("--pipette-radius", required=True, help='e.g. "2.5 um" (a number: um)')
+    p.add_argument("--sphere-diameter", required=True, help='e.g. "6.0 um" (a number: um)')
+    p.add_argument("--shear-modulus", help='e.g. "6e-3 mN/m" for the full model (default: fluid model)')
+    p.add_argument("--reference", choices=("sphere", "biconcave"), default="sphere")
+    p.add_argument("--method", choices=methods, help="solver for the full model")
+    p.add_argument("--out", help="directory for the results CSV, JSON and plots")
+    p.add_argument("--json", action="store_true", help="print the fit document on stdout")
+    p.set_defaults(func=cmd_fit)
     return parser
 
 

@@ -125,13 +125,13 @@ def volume_of(problem: Problem, q, branch: int):
 
 
 def _branches(problem: Problem, grid: np.ndarray):
-    """Branch indices whose free area fits the available area somewhere on the grid."""
+    """(branch, A_f, G) on the grid for each branch whose free area fits the available area somewhere."""
     available = _available_area(problem)
     for branch in range(MAX_BRANCHES):
-        area, _ = _branch_functions(problem, grid, branch)
+        area, excess = _branch_functions(problem, grid, branch)
         if np.min(area) > available:
             return
-        yield branch
+        yield branch, area, excess
 
 
 def feasible_volume_ranges(problem: Problem) -> list[tuple[int, float, float]]:
@@ -146,8 +146,7 @@ def feasible_volume_ranges(problem: Problem) -> list[tuple[int, float, float]]:
     grid = _q_grid(rc)
     available = _available_area(problem)
     ranges = []
-    for branch in _branches(problem, grid):
-        area, _ = _branch_functions(problem, grid, branch)
+    for branch, area, _ in _branches(problem, grid):
         ok = area <= available
         vol = volume_of(problem, grid, branch)
         lo, hi = vol[ok].min(), vol[ok].max()
@@ -194,8 +193,7 @@ def solve(problem: Problem, profile_points: int = 201) -> list[Equilibrium]:
     target = _volume_target(problem)
     available = _available_area(problem)
     roots = []
-    for branch in _branches(problem, grid):
-        _, excess = _branch_functions(problem, grid, branch)
+    for branch, _, excess in _branches(problem, grid):
         g = excess - target
         for i in np.flatnonzero(np.sign(g[:-1]) * np.sign(g[1:]) <= 0):
             if g[i + 1] == 0.0:
@@ -210,8 +208,27 @@ def solve(problem: Problem, profile_points: int = 201) -> list[Equilibrium]:
                 roots.append((area, branch, q))
     unique = sorted(roots)
     if not unique:
-        raise InfeasibleGeometry(_explain_infeasible(problem))
+        raise _NoSealedEquilibrium(problem)
     return [_equilibrium(problem, q, branch, profile_points) for _, branch, q in unique]
+
+
+class _NoSealedEquilibrium(InfeasibleGeometry):
+    """InfeasibleGeometry whose message (with the feasible volume range, two thirds of the cost
+    of an infeasible solve) is built on first use: continuation and fitting probe many
+    infeasible scenes and never read it. Pickles as a plain InfeasibleGeometry."""
+
+    def __init__(self, problem: Problem):
+        super().__init__("no equilibrium: the capsule cannot seal in the pipette")
+        self._problem = problem
+        self._message = None
+
+    def __str__(self):
+        if self._message is None:
+            self._message = _explain_infeasible(self._problem)
+        return self._message
+
+    def __reduce__(self):
+        return InfeasibleGeometry, (str(self),)
 
 
 def _explain_infeasible(problem: Problem) -> str:

@@ -238,14 +238,138 @@ def fast_reference(reference):
 CAP_MAP, FREE_MAP = "cap", "free"
 
 
-def material_map(kind: str, xi, a0: float, a1: float):
+class GradedMap:
+    """Smooth, strictly monotone map g: [0, 1] -> [0, 1] of the free region, a = a_t + (a_rim - a_t) g(xi).
+
+    Why: with the uniform map (g = xi) an element spans equal *area*, i.e. arc length
+    ds = da / (2 pi r): on a thin neck (r ~ 0.02) a few elements carry most of the meridian and
+    the solution, which varies on the scale r there, is badly resolved (14-70 % errors at 64
+    elements). The graded map equidistributes the monitor
+
+        w(u) = beta + (1 - beta) r^-2 / mean(r^-2),   u = (a - a_t) / (a_rim - a_t),
+
+    (r^-2 da is ds / r: equal steps in log r near a neck; the uniform share ``beta`` keeps
+    elements where r is large), with r(u) taken from a start equilibrium (the fluid solution).
+
+    Construction (smooth and monotone by design): h(xi) = log(du/dxi) of the equidistributing map
+    is fitted by a least-squares Chebyshev series of low degree (so the map is analytic: the FE
+    convergence order O(h^2k) of the scalars is kept), and g = int_0^xi e^h / int_0^1 e^h, evaluated
+    through a Chebyshev interpolant of e^h of degree 256 and its exact integral (checked to 1e-13
+    against the direct quadrature when built). g' > 0 holds by construction; it is verified on a
+    fine grid. The map is fixed for a solve (it is not re-adapted while Newton moves a_t).
+
+    Attributes: ``ratio`` = max / min of g' (the grading strength), ``source`` = text.
+    """
+
+    DEGREE = 256
+
+    def __init__(self, h_coef: np.ndarray, source: str = ""):
+        cheb = np.polynomial.chebyshev
+        self.source = source
+        x = np.cos(np.pi * (np.arange(self.DEGREE + 1) + 0.5) / (self.DEGREE + 1))
+        dens = np.exp(cheb.chebval(x, h_coef))
+        coef = cheb.chebfit(x, dens, self.DEGREE)
+        integral = cheb.chebint(coef, lbnd=-1.0)            # int_{-1}^{x}, in x = 2 xi - 1
+        total = cheb.chebval(1.0, integral)
+        self._g = integral / total
+        self._gx = coef * (2.0 / total)                     # dg/dxi = e^h / (int e^h d xi)
+        grid = np.linspace(0.0, 1.0, 4001)
+        gx = self.derivative(grid)
+        if not (np.all(np.isfinite(gx)) and gx.min() > 0):
+            raise ValueError("graded map is not monotone")
+        # the interpolant of e^h must reproduce e^h (else the map would not be the fitted one)
+        direct = np.exp(cheb.chebval(2 * grid - 1, h_coef)) * (2.0 / total)
+        if np.max(np.abs(gx - direct)) > 1e-11 * direct.max():
+            raise ValueError("graded map density not resolved by its interpolant")
+        self.ratio = float(gx.max() / gx.min())
+        self._cache = {}
+        self._inverse_grid = (self.value(grid), grid)
+
+    def value(self, xi):
+        return np.polynomial.chebyshev.chebval(2.0 * np.asarray(xi, dtype=float) - 1.0, self._g)
+
+    def derivative(self, xi):
+        return np.polynomial.chebyshev.chebval(2.0 * np.asarray(xi, dtype=float) - 1.0, self._gx)
+
+    def __call__(self, xi, cache: bool = False):
+        """(g, g_xi) at ``xi`` (g(0) = 0 and g(1) = 1 exactly). ``cache``: keep the values for this
+        array object (the fixed quadrature points and nodes of a cached Discretization)."""
+        if cache:
+            entry = self._cache.get(id(xi))
+            if entry is not None and entry[0] is xi:
+                return entry[1], entry[2]
+        xi_arr = np.asarray(xi, dtype=float)
+        g, gx = self.value(xi_arr), self.derivative(xi_arr)
+        g = np.where(xi_arr <= 0.0, 0.0, np.where(xi_arr >= 1.0, 1.0, g))
+        if cache:
+            self._cache[id(xi)] = (xi, g, gx)
+        return g, gx
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_cache"] = {}
+        return state
+
+    def inverse(self, u):
+        """xi with g(xi) = u (u in [0, 1]), by Newton from a tabulated start (to ~1e-15)."""
+        gv, grid = self._inverse_grid
+        u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
+        xi = np.interp(u, gv, grid)
+        for _ in range(4):
+            xi = np.clip(xi - (self.value(xi) - u) / self.derivative(xi), 0.0, 1.0)
+        return xi
+
+    @classmethod
+    def from_profile(cls, u, r, beta: float = 0.25, degree: int = 24):
+        """The map for a free region sampled at u = (a - a_t) / (a_rim - a_t) in [0, 1] with radii r."""
+        u, r = np.asarray(u, dtype=float), np.asarray(r, dtype=float)
+        order = np.argsort(u, kind="stable")
+        u, r = u[order], r[order]
+        keep = np.concatenate([[True], np.diff(u) > 1e-12])
+        u, r = u[keep], np.maximum(r[keep], 1e-6)
+        inv = r ** -2
+        mean = np.trapezoid(inv, u) / (u[-1] - u[0])
+        w = beta + (1.0 - beta) * inv / mean
+        xi = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * np.diff(u))])
+        total = xi[-1]
+        xi /= total
+        h = np.log(total) - np.log(w)                       # log(du/dxi) on the samples
+        from numpy.polynomial import chebyshev as cheb
+
+        deg = int(min(degree, max(2, u.size // 4)))
+        coef = cheb.chebfit(2.0 * xi - 1.0, h, deg)
+        return cls(coef, source=f"monitor beta + r^-2 from a start, r in [{r.min():.3g}, {r.max():.3g}]")
+
+
+def graded_map_for(equilibrium, threshold: float = 3.0):
+    """The :class:`GradedMap` for a start equilibrium's free region, or None (uniform map) when the
+    radius varies by less than ``threshold`` (max r / min r) along it: there the uniform map is
+    accurate and cheaper (its evaluations are shared by every problem)."""
+    free = equilibrium.profile.select(FREE)
+    if free.a.size < 8:
+        return None
+    r = np.abs(free.r)
+    if r.max() <= threshold * max(r.min(), 1e-300):
+        return None
+    span = float(free.a[-1] - free.a[0])
+    if not span > 0:
+        return None
+    try:
+        return GradedMap.from_profile((free.a - free.a[0]) / span, r)
+    except ValueError:
+        return None
+
+
+def material_map(kind, xi, a0: float, a1: float, cache: bool = False):
     """a(xi), a_xi and their derivatives w.r.t. a0, a1 for the region ``kind``.
 
-    cap: a = a1 xi^2 (a0 = 0); free: a = a0 + (a1 - a0) xi. Returns (a, a_xi, g, g_xi) with
-    a = a0 + (a1 - a0) g(xi).
+    cap: a = a1 xi^2 (a0 = 0); free: a = a0 + (a1 - a0) xi; a :class:`GradedMap` g:
+    a = a0 + (a1 - a0) g(xi). Returns (a, a_xi, g, g_xi) with a = a0 + (a1 - a0) g(xi).
     """
     if kind == CAP_MAP:
         g, gx = xi * xi, 2.0 * xi
+    elif isinstance(kind, GradedMap):
+        g, gx = kind(xi, cache=cache)
     else:
         g, gx = xi, np.ones_like(xi)
     return a0 + (a1 - a0) * g, (a1 - a0) * gx, g, gx
@@ -282,7 +406,7 @@ def region_terms(disc: Discretization, kind: str, fields: np.ndarray, a0: float,
     der = np.einsum("fie,ieq->feq", loc, disc.dphi)
     r, th, tau = val
     rx, thx = der[0], der[1]
-    a, ax, g, gx = material_map(kind, disc.xi, a0, a1)
+    a, ax, g, gx = material_map(kind, disc.xi, a0, a1, cache=True)
     w = disc.dx / disc.h                                  # reference weights: rows scaled by 1/h
     min_radius = float(r.min())
     r_safe = np.where(r > 0, r, np.nan)                   # a non-positive radius is a failed iterate
@@ -445,8 +569,10 @@ class System:
     fixed and the volume is free) can be changed between Newton runs (continuation).
     """
 
-    def __init__(self, problem: Problem, disc: Discretization, cap: str, mu: float, pc_fixed=None):
+    def __init__(self, problem: Problem, disc: Discretization, cap: str, mu: float, pc_fixed=None,
+                 free_map=None):
         self.problem = problem
+        self.free_map = free_map if free_map is not None else FREE_MAP   # FREE_MAP (uniform) or a GradedMap
         self.disc = disc
         self.cap = cap
         self.mu = float(mu)
@@ -502,7 +628,7 @@ class System:
         if "cap" in self.regions:
             terms["cap"] = region_terms(disc, CAP_MAP, state.fields["cap"], 0.0, state.a_cap, 2.0 * (pc + 1.0),
                                         self.mu, self.reference)
-        terms["free"] = region_terms(disc, FREE_MAP, state.fields["free"], state.a_t, prob.rim_area, 2.0 * pc,
+        terms["free"] = region_terms(disc, self.free_map, state.fields["free"], state.a_t, prob.rim_area, 2.0 * pc,
                                      self.mu, self.reference)
         min_radius = min(t.min_radius for t in terms.values())
 
@@ -640,7 +766,9 @@ def newton(system: System, state: State, *, tol: float, max_iterations: int, his
     """Newton's method with the exact Jacobian (bordered solves) and residual backtracking.
 
     Converged when the max-norm of the (1/h-scaled) residual is <= tol, or when the Newton step
-    has reached round-off (|du| <= 1e-14 (1 + |u|)) with a residual <= 1e3 tol. A step is halved
+    has reached round-off (|du| <= 1e-14 (1 + |u|)) with a residual <= 1e3 tol, or at the round-off
+    floor: residual <= 1e3 tol, |du| <= 1e-9 (1 + |u|) and a full step gains less than a factor 2
+    (a converging Newton step would gain orders of magnitude there; note "round-off floor"). A step is halved
     (up to ``backtracking`` times) until the residual decreases; the run is abandoned when 8
     steps gained less than a factor 2 (stagnation near a fold). Appends one dict
     per iteration to ``history``: stage, iteration, residual (before the step), step (max-norm of
@@ -667,6 +795,22 @@ def newton(system: System, state: State, *, tol: float, max_iterations: int, his
             history.append(dict(stage=stage, iteration=it, residual=res, step=step, damping=0.0))
             break
         scale = 1.0 + max(np.max(np.abs(u)), np.max(np.abs(sc)) if sc.size else 0.0)
+        if res <= 1e3 * tol and step <= 1e-9 * scale:
+            # at the round-off floor (large tensions, many elements: the 1/h-scaled rows carry
+            # cancellation errors ~ 1e-16 |terms| N): one full step, accepted if it does not
+            # increase the residual -- no backtracking through noise
+            trial = system.unpack(u - du, sc - ds, state)
+            ev_trial = system.evaluate(trial)
+            res_trial = _residual_norm(ev_trial)
+            if res_trial >= 0.5 * res:
+                best = (trial, ev_trial, res_trial) if res_trial < res else (state, ev, res)
+                history.append(dict(stage=stage, iteration=it, residual=res, step=step, damping=1.0,
+                                    note="round-off floor"))
+                history.append(dict(stage=stage, iteration=it + 1, residual=best[2], step=0.0, damping=0.0))
+                return best
+            history.append(dict(stage=stage, iteration=it, residual=res, step=step, damping=1.0))
+            state, ev, res = trial, ev_trial, res_trial
+            continue
         lam = 1.0
         for _ in range(backtracking + 1):
             trial = system.unpack(u - lam * du, sc - lam * ds, state)
@@ -713,8 +857,10 @@ def _interp(x_src, y_src, x_dst):
     return np.interp(x_dst, xs, ys)
 
 
-def state_from_equilibrium(eq: Equilibrium, disc: Discretization, problem: Problem) -> State:
-    """Interpolate any method's Equilibrium (profile in a) onto the FE nodes: an initial guess."""
+def state_from_equilibrium(eq: Equilibrium, disc: Discretization, problem: Problem, free_map=None) -> State:
+    """Interpolate any method's Equilibrium (profile in a) onto the FE nodes: an initial guess.
+
+    ``free_map``: None (uniform map of the free region) or the :class:`GradedMap` of the system."""
     prof = eq.profile
     pc = float(eq.internal_pressure_ratio)
     a_cap, a_t = float(eq.cap_area), float(eq.wall_exit)
@@ -732,6 +878,8 @@ def state_from_equilibrium(eq: Equilibrium, disc: Discretization, problem: Probl
     free = prof.select(FREE)
     span = problem.rim_area - a_t
     xi_src = (free.a - a_t) / span
+    if isinstance(free_map, GradedMap):
+        xi_src = free_map.inverse(xi_src)
     fields["free"] = np.array([_interp(xi_src, free.r, disc.nodes), _interp(xi_src, free.theta, disc.nodes),
                                _interp(xi_src, free.tau_m, disc.nodes)])
     return State(fields, a_cap, a_t, pc)
@@ -828,8 +976,8 @@ def build_equilibrium(system: System, state: State, ev, info: dict, cylinder_poi
         parts.append(_region_profile(prob, mu, CYLINDER, a_y, cap_arc + dz, cap_length + dz, ones,
                                      np.full_like(a_y, HALF_PI), np.full_like(a_y, pc + 1.0)))
     f = state.fields["free"]
-    s_f, z_f = _arc_and_height(disc, FREE_MAP, f, state.a_t, prob.rim_area)
-    a_f = material_map(FREE_MAP, disc.nodes, state.a_t, prob.rim_area)[0]
+    s_f, z_f = _arc_and_height(disc, system.free_map, f, state.a_t, prob.rim_area)
+    a_f = material_map(system.free_map, disc.nodes, state.a_t, prob.rim_area)[0]
     z0, s0 = cap_length + max(lcyl, 0.0), cap_arc + max(lcyl, 0.0)
     parts.append(_region_profile(prob, mu, FREE, a_f[order], s0 + s_f[order], z0 + z_f[order], f[0][order],
                                  f[1][order], f[2][order]))
@@ -1025,8 +1173,130 @@ def _fluid_starts(problem: Problem) -> list[Equilibrium]:
         return cmc.solve(replace(problem, volume=0.5 * (v_lo + v_hi), pressureless=False))
 
 
+MESH_MODES = ("auto", "uniform", "graded")
+MAX_ELEMENTS = 4096
+# the scalars the error estimate covers, and the floor of each relative error's scale (P_c can
+# pass through 0 on a family; it is exactly 0 for the pressure-less variant)
+ESTIMATED_QUANTITIES = {
+    "internal_pressure_ratio": (lambda e: e.internal_pressure_ratio, 1e-3),
+    "length": (lambda e: e.length, 1e-12),
+    "contact_angle": (lambda e: e.contact_angle, 1e-12),
+    "rim_tension": (lambda e: e.rim_tension, 1e-12),
+}
+
+
+def _quantities(eq: Equilibrium) -> dict:
+    return {name: float(get(eq)) for name, (get, _) in ESTIMATED_QUANTITIES.items()}
+
+
+def richardson_estimate(fine: dict, coarse: dict, ratio: float, order: int) -> dict:
+    """Relative error estimate of each quantity of the finer solution from two meshes.
+
+    The scalars converge at O(h^(2k)) (k = ``order``), so Q_coarse - Q_fine ~ (ratio^(2k) - 1) e_fine
+    with ``ratio`` = N_fine / N_coarse: e_fine ~ |Q_fine - Q_coarse| / (ratio^(2k) - 1), divided by
+    max(|Q_fine|, floor) (floors in ESTIMATED_QUANTITIES).
+    """
+    denom = ratio ** (2 * order) - 1.0
+    out = {}
+    for name, (_, floor) in ESTIMATED_QUANTITIES.items():
+        out[name] = abs(fine[name] - coarse[name]) / denom / max(abs(fine[name]), floor)
+    return out
+
+
+def _transfer(system: System, state: State, new_system: System) -> State:
+    """The state of ``system`` interpolated onto the nodes of ``new_system`` (same maps): exact
+    injection when the new nodes are a subset (coarser mesh), cubic splines otherwise."""
+    src, dst = system.disc, new_system.disc
+    xs = src.nodes[src.node_order]
+    pos = np.clip(np.searchsorted(xs, dst.nodes - 1e-12), 0, xs.size - 1)
+    exact = np.all(np.abs(xs[pos] - dst.nodes) <= 1e-12)
+    fields = {}
+    for name, f in state.fields.items():
+        if exact:
+            fields[name] = f[:, src.node_order[pos]].copy()
+        else:
+            fields[name] = np.array([np.interp(dst.nodes, xs, row[src.node_order]) if src.order == 1
+                                     else CubicSpline(xs, row[src.node_order])(dst.nodes) for row in f])
+    return State(fields, state.a_cap, state.a_t, state.pc)
+
+
+def _clone_system(system: System, disc: Discretization) -> System:
+    new = System(system.problem, disc, system.cap, system.mu, pc_fixed=system.pc_fixed, free_map=system.free_map)
+    new.volume_target = system.volume_target
+    return new
+
+
+def _resolve(system: System, state: State, disc: Discretization, *, tol, history, label):
+    """Solve ``system``'s problem (same mu, P_c mode, maps) on ``disc`` from ``state``'s interpolant."""
+    new = _clone_system(system, disc)
+    guess = _transfer(system, state, new)
+    new_state, ev, _ = newton(new, guess, tol=tol, max_iterations=15, history=history, stage=label)
+    return new, new_state, ev
+
+
+def _estimate_and_refine(system: System, state: State, ev, *, tol, accuracy, max_elements, history):
+    """A posteriori error estimate of the solution (Richardson from the mesh with half the elements,
+    or from the previous mesh when refining) and automatic refinement until it is <= ``accuracy``.
+
+    Returns (system, state, ev, report) with report = {"error_estimate", "error_estimates",
+    "refinements", "warnings"}. ``accuracy`` None: estimate only, no refinement.
+    """
+    order = system.disc.order
+    warnings: list = []
+    refinements = [system.disc.elements]
+    fine_eq = build_equilibrium(system, state, ev, {})
+    fine_q = _quantities(fine_eq)
+    estimates = None
+    n = system.disc.elements
+    if n >= 2 and n % 2 == 0:
+        try:
+            half_system, half_state, half_ev = _resolve(system, state, discretization(order, n // 2), tol=tol,
+                                                        history=history, label=f"error estimate, {n // 2} elements")
+            coarse_q = _quantities(build_equilibrium(half_system, half_state, half_ev, {}))
+            estimates = richardson_estimate(fine_q, coarse_q, 2.0, order)
+        except NotConverged:
+            estimates = None   # the coarse mesh is too coarse to solve: refine (below) to estimate
+    while True:
+        estimate = max(estimates.values()) if estimates is not None else math.inf
+        if accuracy is None or estimate <= accuracy:
+            break
+        if 2 * n > max_elements:
+            break
+        # predicted number of elements for the target (error ~ N^-2k), a power-of-two multiple
+        factor = 2
+        if math.isfinite(estimate) and estimate > 0:
+            need = (1.5 * estimate / accuracy) ** (1.0 / (2 * order))
+            while factor < need and 2 * factor * n <= max_elements:
+                factor *= 2
+        try:
+            new_system, new_state, new_ev = _resolve(system, state, discretization(order, factor * n), tol=tol,
+                                                     history=history, label=f"refinement, {factor * n} elements")
+        except NotConverged:
+            warnings.append(f"FE mesh refinement to {factor * n} elements failed to converge; the error estimate "
+                            f"is of the {n}-element solution")
+            break
+        new_eq = build_equilibrium(new_system, new_state, new_ev, {})
+        new_q = _quantities(new_eq)
+        estimates = richardson_estimate(new_q, fine_q, float(factor), order)
+        system, state, ev, fine_q, n = new_system, new_state, new_ev, new_q, factor * n
+        refinements.append(n)
+    estimate = max(estimates.values()) if estimates is not None else math.inf
+    if accuracy is not None and estimate > accuracy:
+        if math.isfinite(estimate):
+            warnings.append(f"FE discretisation error estimate {estimate:.2g} (relative, on P_c, L, theta_c, tau_c) "
+                            f"exceeds the target accuracy {accuracy:.2g} at {n} elements per region (cap "
+                            f"{max_elements}): the result is less accurate than requested")
+        else:
+            warnings.append(f"FE discretisation error could not be estimated at {n} elements per region "
+                            f"(the comparison mesh did not converge); accuracy target {accuracy:.2g} not verified")
+    report = {"error_estimate": float(estimate) if math.isfinite(estimate) else None,
+              "error_estimates": estimates, "refinements": refinements, "warnings": warnings}
+    return system, state, ev, report
+
+
 def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "free", tol: float = 1e-11,
-          max_iterations: int = 50, initial=None) -> list[Equilibrium]:
+          max_iterations: int = 50, initial=None, accuracy: float | None = 1e-6, max_elements: int = MAX_ELEMENTS,
+          mesh: str = "auto") -> list[Equilibrium]:
     """Equilibria of ``problem`` with shear by finite elements (method "fe").
 
     Parameters
@@ -1037,7 +1307,8 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
     order : {1, 2}
         Lagrange order of the trial space (``ElementLineP1``, ``ElementLineP2``).
     elements : int
-        Elements per region (the cap and the free region each get ``elements`` cells).
+        Elements per region (the cap and the free region each get ``elements`` cells) of the first
+        solve; more when ``accuracy`` asks for refinement.
     cap : {"free", "hemisphere"}
         "free": the cap in the pipette is solved as a free membrane; "hemisphere": the seed's
         simplification (unit hemisphere, a_cap = 2 pi).
@@ -1046,30 +1317,52 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         is pointwise-sized and dimensionless). It bounds the algebraic error only; the
         discretisation error is O(h^(2k)) in the scalars (see the module docstring).
     max_iterations : int
-        Newton iterations allowed per stage (continuation stages get min(max_iterations, 25)).
+        Newton iterations allowed per stage (continuation stages get min(max_iterations, 12)).
     initial : Equilibrium or list of Equilibrium, optional
         Start(s) for Newton (any method's result, e.g. a neighbouring scene's). Default: every
         fluid equilibrium of :func:`femcapsule.cmc.solve`, continued in mu.
+    accuracy : float or None
+        Target relative discretisation error of P_c, L, theta_c and the rim tension (default 1e-6).
+        Every result carries an a posteriori estimate (Richardson extrapolation from the solution on
+        half the elements: e ~ |Q_N - Q_{N/2}| / (2^(2k) - 1)); above ``accuracy`` the mesh is refined
+        (by powers of two, predicted from the O(h^(2k)) rate) up to ``max_elements``, then a warning
+        is added to ``info["warnings"]``. None: fixed mesh (the estimate is still reported).
+    max_elements : int
+        Cap on the elements per region of the refinement (default 4096).
+    mesh : {"auto", "uniform", "graded"}
+        Map of the free region's material coordinate onto its element mesh: "uniform" (equal area
+        per element), "graded" (:class:`GradedMap` built from the start: nodes clustered where r is
+        small), "auto" (graded when the start's radius varies by more than a factor 3 along the free
+        region, e.g. thin necks; uniform otherwise).
 
     Returns
     -------
     list of Equilibrium
         Every start that converged, ordered by free area (primary first), each with
-        info = {iterations, residual, elements, order, dofs, cap_model, history, branch, ...};
-        ``history`` is a list of dicts (stage, iteration, residual, step, damping).
+        info = {iterations, residual, elements, order, dofs, cap_model, history, branch, mesh,
+        grading_ratio, error_estimate, error_estimates, accuracy, refinements, warnings};
+        ``history`` is a list of dicts (stage, iteration, residual, step, damping);
+        ``error_estimate`` is the max relative estimate (None if it could not be formed);
+        ``warnings`` is a list of strings (accuracy not reached), empty when all is well.
 
     Raises
     ------
     InfeasibleGeometry
         No fluid start exists (from cmc), the converged shape has Lcyl < 0 (cannot seal), or
-        P_c <= -1; a pressure-less problem with mu = 0.
+        P_c <= -1 (also when a continuation in mu approaches P_c = -1: the tension in the pipette
+        vanishes); a pressure-less family that turns back (fold) before the target mu; a
+        pressure-less problem with mu = 0.
     NotConverged
         Newton (with continuation) failed from every start; ``history`` holds the residuals.
     ValueError
-        Invalid ``order``, ``elements`` or ``cap``.
+        Invalid ``order``, ``elements``, ``cap``, ``mesh`` or ``accuracy``.
     """
     if cap not in CAP_MODELS:
         raise ValueError(f"cap must be one of {CAP_MODELS}, got {cap!r}")
+    if mesh not in MESH_MODES:
+        raise ValueError(f"mesh must be one of {MESH_MODES}, got {mesh!r}")
+    if accuracy is not None and not (accuracy > 0):
+        raise ValueError(f"accuracy must be > 0 or None, got {accuracy!r}")
     if problem.mu < 0:
         raise ValueError(f"mu must be >= 0, got {problem.mu!r}")
     if problem.pressureless and problem.mu == 0:
@@ -1083,29 +1376,48 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         starts = [(e, float(e.problem.mu), e.info.get("branch")) for e in initial]
     solutions, failures = [], []
     for eq0, mu0, branch in starts:
-        history: list = []
-        system = System(problem, disc, cap, mu0)
-        try:
-            start = state_from_equilibrium(eq0, disc, problem)
-            if cap == "hemisphere":
-                start.a_cap = HEMISPHERE_AREA
-            state, ev = _solve_from(problem, system, start, mu0, tol=tol, max_iterations=max_iterations,
-                                    history=history, direct=len(starts) == 1)
-            _check_feasible(problem, state, ev)
-        except (NotConverged, InfeasibleGeometry) as exc:
-            failures.append(exc)
+        free_map = None
+        if mesh != "uniform":
+            free_map = graded_map_for(eq0, threshold=3.0 if mesh == "auto" else 1.0)
+        # with mesh="auto", a start that fails on its graded map is retried on the uniform one: the
+        # map is built from the start's shape, which for a pressure-less problem (volume free) can
+        # be far from the solution's and lead Newton to another, unsealed equilibrium
+        maps = [free_map] + ([None] if free_map is not None and mesh == "auto" else [])
+        for free_map in maps:
+            history: list = []
+            system = System(problem, disc, cap, mu0, free_map=free_map)
+            try:
+                start = state_from_equilibrium(eq0, disc, problem, free_map=free_map)
+                if cap == "hemisphere":
+                    start.a_cap = HEMISPHERE_AREA
+                state, ev = _solve_from(problem, system, start, mu0, tol=tol, max_iterations=max_iterations,
+                                        history=history, direct=len(starts) == 1)
+                _check_feasible(problem, state, ev)
+                solve_stage = history[-1]["stage"]
+                system, state, ev, report = _estimate_and_refine(system, state, ev, tol=tol, accuracy=accuracy,
+                                                                 max_elements=max_elements, history=history)
+                _check_feasible(problem, state, ev)
+                break
+            except (NotConverged, InfeasibleGeometry) as exc:
+                failures.append(exc)
+                state = None
+        if state is None:
             continue
-        final = [h for h in history if h["stage"] == history[-1]["stage"]]
+        final = [h for h in history if h["stage"] == solve_stage]
         info = {
             "iterations": len([h for h in history if h["damping"] > 0]),
             "final_stage_iterations": len(final) - 1,
             "residual": history[-1]["residual"],
-            "elements": disc.elements,
-            "order": disc.order,
+            "elements": system.disc.elements,
+            "order": system.disc.order,
             "dofs": system.size,
             "cap_model": cap,
             "stages": len({h["stage"] for h in history}),
             "history": history,
+            "mesh": "graded" if isinstance(system.free_map, GradedMap) else "uniform",
+            "grading_ratio": system.free_map.ratio if isinstance(system.free_map, GradedMap) else 1.0,
+            "accuracy": accuracy,
+            **report,
         }
         if branch is not None:
             info["branch"] = branch
@@ -1120,10 +1432,21 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
 
 
 def _distinct(solutions: list[Equilibrium], rtol: float = 1e-8) -> list[Equilibrium]:
-    """Drop equilibria that coincide with an earlier one (two starts converging to one solution)."""
+    """Drop equilibria that coincide with an earlier one (two starts converging to one solution).
+
+    Two results coincide when P_c, the free area and the cap area agree to ``rtol`` or to 10 times
+    the sum of their discretisation error estimates (two starts can reach one equilibrium on
+    different meshes, e.g. graded and uniform); of coinciding ones the more accurate is kept."""
     kept = []
     for e in solutions:
         key = np.array([e.internal_pressure_ratio, e.free_area, e.cap_area])
-        if all(np.max(np.abs(key - k) / (1.0 + np.abs(k))) > rtol for k, _ in kept):
+        est = e.info.get("error_estimate") or 0.0
+        for i, (k, other) in enumerate(kept):
+            other_est = other.info.get("error_estimate") or 0.0
+            if np.max(np.abs(key - k) / (1.0 + np.abs(k))) <= max(rtol, 10.0 * (est + other_est)):
+                if est < other_est:
+                    kept[i] = (key, e)
+                break
+        else:
             kept.append((key, e))
     return [e for _, e in kept]

@@ -1,0 +1,458 @@
+"""All femcapsule performance benchmarks, side by side in one run: ``python benchmarks/bench_all.py``.
+
+Not tests (no assertions on time; machines are noisy): every number is the median over
+``--repeats`` runs, measured interleaved with its baseline where there is one (so a load change
+on the machine hits both), and reported with its target and the ratio baseline / femcapsule.
+Results go to ``benchmarks/results.md`` (markdown table, machine, date) and the FE cost plot to
+``benchmarks/fe_cost.png``.
+
+Sections (``--only a,b,...``):
+
+a  fluid solve of the default scene, all equilibria (femcapsule.cmc) vs direct ODE shooting
+   (solve_ivp + brentq, ``fluid_shooting_baseline.py``); target < 20 ms.
+b  ``import femcapsule`` in a fresh interpreter (< 0.3 s) and the heavy modules it must not
+   import; ``femcapsule solve scene.toml --json`` of a fluid scene as a process (< 1.5 s).
+c  FE single solve with shear (default red cell, mu_dim = 6e-3 mN/m) at <= 1e-6 relative error
+   vs scipy.integrate.solve_bvp (femcapsule.bvp) and the shooting solver at the same accuracy
+   (target >= 5x faster than solve_bvp; goal < 50 ms).
+d  FE cost against element count (assembly + solve), log-log plot with the fitted exponent.
+e  40-step detachment sequence with continuation (< 2 s), fit of A and V to 10 steps with the
+   fluid model (< 5 s) -- when femcapsule.analysis exists.
+f  sweep throughput: 96 fluid points serially and on 2 local processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib
+import importlib.util
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+HEAVY_MODULES = ("pyvista", "vtk", "meshio", "matplotlib", "pint", "skfem", "scipy")
+RED_CELL_SHEAR_mN_per_m = 6e-3
+ACCURACY = 1e-6
+QUANTITIES = ("internal_pressure_ratio", "length", "contact_angle", "rim_tension")
+
+
+# ---- helpers --------------------------------------------------------------------------------
+class Table:
+    """Rows of (section, what, measured, target, baseline, ratio, note)."""
+
+    def __init__(self):
+        self.rows = []
+
+    def add(self, section, what, seconds=None, target=None, baseline=None, note=""):
+        ratio = baseline / seconds if seconds and baseline else None
+        row = (section, what, seconds, target, baseline, ratio, note)
+        self.rows.append(row)
+        print(f"[{section}] {what}: {_fmt_time(seconds)}"
+              + (f" (target {target})" if target else "")
+              + (f", baseline {_fmt_time(baseline)}, ratio {ratio:.1f}x" if ratio else "")
+              + (f"; {note}" if note else ""), flush=True)
+
+    def markdown(self) -> str:
+        lines = ["| section | benchmark | femcapsule median (best) | target | baseline median (best) | "
+                 "baseline / femcapsule (medians) | notes |",
+                 "| --- | --- | --- | --- | --- | --- | --- |"]
+        for section, what, seconds, target, baseline, ratio, note in self.rows:
+            lines.append(f"| {section} | {what} | {_fmt_stat(seconds)} | {target or ''} | {_fmt_stat(baseline)} | "
+                         f"{f'{ratio:.1f}x' if ratio else ''} | {note} |")
+        return "\n".join(lines)
+
+
+def _fmt_stat(seconds):
+    best = getattr(seconds, "best", None)
+    return _fmt_time(seconds) + (f" ({_fmt_time(best)})" if best is not None else "")
+
+
+def _fmt_time(seconds):
+    if seconds is None:
+        return ""
+    if seconds < 1e-3:
+        return f"{seconds * 1e6:.0f} us"
+    if seconds < 1:
+        return f"{seconds * 1e3:.2f} ms"
+    return f"{seconds:.3f} s"
+
+
+class Timing(float):
+    """A median time (s) that also carries the best (minimum) time of the same samples."""
+
+    def __new__(cls, samples):
+        obj = super().__new__(cls, statistics.median(samples))
+        obj.best = min(samples)
+        return obj
+
+
+def median_times(functions, repeats: int, warmup: int = 1):
+    """Median wall time (a Timing) of each function, measured interleaved (a, b, a, b, ...)."""
+    for fn in functions:
+        for _ in range(warmup):
+            fn()
+    samples = [[] for _ in functions]
+    for _ in range(repeats):
+        for i, fn in enumerate(functions):
+            t = time.perf_counter()
+            fn()
+            samples[i].append(time.perf_counter() - t)
+    return [Timing(s) for s in samples]
+
+
+def machine() -> str:
+    u = platform.uname()
+    cpu = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        load = "load average %.2f %.2f %.2f" % os.getloadavg()
+    except OSError:
+        load = ""
+    return (f"{u.system} {u.release} {u.machine}, {cpu or u.processor}, {os.cpu_count()} CPUs, "
+            f"Python {platform.python_version()}, {load}")
+
+
+def available(module: str, *names) -> bool:
+    if importlib.util.find_spec(module) is None:
+        return False
+    mod = importlib.import_module(module)
+    return all(hasattr(mod, n) for n in names)
+
+
+def red_cell_scene():
+    """The default red cell with shear (mu_dim = 6e-3 mN/m, whatever the embedded default says)."""
+    from femcapsule import Scene
+
+    return Scene.default().replace(shear_modulus=RED_CELL_SHEAR_mN_per_m)
+
+
+def fluid_scene():
+    """The default scene with a fluid membrane (mu = 0): the analytic solver's case."""
+    from femcapsule import Scene
+
+    return Scene.default().replace(shear_modulus=0.0)
+
+
+def relative_error(eq, ref) -> float:
+    return max(abs(getattr(eq, q) - getattr(ref, q)) / abs(getattr(ref, q)) for q in QUANTITIES)
+
+
+# ---- (a) fluid solve ------------------------------------------------------------------------
+def bench_fluid(table: Table, repeats: int):
+    import fluid_shooting_baseline as baseline
+
+    import femcapsule
+    from femcapsule import cmc
+
+    scene = fluid_scene()
+    problem = scene.problem()
+    ours = cmc.solve(problem)
+    theirs = baseline.solve(problem)
+    agree = max(abs(e.internal_pressure_ratio - p) / p for e, (p, _) in zip(ours, theirs))
+    same = len(ours) == len(theirs) and [e.info["branch"] for e in ours] == [b for _, b in theirs]
+    t_cmc, t_solve, t_base = median_times(
+        [lambda: cmc.solve(problem), lambda: femcapsule.solve(scene), lambda: baseline.solve(problem)],
+        repeats=repeats)
+    note = (f"{len(ours)} equilibria; shooting finds the same ({'yes' if same else 'NO'}), "
+            f"P_c agrees to {agree:.1e} rel.")
+    table.add("a", "fluid, default scene, all equilibria: cmc.solve(problem)", t_cmc, "< 20 ms", t_base, note)
+    table.add("a", "fluid, default scene: femcapsule.solve(scene) (incl. Problem, results)", t_solve, "< 20 ms",
+              t_base)
+    # a harder scene with two equilibria on branch 1
+    problem2 = scene.replace(volume=120.0, contact_diameter=2.5).problem()
+    t_cmc2, t_base2 = median_times([lambda: cmc.solve(problem2), lambda: baseline.solve(problem2)],
+                                   repeats=max(3, repeats // 2))
+    table.add("a", "fluid, V = 120 um^3, Dc = 2.5 um (2 equilibria): cmc.solve", t_cmc2, "< 20 ms", t_base2,
+              f"{len(cmc.solve(problem2))} equilibria")
+
+
+# ---- (b) start-up ---------------------------------------------------------------------------
+IMPORT_PROBE = """
+import time, sys
+t = time.perf_counter()
+import femcapsule
+dt = time.perf_counter() - t
+import json
+print(json.dumps({"seconds": dt, "heavy": [m for m in %r if m in sys.modules]}))
+""" % (HEAVY_MODULES,)
+
+FLUID_SCENE = """
+[capsule]
+area = "135 um^2"
+volume = "130 um^3"
+shear_modulus = "0 mN/m"
+[pipette]
+radius = "2.5 um"
+suction = "100 dyn/cm^2"
+[sphere]
+diameter = "6.0 um"
+[contact]
+diameter = "3.0 um"
+"""
+
+
+def _process_time(cmd, repeats, env=None):
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        times.append(time.perf_counter() - t)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{cmd} failed: {proc.stderr.strip()}")
+    return Timing(times), proc
+
+
+def bench_startup(table: Table, repeats: int):
+    n = max(repeats, 5)
+    probes = [json.loads(subprocess.run([sys.executable, "-c", IMPORT_PROBE], capture_output=True, text=True,
+                                        check=True).stdout) for _ in range(n)]
+    t_import = Timing([p["seconds"] for p in probes])
+    heavy = sorted(set().union(*(p["heavy"] for p in probes)))
+    table.add("b", "import femcapsule (in-process time, fresh interpreter)", t_import, "< 0.3 s",
+              note="imports none of " + "/".join(HEAVY_MODULES) if not heavy else f"IMPORTS {', '.join(heavy)}")
+    t_bare, _ = _process_time([sys.executable, "-c", "pass"], n)
+    t_proc, _ = _process_time([sys.executable, "-c", "import femcapsule"], n)
+    table.add("b", "python -c 'import femcapsule' as a process", t_proc, None,
+              note=f"a bare interpreter (python -c pass) takes {_fmt_stat(t_bare)}")
+    exe = Path(sys.executable).with_name("femcapsule")
+    cli = [str(exe)] if exe.exists() else [sys.executable, "-m", "femcapsule"]
+    with tempfile.TemporaryDirectory() as tmp:
+        scene = Path(tmp) / "fluid.toml"
+        scene.write_text(FLUID_SCENE)
+        t_cli, proc = _process_time(cli + ["solve", str(scene), "--json"], n)
+        n_sol = len(json.loads(proc.stdout)["solutions"])
+        # the same with every value a plain number (canonical units): no pint needed
+        plain = Path(tmp) / "plain.toml"
+        plain.write_text(FLUID_SCENE.replace('"135 um^2"', "135").replace('"130 um^3"', "130")
+                         .replace('"0 mN/m"', "0").replace('"2.5 um"', "2.5").replace('"100 dyn/cm^2"', "10")
+                         .replace('"6.0 um"', "6.0").replace('"3.0 um"', "3.0"))
+        t_plain, _ = _process_time(cli + ["solve", str(plain), "--json"], n)
+    table.add("b", "femcapsule solve fluid.toml --json (process, end to end)", t_cli, "< 1.5 s",
+              note=f"{n_sol} equilibrium; {' '.join(Path(c).name for c in cli[:1])}")
+    table.add("b", "same scene written in canonical numbers (no unit strings, no pint)", t_plain, "< 1.5 s",
+              t_cli, "ratio = saving from skipping pint")
+
+
+# ---- (c) FE vs solve_bvp at equal accuracy ----------------------------------------------------
+def _cheapest(run, settings, reference):
+    """The first setting (cheapest first) whose solution is within ACCURACY of reference."""
+    last = None
+    for s in settings:
+        try:
+            eq = run(s)
+        except Exception as exc:  # noqa: BLE001 - a benchmark reports, it does not stop
+            last = f"{s}: {type(exc).__name__}: {exc}"
+            continue
+        err = relative_error(eq, reference)
+        if err <= ACCURACY:
+            return s, eq, err
+        last = f"{s}: error {err:.1e}"
+    return None, None, last
+
+
+def bench_fe_accuracy(table: Table, repeats: int):
+    from femcapsule import fe
+
+    problem = red_cell_scene().problem()
+    reference = fe.solve(problem, order=2, elements=2048)[0]
+    note_ref = "reference: FE P2, 2048 elements"
+    if available("femcapsule.shooting", "solve"):
+        from femcapsule import shooting
+
+        check = shooting.solve(problem, tol=1e-12)[0]
+        note_ref += f" (shooting tol 1e-12 agrees to {relative_error(check, reference):.1e})"
+    elements = (4, 6, 8, 10, 12, 16, 20, 24, 32, 48, 64, 96, 128)
+    n_fe, eq_fe, err_fe = _cheapest(lambda n: fe.solve(problem, order=2, elements=n)[0], elements, reference)
+    if n_fe is None:
+        table.add("c", "FE P2 at <= 1e-6", None, "< 50 ms", note=f"no element count reached 1e-6 ({err_fe})")
+        return
+    contenders = [("FE P2", lambda: fe.solve(problem, order=2, elements=n_fe), f"{n_fe} elements, error {err_fe:.1e}")]
+    # Newton to 1e-8 instead of the default 1e-11: enough when the discretisation error is 1e-6
+    loose = fe.solve(problem, order=2, elements=n_fe, tol=1e-8)[0]
+    contenders.append(("FE P2, Newton tol 1e-8", lambda: fe.solve(problem, order=2, elements=n_fe, tol=1e-8),
+                       f"{n_fe} elements, error {relative_error(loose, reference):.1e}, "
+                       f"{loose.info.get('iterations')} Newton iterations"))
+    n_p1, _, err_p1 = _cheapest(lambda n: fe.solve(problem, order=1, elements=n)[0],
+                                (64, 128, 256, 384, 512, 768, 1024, 1536, 2048), reference)
+    if n_p1:
+        contenders.append(("FE P1", lambda: fe.solve(problem, order=1, elements=n_p1),
+                           f"{n_p1} elements, error {err_p1:.1e}"))
+    tolerances = (1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 1e-8, 1e-9, 1e-10)
+    baselines = []
+    for name, module in (("solve_bvp (femcapsule.bvp)", "femcapsule.bvp"),
+                         ("shooting (solve_ivp)", "femcapsule.shooting")):
+        if not available(module, "solve"):
+            table.add("c", f"{name} at <= 1e-6", None, note="module not available yet")
+            continue
+        mod = importlib.import_module(module)
+        tol, _, err = _cheapest(lambda t: mod.solve(problem, tol=t)[0], tolerances, reference)
+        if tol is None:
+            table.add("c", f"{name} at <= 1e-6", None, note=f"no tolerance reached 1e-6 ({err})")
+            continue
+        baselines.append((name, lambda mod=mod, tol=tol: mod.solve(problem, tol=tol), f"tol {tol:g}, error {err:.1e}"))
+    fns = [fn for _, fn, _ in contenders] + [fn for _, fn, _ in baselines]
+    times = median_times(fns, repeats=repeats)
+    t_fe = times[0]
+    for (name, _, note), t in zip(contenders, times):
+        table.add("c", f"{name}, red cell with shear (mu = {problem.mu:.3g}), <= 1e-6", t, "< 50 ms",
+                  note=note + f"; {note_ref}")
+    for (name, _, note), t in zip(baselines, times[len(contenders):]):
+        table.add("c", f"FE P2 vs {name} at the same accuracy", t_fe, ">= 5x", t, note)
+        table.add("c", f"FE P2 (Newton tol 1e-8) vs {name}", times[1], ">= 5x", t, note)
+
+
+# ---- (d) FE cost against element count --------------------------------------------------------
+def bench_fe_cost(table: Table, repeats: int, plot: Path):
+    import numpy as np
+
+    from femcapsule import fe
+
+    problem = red_cell_scene().problem()
+    counts = (16, 32, 64, 128, 256, 512, 1024, 2048, 4096)
+    series = {}
+    for order in (1, 2):
+        fns = [lambda n=n: fe.solve(problem, order=order, elements=n) for n in counts]
+        series[order] = median_times(fns, repeats=max(3, repeats // 2))
+    dofs = {order: [fe.solve(problem, order=order, elements=n)[0].info.get("dofs") for n in counts]
+            for order in (1, 2)}
+    for order in (1, 2):
+        t = np.array(series[order])
+        slope = np.polyfit(np.log(counts[-4:]), np.log(t[-4:]), 1)[0]
+        table.add("d", f"FE P{order}: time at 64 / 1024 / 4096 elements", t[counts.index(1024)], "near-linear",
+                  note=f"{_fmt_time(t[2])} / {_fmt_time(t[6])} / {_fmt_time(t[8])}; "
+                       f"log-log slope over 512-4096 elements = {slope:.2f}")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for order, marker in ((1, "o"), (2, "s")):
+        ax.loglog(counts, series[order], marker=marker, label=f"P{order} (dofs {dofs[order][0]} to {dofs[order][-1]})")
+    ref = np.array(counts, dtype=float)
+    ax.loglog(ref, series[2][-1] * ref / ref[-1], "k--", lw=1, label="slope 1 (linear)")
+    ax.set_xlabel("elements per region")
+    ax.set_ylabel("wall time of fe.solve (s), median")
+    ax.set_title("FE cost: assembly + Newton solve, red cell with shear")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(plot, dpi=120)
+    plt.close(fig)
+    table.add("d", f"plot written: {plot.name}", None)
+
+
+# ---- (e) sequences and fits -------------------------------------------------------------------
+def bench_analysis(table: Table, repeats: int):
+    if not available("femcapsule.analysis", "sequence"):
+        table.add("e", "40-step detachment sequence", None, "< 2 s", note="femcapsule.analysis not available yet")
+        table.add("e", "fit of A and V to 10 steps", None, "< 5 s", note="femcapsule.analysis not available yet")
+        return
+    import numpy as np
+
+    from femcapsule import analysis
+
+    scene = fluid_scene()
+    diameters = np.linspace(3.0, 1.5, 40)
+    seq = analysis.sequence(scene, diameters)
+    n_ok = sum(step.ok for step in seq.steps)
+    t_seq, = median_times([lambda: analysis.sequence(scene, diameters)], repeats=max(3, repeats // 2))
+    table.add("e", "40-step detachment sequence (fluid, continuation)", t_seq, "< 2 s",
+              note=f"Dc {diameters[0]:g} -> {diameters[-1]:g} um, {n_ok}/40 steps ok")
+    shear = red_cell_scene()
+    try:
+        t_seq_fe, = median_times([lambda: analysis.sequence(shear, diameters)], repeats=max(3, repeats // 4))
+        n_ok = sum(step.ok for step in analysis.sequence(shear, diameters).steps)
+        table.add("e", "40-step detachment sequence (with shear, FE defaults)", t_seq_fe, "< 2 s",
+                  note=f"{n_ok}/40 steps ok")
+    except Exception as exc:  # noqa: BLE001
+        table.add("e", "40-step detachment sequence (with shear, FE)", None, note=f"{type(exc).__name__}: {exc}")
+    if not hasattr(analysis, "fit_experiment"):
+        table.add("e", "fit of A and V to 10 steps", None, "< 5 s", note="analysis.fit_experiment not available yet")
+        return
+    # synthetic experiment: L(Dc) of the fluid model itself at known A, V (10 steps); the fit
+    # must recover them
+    truth = scene.replace(area=135.0, volume=128.0)
+    steps = analysis.sequence(truth, np.linspace(3.2, 2.0, 10)).steps
+    with tempfile.TemporaryDirectory() as tmp:
+        csv_path = Path(tmp) / "experiment.csv"
+        csv_path.write_text("suction_Pa,contact_diameter_um,length_um\n" + "".join(
+            f"{st.suction!r},{st.contact_diameter!r},{st.equilibrium.length * 2.5!r}\n" for st in steps if st.ok))
+        fit = lambda: analysis.fit_experiment(csv_path, pipette_radius=2.5, sphere_diameter=6.0)  # noqa: E731
+        result = fit()
+        t_fit, = median_times([fit], repeats=max(3, repeats // 4), warmup=0)
+    table.add("e", f"fit of A and V to {sum(st.ok for st in steps)} steps (fluid model, synthetic data)", t_fit,
+              "< 5 s", note=f"A = {result.area:.6g} um^2 (true 135), V = {result.volume:.6g} um^3 (true 128)")
+
+
+# ---- (f) sweep throughput -------------------------------------------------------------------
+def bench_sweep(table: Table, repeats: int):
+    from femcapsule.sweep import run_sweep
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "sweep.toml"
+        path.write_text(FLUID_SCENE + '[sweep]\noutput = "out.csv"\n'
+                        'grid = {volume = {start = 120, stop = 134, num = 12}, '
+                        '"contact.diameter" = {start = 2.0, stop = 3.5, num = 8}}\n')
+        n = 96
+        t_serial, t_pool = median_times(
+            [lambda: run_sweep(path, workers=1, resume=False, progress=False),
+             lambda: run_sweep(path, workers=2, resume=False, progress=False)], repeats=max(2, repeats // 4),
+            warmup=0)
+    table.add("f", f"sweep of {n} fluid points, 1 process (in-process)", t_serial, None,
+              note=f"{n / t_serial:.0f} points/s incl. fsync per batch")
+    table.add("f", f"sweep of {n} fluid points, 2 local processes (spawn)", t_pool, None, t_serial,
+              note=f"{n / t_pool:.0f} points/s incl. process start-up (~1 s: spawn + scipy import)")
+
+
+# ---- main -----------------------------------------------------------------------------------
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--only", default="a,b,c,d,e,f", help="comma-separated sections")
+    parser.add_argument("--results", default=str(HERE / "results.md"))
+    args = parser.parse_args(argv)
+    sections = set(args.only.split(","))
+    table = Table()
+    started = datetime.datetime.now().astimezone()
+    runs = (("a", lambda: bench_fluid(table, args.repeats)),
+            ("b", lambda: bench_startup(table, args.repeats)),
+            ("c", lambda: bench_fe_accuracy(table, args.repeats)),
+            ("d", lambda: bench_fe_cost(table, args.repeats, HERE / "fe_cost.png")),
+            ("e", lambda: bench_analysis(table, args.repeats)),
+            ("f", lambda: bench_sweep(table, args.repeats)))
+    for key, run in runs:
+        if key not in sections:
+            continue
+        try:
+            run()
+        except Exception as exc:  # noqa: BLE001 - report and go on with the other sections
+            table.add(key, "section failed", None, note=f"{type(exc).__name__}: {exc}")
+    text = (f"# femcapsule benchmarks\n\n"
+            f"Run {started:%Y-%m-%d %H:%M %Z} by `python benchmarks/bench_all.py --repeats {args.repeats}"
+            f"{'' if sections == set('abcdef') else ' --only ' + args.only}`.\n\n"
+            f"Machine: {machine()}.\n\n"
+            f"Medians over repeats, femcapsule and its baseline measured interleaved; ratio = baseline time / "
+            f"femcapsule time (> 1: femcapsule faster).\n\n" + table.markdown() + "\n")
+    Path(args.results).write_text(text)
+    print(f"wrote {args.results}")
+
+
+if __name__ == "__main__":
+    main()

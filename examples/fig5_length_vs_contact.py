@@ -1,0 +1,53 @@
+"""Seed Fig. 5: end-to-end length L against contact diameter Dc for V = 110, 120, 130 um^3.
+
+A = 135 um^2, pipette inner diameter 5.0 um (Rp = 2.5 um), sphere 6.0 um, fluid membrane (the
+seed's curves are for the pressurized capsule, exact here). For each volume the contact is swept
+from 4.95 um down to 1.0 um; one family is followed by continuation and, where it ends (fold or
+loss of the seal), a new family is started at the next contact that has an equilibrium. Contacts
+without any sealed equilibrium are left blank and marked on the axis: under this model the
+capsule cannot seal there (physics.md: "do not bend the model").
+
+    python examples/fig5_length_vs_contact.py --out figures [--quick]
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from _common import arguments, done, new_figure, save_figure, seed_scene
+
+from femcapsule.analysis import sequence
+
+
+def main():
+    args = arguments(__doc__.splitlines()[0])
+    contacts = np.linspace(4.95, 1.0, 16 if args.quick else 159)
+    fig = new_figure((6.4, 4.6))
+    ax = fig.add_subplot(111)
+    for volume, color in ((110.0, "C0"), (120.0, "C1"), (130.0, "C2")):
+        seq = sequence(seed_scene(volume=volume), contacts, after_end="restart")
+        families = sorted({s.family for s in seq.steps if s.ok})
+        for k, fam in enumerate(families):
+            pts = [(s.contact_diameter, s.equilibrium.to_dict()["length_um"]) for s in seq.steps
+                   if s.ok and s.family == fam]
+            x, y = np.array(pts).T
+            ax.plot(x, y, "-" if len(x) > 1 else "o", color=color, ms=3,
+                    label=f"V = {volume:g} um$^3$" if k == 0 else None)
+        none = [s.contact_diameter for s in seq.steps if not s.ok]
+        ax.plot(none, np.full(len(none), 6.2 + 0.15 * (volume - 110) / 10), "|", color=color, ms=6)
+        n_ok = sum(s.ok for s in seq.steps)
+        print(f"V = {volume:g} um^3: {n_ok} of {len(seq.steps)} contacts have a sealed equilibrium; events: "
+              + "; ".join(f"{e['type']} at Dc = {e['contact_diameter_um']:.3f} um"
+                          + (f" ({e['kind']})" if "kind" in e else "") for e in seq.events))
+    ax.text(4.9, 6.05, "| : no sealed equilibrium (model)", fontsize=7, color="0.3")
+    ax.set_xlim(5.0, 0.9)
+    ax.set_ylim(6.0, 12.0)
+    ax.set_xlabel("contact diameter Dc (um)")
+    ax.set_ylabel("end-to-end length L (um)")
+    ax.set_title("A = 135 um$^2$, Rp = 2.5 um, Dp = 6.0 um (fluid membrane, exact)", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    done(save_figure(fig, args.out / "fig5_length_vs_contact.png"))
+
+
+if __name__ == "__main__":
+    main()

@@ -33,12 +33,16 @@ def _apply_method(scene, args):
 # ---- commands ---------------------------------------------------------------------------
 def cmd_run(args) -> int:
     """The main job: solve a scene, print a summary table, write results to a directory."""
-    from .outputs import atomic_write_text, csv_text, ensure_output_dir, json_text
+    from .outputs import atomic_write_text, csv_text, ensure_output_dir, ensure_parent_writable, json_text
     from .result import summary_table
     from .solve import solve
 
     scene = _apply_method(_scene(args.scene), args)
     out = ensure_output_dir(args.out or scene.output.directory)
+    for key in ("mesh", "png", "profile_png"):
+        name = getattr(scene.output, key)
+        if name:
+            ensure_parent_writable(out / name, f"output.{key}")
     result = solve(scene)
     print(summary_table(result))
     written = []

@@ -288,6 +288,13 @@ class Scene:
                 f"{self.sphere_diameter:g} um (allowed range 0 < Dc <= Dp)",
                 "contact.diameter",
             )
+        mesh = self.output.mesh
+        if mesh and Path(mesh).suffix.lower() not in (".vtu", ".vtk", ".xdmf", ".xmf"):
+            raise SceneError(f"output.mesh = {mesh!r}: the file name must end in .vtu, .vtk or .xdmf", "output.mesh")
+        for key in ("png", "profile_png"):
+            name = getattr(self.output, key)
+            if name and Path(name).suffix.lower() != ".png":
+                raise SceneError(f"output.{key} = {name!r}: the file name must end in .png", f"output.{key}")
         if self.solver.method == "cmc" and self.shear_modulus > 0:
             raise SceneError(
                 "solver.method = \"cmc\" is the fluid solution and needs capsule.shear_modulus = 0; use \"fe\", "

@@ -81,6 +81,8 @@ def test_problem_scaling():
     ("solver", "tolerance", 0.5, r"solver\.tolerance = 0.5: allowed range"),
     ("solver", "speed", 1, r"unknown key solver\.speed"),
     ("output", "profile", "yes", r"output\.profile = 'yes': must be true or false"),
+    ("output", "mesh", "capsule.stl", r"output\.mesh = 'capsule.stl': the file name must end in \.vtu"),
+    ("output", "png", "view.jpg", r"output\.png = 'view.jpg': the file name must end in \.png"),
 ])
 def test_bad_input_names_the_key(table, key, value, match):
     with pytest.raises(SceneError, match=match) as info:

@@ -1005,6 +1005,8 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
     t, dt = 0.0, first_step
     prev = None  # (t, u, sc) of the previous converged point
     prev_lcyl = None
+    set_parameter(system, 0.0)
+    path_mu, path_pc = [system.mu], [state.pc]     # the path so far (for the P_c -> -1 end)
     ev = None
     while t < 1.0:
         t_next = min(1.0, t + dt)
@@ -1021,6 +1023,7 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
             dt *= 0.5
             if dt < min_step:
                 _raise_if_seal_lost(system, state, t, t_next, prev, prev_lcyl, describe)
+                _raise_if_tension_vanishes(system, path_mu, path_pc, describe(t), final=False)
                 raise NotConverged(
                     f"FE continuation stalled at {describe(t)} (P_c = {state.pc:.6g}; next step to "
                     f"{describe(t_next)} failed: {exc})", history=exc.history) from None
@@ -1028,8 +1031,37 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
         prev = (t, *system.pack(state))
         prev_lcyl = _cylinder_length(state)
         state, t = new_state, t_next
+        path_mu.append(system.mu)
+        path_pc.append(state.pc)
+        if system.pc_fixed is None and state.pc <= -1.0:
+            _raise_if_tension_vanishes(system, path_mu, path_pc, describe(t), final=True)
         dt = min(2.0 * dt, 1.0)
     return state, ev
+
+
+def _raise_if_tension_vanishes(system: System, path_mu, path_pc, where: str, final: bool) -> None:
+    """The hard end of the model (physics.md): along a volume-constrained continuation in mu, P_c
+    decreasing to -1 means the meridional tension in the pipette, (P_c + 1) Pp Rp / 2, vanishes;
+    no equilibrium exists beyond. Raised when a step reaches P_c <= -1 (``final``), or when the
+    continuation stalls with 1 + P_c < 0.05 and decreasing; the crossing mu* is extrapolated
+    linearly from the last two points of the path."""
+    if system.pc_fixed is not None or not path_pc:
+        return
+    pc = path_pc[-1]
+    decreasing = len(path_pc) >= 2 and path_pc[-1] < path_pc[-2]
+    if not final and not (1.0 + pc < 0.05 and decreasing):
+        return
+    mu_star = path_mu[-1]
+    if len(path_pc) >= 2 and path_pc[-2] != pc:
+        mu0, pc0 = path_mu[-2], path_pc[-2]
+        mu_star = path_mu[-1] + (1.0 + pc) * (path_mu[-1] - mu0) / (pc0 - pc)
+    prob = system.problem
+    scale = getattr(prob, "tension_scale_mN_per_m", None)
+    dim = f" (shear modulus ~ {mu_star * scale:.3g} mN/m)" if scale else ""
+    raise InfeasibleGeometry(
+        f"no equilibrium: the tension in the pipette vanishes (Pc/Pp -> -1, reached {pc:.4g} at {where}) at "
+        f"mu ~ {mu_star:.4g}{dim}, before the target mu = {prob.mu:.4g}: following the equilibrium from the "
+        f"fluid solution, the family ends there")
 
 
 def _cylinder_length(state: State) -> float:
@@ -1416,6 +1448,7 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
             "history": history,
             "mesh": "graded" if isinstance(system.free_map, GradedMap) else "uniform",
             "grading_ratio": system.free_map.ratio if isinstance(system.free_map, GradedMap) else 1.0,
+            "free_map": system.free_map if isinstance(system.free_map, GradedMap) else None,
             "accuracy": accuracy,
             **report,
         }

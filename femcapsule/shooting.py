@@ -295,6 +295,7 @@ class Shooter:
         self.params = _Parameters(problem.mu, problem.volume, 0.0 if problem.pressureless else None)
         self.evaluations = 0
         self.iterations_left = math.inf
+        self.trace: list = []  # (t, x) of the solutions found along the last continuation path
 
     # ---- unknowns -------------------------------------------------------------------------
     def active(self) -> np.ndarray:
@@ -374,9 +375,14 @@ class Shooter:
         cap_end, free_end = self._cap_end(x), self._free_end(x)
         return self._assemble(x, cap_end, free_end), (cap_end, free_end)
 
-    def jacobian(self, x, ends):
-        """d residual / d active unknowns: forward differences, exact in a_cap.
+    def jacobian(self, x, ends, central=False):
+        """d residual / d active unknowns: finite differences, exact in a_cap.
 
+        Forward differences (step ``sqrt(rtol)``) by default; ``central=True`` uses central
+        differences with step ``rtol**(1/3)`` (twice the integrations, error ``~rtol**(2/3)``
+        instead of ``~sqrt(rtol)``), which :meth:`newton` switches to when its convergence is
+        only linear -- near the end of the model (P_c -> -1) the shooting problem is
+        ill-conditioned (cond ~ 1e6) and forward differences are not accurate enough for it.
         Each call is one Newton iteration and spends one unit of ``iterations_left``.
         """
         self.iterations_left -= 1
@@ -386,7 +392,7 @@ class Shooter:
         cap_end, free_end = ends
         base = self._assemble(x, cap_end, free_end)
         cols = []
-        step_scale = math.sqrt(self.rtol)
+        step_scale = self.rtol ** (1.0 / 3.0) if central else math.sqrt(self.rtol)
         for j in np.flatnonzero(self.active()):
             xp = x.copy()
             if j == 2:
@@ -401,7 +407,14 @@ class Shooter:
             xp[j] += h
             c_end = self._cap_end(xp) if j in (0, 1) else cap_end
             f_end = self._free_end(xp) if j in (0, 3) else free_end
-            cols.append((self._assemble(xp, c_end, f_end) - base) / h)
+            if not central:
+                cols.append((self._assemble(xp, c_end, f_end) - base) / h)
+                continue
+            xm = x.copy()
+            xm[j] -= h
+            c_back = self._cap_end(xm) if j in (0, 1) else cap_end
+            f_back = self._free_end(xm) if j in (0, 3) else free_end
+            cols.append((self._assemble(xp, c_end, f_end) - self._assemble(xm, c_back, f_back)) / (2.0 * h))
         return np.column_stack(cols)
 
     # ---- Newton ----------------------------------------------------------------------------------
@@ -418,12 +431,13 @@ class Shooter:
             raise NotConverged(f"shooting: the initial guess cannot be integrated ({exc})", history) from None
         norm = float(np.max(np.abs(f)))
         history.append(norm)
+        central = False
         for iteration in range(max_iterations + 1):
             if norm <= tol:
                 return x, norm, iteration
             if iteration == max_iterations:
                 break
-            jac = self.jacobian(x, ends)
+            jac = self.jacobian(x, ends, central)
             try:
                 dx = np.linalg.solve(jac, -f)
             except np.linalg.LinAlgError:
@@ -445,6 +459,8 @@ class Shooter:
                     raise NotConverged(
                         f"shooting: Newton line search failed at residual {norm:.3e} after {iteration} iterations",
                         history)
+            # a full step that gains less than a factor 10: the Jacobian is not accurate enough
+            central = central or (damping == 1.0 and norm_trial > 0.1 * norm)
             x, f, ends, norm = trial, f_trial, ends_trial, norm_trial
             history.append(norm)
         raise NotConverged(
@@ -487,8 +503,13 @@ def _continue(shooter: Shooter, x_start, path, tol, max_iterations, history, max
     t = 0, or does not turn again within ``STEPS_AFTER_FOLD`` steps, raises :class:`_Unreachable`
     (so a target beyond a second fold of an S-shaped family is not reached).
 
+    Every solution found on the way is appended to ``shooter.trace`` as ``(t, x)`` (``x`` the
+    full unknown vector), for :func:`path_verdict` to read the physics of a path that fails.
+
     Returns (x, residual norm, Newton iterations, continuation steps).
     """
+    shooter.params = path(0.0)
+    shooter.trace = [(0.0, shooter.full_x(x_start).copy())]
     shooter.params = path(1.0)
     try:
         x, norm, its = shooter.newton(x_start, tol, max_iterations, history)
@@ -573,6 +594,7 @@ def _continue(shooter: Shooter, x_start, path, tol, max_iterations, history, max
             fold = (float(corrected[-1]), x.copy(), step) if corrected[-1] > big_x[-1] else \
                 (float(big_x[-1]), last_x.copy(), step)
         big_x, tangent, last_x = corrected, new_tangent, x.copy()
+        shooter.trace.append((float(big_x[-1]), x.copy()))
         recent_t.append(float(big_x[-1]))
         if len(recent_t) > RUNAWAY_STEPS and max(recent_t[-RUNAWAY_STEPS:]) - min(recent_t[-RUNAWAY_STEPS:]) < 1e-3 \
                 and np.linalg.norm(big_x[:-1] - recent_x[-RUNAWAY_STEPS]) > 2.0:
@@ -588,6 +610,72 @@ def _continue(shooter: Shooter, x_start, path, tol, max_iterations, history, max
     raise NotConverged(
         f"shooting: continuation stalled at t = {big_x[-1]:.4g} of the parameter path "
         f"(step {h:.1e}): {last_error}", history)
+
+
+# --------------------------------------------------------------------------------------------
+# what a continuation path that ends before its target says about the physics
+# --------------------------------------------------------------------------------------------
+TENSION_END = 0.25  # P_c + 1 below this (Pc/Pp < -0.75) on a failing path: the tension is vanishing
+
+
+def path_verdict(points, target: float, name: str = "mu", unit: str = "", scale: float = 1.0) -> str | None:
+    """Why a family followed by continuation ends before ``target``, if the physics says so.
+
+    Shared by the shooting and collocation solvers, which both follow a family of solutions from
+    the fluid start and call this when the continuation cannot go on.
+
+    Parameters
+    ----------
+    points : sequence of (value, P_c, Lcyl)
+        The solutions found along the path, in path order: ``value`` of the continued parameter
+        (dimensionless), the pressure ratio ``P_c`` and the cylinder length ``Lcyl`` (/ Rp).
+    target : float
+        The value the path was meant to reach.
+    name, unit, scale : str, str, float
+        How to print the parameter: ``value * scale`` followed by ``unit``.
+
+    Returns
+    -------
+    str or None
+        The message of an :class:`InfeasibleGeometry`, or None when the path gives no physical
+        reason (then the failure is numerical: the caller raises NotConverged). In order:
+
+        * the seal is lost: ``Lcyl`` changes sign from >= 0 to < 0 on the path (at the value
+          interpolated linearly to ``Lcyl = 0``) -- the sealed family ends there ("cannot seal");
+        * the tension in the pipette vanishes: the last solution has ``P_c + 1 < TENSION_END``
+          with ``P_c`` falling along the path, and the secant through the last two solutions
+          reaches ``P_c = -1`` before the target (physics.md: ``Pc <= -Pp`` is the hard end of
+          the model). The extrapolated value is an estimate ("~"): on the red cell it is 2.7
+          where the finite-element solution reaches P_c = -0.98 at mu = 2.8.
+    """
+    pts = [(float(v), float(p), float(l)) for v, p, l in points]
+    if not pts:
+        return None
+    sign = 1.0 if target >= pts[0][0] else -1.0
+
+    def show(value):
+        return f"{name} ~ {value * scale:.4g}{unit}"
+
+    for (v0, _, l0), (v1, _, l1) in zip(pts[:-1], pts[1:]):
+        if l0 >= 0.0 > l1:
+            v = v0 + (v1 - v0) * l0 / (l0 - l1)
+            return (f"no equilibrium: the capsule cannot seal in the pipette beyond {show(v)} (the cylinder "
+                    f"length Lcyl shrinks to 0 along the family) before the target {name} = {target * scale:.4g}{unit}")
+    if len(pts) >= 2:
+        (v0, p0, _), (v1, p1, _) = pts[-2], pts[-1]
+        falling = (p1 - p0) * sign * (v1 - v0) * sign < 0.0 and sign * (v1 - v0) > 0.0
+        if p1 + 1.0 < TENSION_END and falling:
+            v_end = v1 + (-1.0 - p1) * (v1 - v0) / (p1 - p0)
+            if sign * (target - v_end) > 0.0:
+                return (f"no equilibrium: the tension in the pipette vanishes (Pc/Pp -> -1) at {show(v_end)} before "
+                        f"the target {name} = {target * scale:.4g}{unit} (the family was followed to "
+                        f"{name} = {v1 * scale:.4g}{unit}, where Pc/Pp = {p1:.4g})")
+    return None
+
+
+def _trace_points(trace, value_of):
+    """(value, P_c, Lcyl) of the solutions of a shooting continuation trace."""
+    return [(value_of(t), x[0], (x[3] - x[2]) / (2.0 * math.pi)) for t, x in trace]
 
 
 # --------------------------------------------------------------------------------------------

@@ -126,3 +126,18 @@ def test_console_script_is_installed():
         pytest.fail("the femcapsule console script is not installed beside the interpreter")
     proc = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and proc.stdout.startswith("femcapsule ")
+
+
+def test_run_writes_the_outputs_a_scene_asks_for(tmp_path):
+    extra = '[output]\nmesh = "capsule.vtu"\ndivisions = 16\nprofile_png = "meridian.png"\npng = "view.png"\n'
+    path = write_scene(tmp_path, 130, extra=extra)
+    out = tmp_path / "res"
+    proc = run_cli("run", path, "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["capsule.vtu", "capsule_pipette.vtu", "capsule_sphere.vtu", "meridian.png", "profile.csv",
+                     "summary.json", "view.png"]
+    import meshio
+
+    mesh = meshio.read(out / "capsule.vtu")
+    assert "tension_meridional_mN_per_m" in mesh.point_data

@@ -46,7 +46,7 @@ def test_fluid_limit_converges_to_cmc(order, elements):
     Finest P2 mesh (256 elements per region): relative error <= 1e-9 on all four (observed ~8e-11).
     """
     exact = scalars(cmc.solve(FLUID)[0])
-    errors = [np.abs(scalars(fe.solve(FLUID, order=order, elements=n)[0]) - exact) / np.abs(exact)
+    errors = [np.abs(scalars(fe.solve(FLUID, order=order, elements=n, accuracy=None)[0]) - exact) / np.abs(exact)
               for n in elements]
     rates = observed_orders(errors)
     lo, hi = ORDER_BANDS[order]
@@ -60,14 +60,14 @@ def test_fluid_limit_converges_to_cmc(order, elements):
 @pytest.fixture(scope="module")
 def red_cell_reference():
     """P2 with 1024 elements per region: error ~1e-13, far below the meshes it judges."""
-    return fe.solve(RED_CELL, order=2, elements=1024)[0]
+    return fe.solve(RED_CELL, order=2, elements=1024, accuracy=None)[0]
 
 
 @pytest.mark.parametrize("order,elements", [(1, (32, 64, 128)), (2, (16, 32, 64))])
 def test_shear_convergence_orders(order, elements, red_cell_reference):
     """mu = 0.48: observed orders of P_c, L, theta_c, rim tension within ORDER_BANDS of 2k."""
     best = scalars(red_cell_reference)
-    errors = [np.abs(scalars(fe.solve(RED_CELL, order=order, elements=n)[0]) - best) / np.abs(best)
+    errors = [np.abs(scalars(fe.solve(RED_CELL, order=order, elements=n, accuracy=None)[0]) - best) / np.abs(best)
               for n in elements]
     rates = observed_orders(errors)
     lo, hi = ORDER_BANDS[order]
@@ -132,6 +132,8 @@ def check_equilibrium(e, order, tol=1e-10):
             values = np.empty(disc.ndof)
             values[disc.node_order] = getattr(part, name)
             nodal[name] = fine.interpolate(values)
+        if kind == "free" and e.info.get("free_map") is not None:
+            kind = e.info["free_map"]  # the graded map of the free region
         *_, vol_form = fe.skfem_forms(kind, a0, a1, 0.0, p.mu, p.reference)
         assert abs(asm(vol_form, fine, r=nodal["r"], theta=nodal["theta"], tau=nodal["tau_m"]) - volume) <= 1e-12
     # kinematics of the law at every node: lambda_m lambda_phi = 1, lambda_phi = r / r0, shear law
@@ -144,7 +146,7 @@ def check_equilibrium(e, order, tol=1e-10):
 
 @pytest.mark.parametrize("order", [1, 2])
 def test_red_cell_satisfies_equilibrium_checks(order):
-    e = fe.solve(RED_CELL, order=order, elements=32)[0]
+    e = fe.solve(RED_CELL, order=order, elements=32, accuracy=None)[0]
     check_equilibrium(e, order)
     assert e.method == "fe" and e.warnings() == []
     info = e.info
@@ -229,7 +231,7 @@ def test_newton_converges_quadratically():
     """Direct start from the fluid solution at mu = 0.48: undamped steps with r_{k+1} / r_k^2 <= 5
     once r_k < 0.5 (above the round-off floor 1e-13), within 8 iterations."""
     e = fe.solve(RED_CELL, order=2, elements=32)[0]
-    hist = e.info["history"]
+    hist = [h for h in e.info["history"] if h["stage"].startswith("mu=")]  # the solve, not the error estimate
     assert len({h["stage"] for h in hist}) == 1  # no continuation needed
     res = [h["residual"] for h in hist]
     assert res[-1] <= 1e-11 and len(res) <= 9
@@ -343,7 +345,7 @@ def test_invalid_arguments():
 
 def test_profile_layout():
     """Cap, cylinder (>= 2 points) and free region at the nodes, in order along a, with all fields."""
-    e = fe.solve(RED_CELL, order=2, elements=8)[0]
+    e = fe.solve(RED_CELL, order=2, elements=8, accuracy=None)[0]
     prof = e.profile
     counts = [int(np.sum(prof.region == code)) for code in (CAP, CYLINDER, FREE)]
     assert counts[0] == 17 and counts[1] >= 2 and counts[2] == 17

@@ -158,7 +158,13 @@ def feasible_volume_ranges(problem: Problem) -> list[tuple[int, float, float]]:
             if _branch_functions(problem, res.x, branch)[0] <= available:
                 v = float(volume_of(problem, res.x, branch))
                 lo, hi = (min(lo, v), hi) if sign > 0 else (lo, max(hi, v))
-        # the Lcyl = 0 end of the branch
+        # the Lcyl = 0 ends of the branch: where the free area equals the available area
+        gap = area - available
+        for i in np.flatnonzero(np.sign(gap[:-1]) * np.sign(gap[1:]) < 0):
+            q_end = brentq(lambda x: float(_branch_functions(problem, x, branch)[0] - available),
+                           grid[i], grid[i + 1], xtol=1e-300, rtol=4 * np.finfo(float).eps)
+            v = float(volume_of(problem, q_end, branch))
+            lo, hi = min(lo, v), max(hi, v)
         ranges.append((branch, float(lo), float(hi)))
     return ranges
 
@@ -204,7 +210,8 @@ def solve(problem: Problem, profile_points: int = 201) -> list[Equilibrium]:
                 q = brentq(lambda x: float(_branch_functions(problem, x, branch)[1] - target),
                            grid[i], grid[i + 1], xtol=1e-300, rtol=4 * np.finfo(float).eps, maxiter=500)
             area = float(_branch_functions(problem, q, branch)[0])
-            if area <= available * (1.0 + 1e-14):
+            # Lcyl = 0 exactly is an equilibrium; the root is accurate to ~1e-14 relative
+            if area <= available * (1.0 + 1e-12):
                 roots.append((area, branch, q))
     unique = sorted(roots)
     if not unique:
@@ -304,6 +311,6 @@ def _stretch(problem: Problem, a, r):
     """lambda_phi = r / r0(a); the limit 1 at a pole (both shapes have r^2 ~ a / pi there)."""
     r0 = problem.reference.radius(a)
     out = np.ones_like(r)
-    ok = r0 > 1e-12
+    ok = (r0 > 1e-12) & (r > 0)
     out[ok] = r[ok] / r0[ok]
     return out

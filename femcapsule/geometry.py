@@ -30,7 +30,7 @@ EVANS_FUNG_C = (0.207161, 2.002558, -1.122762)
 
 def sphere_volume_for_area(area: float) -> float:
     """Largest volume a closed surface of ``area`` can enclose (a sphere): A^(3/2) / (6 sqrt(pi))."""
-    return area**1.5 / (6.0 * math.sqrt(math.pi))
+    return area * math.sqrt(area) / (6.0 * math.sqrt(math.pi))  # no OverflowError for huge areas
 
 
 class SphereReference:
@@ -125,7 +125,8 @@ class BiconcaveReference:
             t = np.clip(t - step, 0.0, np.pi / 2)
             if np.all(np.abs(step) < 1e-15):
                 break
-        return t
+        # the poles exactly (Newton's last step can leave t ~ 1e-8 where the map is flat)
+        return np.where(a_face <= 0.0, 0.0, np.where(a_face >= half, np.pi / 2, t))
 
     def radius(self, a):
         """r0(a) on the disc (array-like ``a`` in [0, A])."""

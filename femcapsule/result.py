@@ -107,7 +107,9 @@ class Equilibrium:
     def cylinder_length(self) -> float:
         """Lcyl = (a_t - a_cap) / (2 pi): area not in cap, free region or contact, on the wall."""
         p = self.problem
-        return (p.rim_area - self.free_area - self.cap_area) / (2.0 * math.pi)
+        lcyl = (p.rim_area - self.free_area - self.cap_area) / (2.0 * math.pi)
+        # a cylinder of length 0 computed as -1e-15: round-off, not a broken seal
+        return 0.0 if -1e-12 * p.area < lcyl < 0.0 else lcyl
 
     @property
     def wall_exit(self) -> float:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -90,29 +91,48 @@ def parse_quantity(value, unit: str, key: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, str)):
         raise SceneError(f"{key}: expected a number in {unit} or a string with units, got {value!r}", key)
     if isinstance(value, str):
-        ureg = _units()
-        try:
-            q = ureg.Quantity(value.replace("µ", "u").strip())
-        except Exception:
-            raise SceneError(f"{key}: cannot read {value!r} as a quantity (example: \"2.5 um\")", key) from None
-        if not hasattr(q, "to") or not hasattr(q, "magnitude"):
-            raise SceneError(f"{key}: cannot read {value!r} as a quantity", key)
-        if q.dimensionless and unit != "1":
-            # a bare number in a string: the canonical unit
-            number = float(q.magnitude)
-        else:
-            try:
-                number = float(q.to(unit).magnitude)
-            except Exception:
-                raise SceneError(
-                    f"{key}: {value!r} has units of {q.dimensionality}, expected a quantity convertible to {unit}",
-                    key,
-                ) from None
+        number = _parse_text(value, unit, key)
     else:
-        number = float(value)
+        try:
+            number = float(value)
+        except OverflowError:
+            raise SceneError(f"{key}: value {value!r} is out of the floating-point range", key) from None
     if not math.isfinite(number):
         raise SceneError(f"{key}: value must be finite, got {value!r}", key)
     return number
+
+
+# a number (no expressions: pint would evaluate "2**2**40" for ever) followed by a unit
+_NUMBER = re.compile(r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf|infinity))\s*(.*?)\s*$",
+                     re.IGNORECASE)
+# powers in a unit: small integer exponents only, no power of a power
+_BAD_POWER = re.compile(r"(\*\*|\^)\s*[-+(]?\s*(\d{3,}|\d+(\.\d*)?\s*\)?\s*(\*\*|\^))")
+
+
+def _parse_text(value: str, unit: str, key: str) -> float:
+    """A string "<number> <unit>" (or a bare number: the canonical unit) in ``unit``."""
+    text = value.replace("µ", "u").replace("μ", "u")
+    match = _NUMBER.match(text)
+    if not match:
+        raise SceneError(f"{key}: cannot read {value!r} as a quantity (expected a number and a unit, "
+                         f"e.g. \"2.5 um\")", key)
+    number, unit_text = float(match.group(1)), match.group(2)
+    if not unit_text:
+        return number
+    if _BAD_POWER.search(unit_text) or len(unit_text) > 60:
+        raise SceneError(f"{key}: cannot read the unit {unit_text!r} (use small integer powers, e.g. um^2)", key)
+    ureg = _units()
+    try:
+        q = ureg.Quantity(1.0, unit_text)
+        factor = float(q.to(unit).magnitude)
+    except Exception as exc:
+        if type(exc).__name__ == "DimensionalityError":
+            dims = ureg.Quantity(1.0, unit_text).dimensionality
+            raise SceneError(
+                f"{key}: {value!r} has units of {dims}, expected a quantity convertible to {unit}", key) from None
+        raise SceneError(f"{key}: cannot read {value!r} as a quantity (unknown unit {unit_text!r}; "
+                         f"example: \"2.5 um\")", key) from None
+    return number * factor
 
 
 @dataclass(frozen=True)
@@ -269,6 +289,22 @@ class Scene:
                 f"capsule.reference = {self.reference!r}: allowed values are \"sphere\", \"biconcave\"",
                 "capsule.reference",
             )
+        if 0 < self.shear_modulus < 1e-15:
+            raise SceneError(
+                f"capsule.shear_modulus = {self.shear_modulus:g} mN/m: allowed range 0 (fluid) or 1e-15 to "
+                f"1e6 mN/m", "capsule.shear_modulus")
+        rp = self.pipette_radius
+        # the dimensionless groups the solvers work with must be representable and meaningful
+        for name, ratio, low, high, what in (
+            ("contact.diameter", self.contact_diameter / rp, 2e-4, 2.0, "Dc / Rp"),
+            ("capsule.area", self.area / rp / rp, 1e-6, 1e6, "A / Rp^2"),
+            ("sphere.diameter", self.sphere_diameter / rp, 1e-6, 1e7, "Dp / Rp"),
+            ("capsule.shear_modulus", self.shear_modulus / (self.suction * rp * 1e-3), 0.0, 1e9, "mu / (Pp Rp)"),
+        ):
+            if not (math.isfinite(ratio) and low <= ratio <= high) and not (name == "contact.diameter" and ratio >= 2):
+                raise SceneError(
+                    f"{name}: {what} = {ratio:.3g} is outside the range the model handles, [{low:g}, {high:g}]",
+                    name)
         vmax = sphere_volume_for_area(self.area)
         if self.volume > vmax * (1 + 1e-12):
             raise SceneError(

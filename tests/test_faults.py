@@ -214,8 +214,8 @@ def test_run_out_in_a_read_only_directory(tmp_path, capsys, no_solve, scene_file
 
 @pytest.mark.parametrize("key,name", [("mesh", "no/such/dir/capsule.vtu"), ("png", "no/such/dir/capsule.png")])
 def test_output_file_in_a_missing_subdirectory_fails_before_computing(tmp_path, capsys, no_solve, key, name):
-    """[output] file names are checked with --out: today the CLI computes, writes summary.json and
-    profile.csv, then dies with "internal error (FileNotFoundError ...)" (a bug; see README_fuzz)."""
+    """[output] file names are checked with --out before solving (until 4784a34 the CLI computed,
+    wrote summary.json and profile.csv, then died with "internal error (FileNotFoundError ...)")."""
     scene = tmp_path / "scene.toml"
     scene.write_text(SCENE + f'[output]\n{key} = "{name}"\n')
     out = tmp_path / "out"

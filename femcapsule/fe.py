@@ -18,7 +18,11 @@ Two free-membrane regions are solved, each mapped to a fixed reference interval 
 
 * cap (inside the pipette, ``p = 2 (P_c + 1)``):  ``a = a_cap xi^2``. The quadratic map makes r,
   theta and the tensions smooth (odd/even) functions of xi at the pole, where r ~ sqrt(a).
-* free region (``p = 2 P_c``):  ``a = a_t + xi (a_rim - a_t)``.
+* free region (``p = 2 P_c``):  ``a = a_t + g(xi) (a_rim - a_t)`` with ``g(xi) = xi`` (uniform) or,
+  when the start's radius varies by more than a factor 3 along the region (thin necks), the smooth
+  monotone :class:`GradedMap` built from the start (equidistributes ``beta + r^-2`` per unit area,
+  i.e. about ds / r: elements cluster where r is small, where the uniform map puts a huge arc
+  length per element since ds = da / (2 pi r)).
 
 ``p`` is twice the pressure difference (the normal balance is DeltaP = (tau_m k_m + tau_phi k_phi)/2).
 On each region the unknown fields are ``r(xi)``, ``theta(xi)`` and ``tau(xi) = tau_m`` in the
@@ -71,7 +75,15 @@ there, tau_phi from the shear law; the cap's normal balance is then not satisfie
 
 Accuracy: cG(k) is superconvergent at the vertices; scalars (P_c, a_t, L, rim tension and angle)
 converge at O(h^(2k)) (P1: 2, P2: 4), observed in ``tests/test_fe.py``; mu = 0 reproduces
-:mod:`femcapsule.cmc` at that rate.
+:mod:`femcapsule.cmc` at that rate (on the graded map too). Every result carries an a posteriori
+estimate, ``info["error_estimate"]`` (Richardson from the solution on half the elements, warm
+started), and is refined (powers of two, up to ``max_elements``) until the estimate is below
+``accuracy``; else ``info["warnings"]`` says so (``tests/test_fe_robustness.py``).
+
+Ends of the families (InfeasibleGeometry, not NotConverged): the cylinder shrinking to zero (cannot
+seal); P_c -> -1 along the continuation in mu (the tension in the pipette vanishes; on the red cell
+near mu ~ 3.1); the pressure-less family losing its seal or turning back (fold in the volume) at
+too little shear (red cell: exists for mu >~ 1.1).
 """
 
 from __future__ import annotations
@@ -100,7 +112,7 @@ HEMISPHERE_VOLUME = TWO_PI / 3.0
 CAP_MODELS = ("free", "hemisphere")
 TRIAL_ELEMENTS = {1: ElementLineP1, 2: ElementLineP2}
 
-__all__ = ["solve", "Discretization", "discretization", "CAP_MODELS"]
+__all__ = ["solve", "Discretization", "discretization", "CAP_MODELS", "GradedMap", "graded_map_for", "richardson_estimate"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1016,6 +1028,11 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
             u1, s1 = system.pack(state)
             factor = (t_next - t) / (t - prev[0])
             guess = system.unpack(u1 + factor * (u1 - prev[1]), s1 + factor * (s1 - prev[2]), state)
+            if system.pc_fixed is None and guess.pc < state.pc and 1.0 + guess.pc < 0.5 * (1.0 + state.pc):
+                # a secant towards P_c <= -1 (tension in the pipette < 0, where Newton cannot
+                # converge): shorten the predictor to halve 1 + P_c at most
+                factor *= 0.5 * (1.0 + state.pc) / (state.pc - guess.pc)
+                guess = system.unpack(u1 + factor * (u1 - prev[1]), s1 + factor * (s1 - prev[2]), state)
         try:
             new_state, ev, _ = newton(system, guess, tol=tol, max_iterations=max_iterations, history=history,
                                       stage=describe(t_next))
@@ -1023,7 +1040,7 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
             dt *= 0.5
             if dt < min_step:
                 _raise_if_seal_lost(system, state, t, t_next, prev, prev_lcyl, describe)
-                _raise_if_tension_vanishes(system, path_mu, path_pc, describe(t), final=False)
+                _raise_if_tension_vanishes(system, path_mu, path_pc, describe(t), final=False, next_mu=system.mu)
                 raise NotConverged(
                     f"FE continuation stalled at {describe(t)} (P_c = {state.pc:.6g}; next step to "
                     f"{describe(t_next)} failed: {exc})", history=exc.history) from None
@@ -1039,22 +1056,30 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
     return state, ev
 
 
-def _raise_if_tension_vanishes(system: System, path_mu, path_pc, where: str, final: bool) -> None:
+def _raise_if_tension_vanishes(system: System, path_mu, path_pc, where: str, final: bool, next_mu=None) -> None:
     """The hard end of the model (physics.md): along a volume-constrained continuation in mu, P_c
     decreasing to -1 means the meridional tension in the pipette, (P_c + 1) Pp Rp / 2, vanishes;
     no equilibrium exists beyond. Raised when a step reaches P_c <= -1 (``final``), or when the
-    continuation stalls with 1 + P_c < 0.05 and decreasing; the crossing mu* is extrapolated
-    linearly from the last two points of the path."""
+    continuation stalls with P_c decreasing and either 1 + P_c < 0.05 or the extrapolation reaching
+    -1 before the failed step's ``next_mu``.
+
+    The end mu* is extrapolated from the last two points assuming 1 + P_c ~ c (mu* - mu)^2 (the
+    approach observed on the red cell: sqrt(1 + P_c) is linear in mu there, and mu* agrees to ~1e-2
+    between continuations that stop at different distances from it)."""
     if system.pc_fixed is not None or not path_pc:
         return
     pc = path_pc[-1]
     decreasing = len(path_pc) >= 2 and path_pc[-1] < path_pc[-2]
-    if not final and not (1.0 + pc < 0.05 and decreasing):
-        return
     mu_star = path_mu[-1]
-    if len(path_pc) >= 2 and path_pc[-2] != pc:
-        mu0, pc0 = path_mu[-2], path_pc[-2]
-        mu_star = path_mu[-1] + (1.0 + pc) * (path_mu[-1] - mu0) / (pc0 - pc)
+    if decreasing:
+        q0, q1 = math.sqrt(max(1.0 + path_pc[-2], 0.0)), math.sqrt(max(1.0 + pc, 0.0))
+        mu_star = path_mu[-1] + q1 * (path_mu[-1] - path_mu[-2]) / (q0 - q1)
+    if not final:
+        if not decreasing:
+            return
+        ahead = next_mu is not None and (next_mu - mu_star) * (next_mu - path_mu[-1]) >= 0
+        if not (1.0 + pc < 0.05 or ahead):
+            return
     prob = system.problem
     scale = getattr(prob, "tension_scale_mN_per_m", None)
     dim = f" (shear modulus ~ {mu_star * scale:.3g} mN/m)" if scale else ""
@@ -1119,12 +1144,25 @@ def _solve_from(problem: Problem, system: System, start: State, start_mu: float,
     pc0 = start.pc
     system.pc_fixed = 0.0
     try:
-        return newton(system, start, tol=tol, max_iterations=max_iterations, history=history,
-                      stage=f"mu={target_mu:.6g}, pc=0")[:2]
+        state, ev, _ = newton(system, start, tol=tol, max_iterations=max_iterations, history=history,
+                              stage=f"mu={target_mu:.6g}, pc=0")
+        if _cylinder_length(state) >= 0:
+            return state, ev
+        # an unsealed equilibrium (another family): follow the start's family instead
     except NotConverged:
         pass
     errors = []
-    # path 2: the start at its own P_c with the volume free, then (mu, P_c) together
+    # path 2: the start's family, volume-constrained up to the target mu, then along the volume
+    # at that mu until P_c = 0 (or the family turns back before: a minimum of P_c > 0)
+    try:
+        system.pc_fixed = None
+        system.volume_target = _total_volume(system, start)
+        state, ev = _reach_mu(system, start, start_mu, target_mu, tol=tol, max_iterations=max_iterations,
+                              stage_iterations=stage_iterations, history=history, direct=direct)
+        return _pressureless_along_volume(system, state, tol=tol, max_iterations=stage_iterations, history=history)
+    except (NotConverged, InfeasibleGeometry) as exc:
+        errors.append(exc)
+    # path 3: the start at its own P_c with the volume free, then (mu, P_c) together
     try:
         system.mu, system.pc_fixed = start_mu, pc0
         state, _, _ = newton(system, start, tol=tol, max_iterations=max_iterations, history=history,
@@ -1135,27 +1173,100 @@ def _solve_from(problem: Problem, system: System, start: State, start_mu: float,
 
         return _continue(system, state, set_point, tol=tol, max_iterations=stage_iterations, history=history,
                          describe=lambda t: f"mu={start_mu + t * (target_mu - start_mu):.6g}, pc={(1 - t) * pc0:.6g}")
-    except NotConverged as exc:
+    except (NotConverged, InfeasibleGeometry) as exc:
         errors.append(exc)
-    # path 3: constrained to the start's volume (the scene's may have no fluid equilibrium; for
-    # the pressure-less problem it is irrelevant) up to the target mu, then P_c -> 0 at fixed mu
-    try:
-        system.pc_fixed = None
-        system.volume_target = _total_volume(system, start)
-        state, _ = _reach_mu(system, start, start_mu, target_mu, tol=tol, max_iterations=max_iterations,
-                             stage_iterations=stage_iterations, history=history, direct=direct)
-        pc1 = state.pc
-
-        def set_pc(sys_, t):
-            sys_.pc_fixed = (1.0 - t) * pc1
-
-        system.pc_fixed = pc1
-        return _continue(system, state, set_pc, tol=tol, max_iterations=stage_iterations, history=history,
-                         describe=lambda t: f"mu={target_mu:.6g}, pc={(1 - t) * pc1:.6g}")
-    except NotConverged as exc:
-        errors.append(exc)
+    infeasible = [e for e in errors if isinstance(e, InfeasibleGeometry)]
+    if infeasible:
+        raise infeasible[0]
     raise NotConverged("no pressure-less equilibrium reached (both continuation paths failed): "
                        + "; ".join(str(e) for e in errors), history=[h["residual"] for h in history])
+
+
+def _raise_if_volume_fold(points, v_failed, mu, rp) -> None:
+    """The walk along V stalled: if the last three points show V turning back as a function of the
+    cylinder length (V = V* + k (Lcyl - L*)^2, the vertex between the last point and the failed
+    step), the family has a fold in V there with P_c > 0: report it as InfeasibleGeometry."""
+    if len(points) < 3:
+        return
+    vs = np.array([p[0] for p in points[-3:]])
+    ys = np.array([_cylinder_length(p[2]) for p in points[-3:]])
+    pcs = np.array([p[1] for p in points[-3:]])
+    if np.any(np.diff(ys) == 0):
+        return
+    k2, k1, _ = np.polyfit(ys, vs, 2)
+    if k2 == 0:
+        return
+    y_star = -k1 / (2 * k2)
+    v_star = float(np.polyval([k2, k1, _], y_star))
+    ahead = (y_star - ys[-1]) * (ys[-1] - ys[-2]) > 0        # the vertex lies ahead on the path
+    between = (v_star - vs[-1]) * (v_failed - v_star) >= 0    # ... before the failed volume
+    if ahead and between and pcs[-1] > 0:
+        pc_star = float(np.polyval(np.polyfit(ys, pcs, 2), y_star))
+        raise InfeasibleGeometry(
+            f"no equilibrium: the pressure-less family from the fluid solution turns back before mu = {mu:.4g}: "
+            f"at this mu the family has a fold in the volume (V* ~ {v_star * rp**3:.4g} um^3, P_c/Pp ~ "
+            f"{pc_star:.3g} > 0, Lcyl ~ {y_star * rp:.3g} um), so Pc = 0 is not reached (more shear is needed)")
+
+
+def _pressureless_along_volume(system: System, state: State, *, tol, max_iterations, history, max_steps: int = 30):
+    """From a volume-constrained equilibrium at the target mu, walk along the family in the
+    volume V (P_c the multiplier, regular through a minimum of P_c) to P_c = 0 with secant steps
+    V <- V - P_c / (dP_c/dV) (each limited to 5 % of V), then polish with P_c = 0 fixed.
+
+    A sign change of dP_c/dV while P_c > 0 is a minimum of P_c along the family (the pressure-less
+    family turns back before this mu: physics.md, the pressure-less bound needs enough shear):
+    InfeasibleGeometry. The seal-loss check of the mu-continuation applies along V too."""
+    mu = system.mu
+    rp = system.problem.pipette_radius_um
+    v0 = system.volume_target
+    points = [(v0, state.pc, state)]
+    dv = -0.01 * v0 if state.pc > 0 else 0.01 * v0
+    slope_prev = None
+    for _ in range(max_steps):
+        v, pc, st = points[-1]
+        if abs(pc) <= 1e-9:
+            break
+        if len(points) >= 2:
+            (v_a, pc_a, _), (v_b, pc_b, _) = points[-2], points[-1]
+            slope = (pc_b - pc_a) / (v_b - v_a)
+            if slope_prev is not None and slope * slope_prev <= 0 and pc > 0:
+                raise InfeasibleGeometry(
+                    f"no equilibrium: the pressure-less family from the fluid solution turns back before "
+                    f"mu = {mu:.4g}: at this mu, P_c along the family (volume varied) has a minimum "
+                    f"P_c/Pp ~ {min(p for _, p, _ in points):.3g} > 0 near V = {v * rp**3:.4g} um^3, so Pc = 0 "
+                    f"is not reached (more shear is needed)")
+            slope_prev = slope
+            dv = -pc / slope if slope != 0 else dv
+        dv = float(np.clip(dv, -0.05 * v0, 0.05 * v0))
+        guess = st
+        if len(points) >= 2:   # secant predictor in V
+            u_a, s_a = system.pack(points[-2][2])
+            u_b, s_b = system.pack(st)
+            f = dv / (v - points[-2][0])
+            guess = system.unpack(u_b + f * (u_b - u_a), s_b + f * (s_b - s_a), st)
+        dv_first = dv
+        for _attempt in range(4):
+            system.volume_target = v + dv
+            try:
+                new, _, _ = newton(system, guess, tol=tol, max_iterations=max_iterations, history=history,
+                                   stage=f"mu={mu:.6g}, V={(v + dv) * rp**3:.6g} um^3")
+                break
+            except NotConverged:
+                dv *= 0.5
+                guess = st
+        else:
+            _raise_if_volume_fold(points, v + dv_first, mu, rp)
+            raise NotConverged(f"FE: the walk along the volume to P_c = 0 stalled at mu = {mu:.4g}, "
+                               f"P_c = {pc:.4g}", history=[h["residual"] for h in history])
+        if _cylinder_length(new) < 0:
+            raise InfeasibleGeometry(
+                f"no equilibrium: the pressure-less family from the fluid solution loses its seal at mu = {mu:.4g} "
+                f"(the cylinder on the pipette wall shrinks to zero at P_c/Pp ~ {new.pc:.3g} > 0, V = "
+                f"{(v + dv) * rp**3:.4g} um^3)")
+        points.append((v + dv, new.pc, new))
+    system.pc_fixed = 0.0
+    return newton(system, points[-1][2], tol=tol, max_iterations=max_iterations, history=history,
+                  stage=f"mu={mu:.6g}, pc=0")[:2]
 
 
 def _total_volume(system: System, state: State) -> float:
@@ -1186,8 +1297,12 @@ def _reach_mu(system: System, start: State, start_mu: float, target_mu: float, *
     def set_mu(sys_, t):
         sys_.mu, sys_.pc_fixed = start_mu + t * (target_mu - start_mu), pc_fixed
 
+    # steps in mu no coarser than 1/256 of the path nor than 0.02 absolute: on long paths (strong
+    # shear, mu = 40 and more) the family can end (P_c -> -1 near mu ~ 3 on the red cell) and
+    # is followed to its end with fine steps
+    min_step = min(1.0 / 256, 0.02 / max(abs(target_mu - start_mu), 1e-300))
     return _continue(system, state, set_mu, tol=tol, max_iterations=stage_iterations, history=history,
-                     describe=lambda t: f"mu={start_mu + t * (target_mu - start_mu):.6g}")
+                     describe=lambda t: f"mu={start_mu + t * (target_mu - start_mu):.6g}", min_step=min_step)
 
 
 def _fluid_starts(problem: Problem) -> list[Equilibrium]:
@@ -1270,7 +1385,7 @@ def _estimate_and_refine(system: System, state: State, ev, *, tol, accuracy, max
     """A posteriori error estimate of the solution (Richardson from the mesh with half the elements,
     or from the previous mesh when refining) and automatic refinement until it is <= ``accuracy``.
 
-    Returns (system, state, ev, report) with report = {"error_estimate", "error_estimates",
+    Returns (system, state, ev, report, equilibrium) with report = {"error_estimate", "error_estimates",
     "refinements", "warnings"}. ``accuracy`` None: estimate only, no refinement.
     """
     order = system.disc.order
@@ -1310,7 +1425,7 @@ def _estimate_and_refine(system: System, state: State, ev, *, tol, accuracy, max
         new_eq = build_equilibrium(new_system, new_state, new_ev, {})
         new_q = _quantities(new_eq)
         estimates = richardson_estimate(new_q, fine_q, float(factor), order)
-        system, state, ev, fine_q, n = new_system, new_state, new_ev, new_q, factor * n
+        system, state, ev, fine_q, fine_eq, n = new_system, new_state, new_ev, new_q, new_eq, factor * n
         refinements.append(n)
     estimate = max(estimates.values()) if estimates is not None else math.inf
     if accuracy is not None and estimate > accuracy:
@@ -1323,7 +1438,7 @@ def _estimate_and_refine(system: System, state: State, ev, *, tol, accuracy, max
                             f"(the comparison mesh did not converge); accuracy target {accuracy:.2g} not verified")
     report = {"error_estimate": float(estimate) if math.isfinite(estimate) else None,
               "error_estimates": estimates, "refinements": refinements, "warnings": warnings}
-    return system, state, ev, report
+    return system, state, ev, report, fine_eq
 
 
 def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "free", tol: float = 1e-11,
@@ -1426,7 +1541,7 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
                                         history=history, direct=len(starts) == 1)
                 _check_feasible(problem, state, ev)
                 solve_stage = history[-1]["stage"]
-                system, state, ev, report = _estimate_and_refine(system, state, ev, tol=tol, accuracy=accuracy,
+                system, state, ev, report, final_eq = _estimate_and_refine(system, state, ev, tol=tol, accuracy=accuracy,
                                                                  max_elements=max_elements, history=history)
                 _check_feasible(problem, state, ev)
                 break
@@ -1454,7 +1569,7 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         }
         if branch is not None:
             info["branch"] = branch
-        solutions.append(build_equilibrium(system, state, ev, info))
+        solutions.append(replace(final_eq, info=info))
     if not solutions:
         infeasible = [f for f in failures if isinstance(f, InfeasibleGeometry)]
         if infeasible:

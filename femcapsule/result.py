@@ -180,6 +180,7 @@ class Equilibrium:
                     f"free membrane crosses the pipette wall (reaches {back * p.pipette_radius_um:.4g} um "
                     "behind the pipette mouth)"
                 )
+        out += [str(w) for w in self.info.get("warnings", [])]  # the method's own (e.g. accuracy not reached)
         if self.rim_tension <= p.bending_tension:
             out.append(
                 f"bending not negligible: tension at the rim {self.rim_tension * p.tension_scale_mN_per_m:.4g} "
@@ -275,7 +276,7 @@ class Equilibrium:
 
 
 # diagnostics copied from Equilibrium.info into the JSON document
-INFO_KEYS = ("branch", "iterations", "residual", "elements", "order", "dofs", "cap_model")
+INFO_KEYS = ("branch", "iterations", "residual", "elements", "order", "dofs", "cap_model", "error_estimate", "mesh")
 
 
 @dataclass

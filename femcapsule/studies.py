@@ -155,6 +155,9 @@ def converge(scene: Scene, runs=None, *, reference_elements: int = 1024, repeats
     for method, options in iterator:
         row = {"method": method, "order": options.get("order"), "elements": options.get("elements"),
                "tolerance": options.get("tol"), "status": "ok"}
+        if method == "fe":
+            # a fixed mesh: the study measures the error of each element count, so no refinement
+            options = {"accuracy": None, **options}
         try:
             sols, seconds = _timed(lambda: _solver(method).solve(problem, **options), repeats)
             eq = _closest(sols, reference)

@@ -313,8 +313,9 @@ def test_initial_guess_from_another_equilibrium():
 
 def test_several_fluid_equilibria_are_continued_each():
     """Two fluid equilibria (both past the first neck): mu = 0 returns both, ordered by free area,
-    each close to its cmc counterpart; at mu = 0.2 the narrow-neck one has pinched off (P_c grows
-    without bound near mu ~ 0.11) and one equilibrium is left, without duplicates."""
+    each close to its cmc counterpart; at mu = 0.2 one equilibrium is left, without duplicates
+    (the narrow-neck start, on its graded map, reaches the same equilibrium as the other start;
+    the two results differ by their discretisation errors and are merged)."""
     p0 = Problem(area=25.6, volume=9.743696506349002, contact_radius=0.5, sphere_radius=1.2)
     fluid = cmc.solve(p0)
     assert len(fluid) == 2

@@ -1,0 +1,143 @@
+"""femcapsule.fe on the hard cases of the stability matrix: thin necks (graded map), the a
+posteriori error estimate and automatic refinement, the hard end P_c -> -1 and the fold of the
+pressure-less family.
+
+References: the exact fluid solution (femcapsule.cmc, ~1e-13) at mu = 0; the independent shooting
+solver (femcapsule.shooting, tol 1e-11: ~1e-10) at mu > 0.
+"""
+
+import dataclasses
+import re
+
+import numpy as np
+import pytest
+
+from femcapsule import cmc, fe, shooting, studies
+from femcapsule.errors import InfeasibleGeometry
+from femcapsule.scene import Scene
+
+DEFAULT = Scene.default().problem()   # red cell, mu = 0.48
+
+
+def scalars(e):
+    """P_c, L, theta_c, rim tension."""
+    return np.array([e.internal_pressure_ratio, e.length, e.contact_angle, e.rim_tension])
+
+
+def rel_error(e, ref):
+    """Max relative difference (P_c = 0 exactly in both for the pressure-less variant: 0)."""
+    return float(np.max(np.abs(scalars(e) - scalars(ref)) / np.maximum(np.abs(scalars(ref)), 1e-12)))
+
+
+def thin_neck(fraction_of_rp):
+    """Contact diameter = fraction * Rp, volume at 90 % of its feasible range (the stability
+    matrix's 'thin neck'): the free region narrows to r ~ rc = fraction / 2."""
+    scene = Scene.default().replace(contact_diameter=fraction_of_rp * Scene.default().pipette_radius)
+    return scene.replace(volume=studies._feasible_volume(scene, 0.9)).problem()
+
+
+@pytest.fixture(scope="module", params=[0.1, 0.05], ids=["Dc=0.1Rp", "Dc=0.05Rp"])
+def neck(request):
+    return thin_neck(request.param)
+
+
+def test_thin_neck_fluid_limit_matches_cmc(neck):
+    """mu = 0: the graded map with the default accuracy target reproduces cmc to 1e-6 (observed
+    ~1e-7), where the uniform map with 64 elements is off by more than 1 %."""
+    fluid = dataclasses.replace(neck, mu=0.0)
+    exact = cmc.solve(fluid)[0]
+    e = fe.solve(fluid)[0]
+    assert e.info["mesh"] == "graded" and e.info["grading_ratio"] > 10
+    assert rel_error(e, exact) <= 1e-6
+    assert e.info["error_estimate"] <= 1e-6 and e.info["warnings"] == []
+    uniform = fe.solve(fluid, mesh="uniform", accuracy=None)[0]
+    assert rel_error(uniform, exact) > 1e-2
+
+
+def test_thin_neck_with_shear_matches_shooting(neck):
+    """mu = 0.48: FE (graded, accuracy 1e-6) against the independent shooting solver: <= 1e-6."""
+    reference = shooting.solve(neck, tol=1e-11)[0]
+    e = fe.solve(neck)[0]
+    assert rel_error(e, reference) <= 1e-6
+    assert e.info["error_estimate"] <= 1e-6
+
+
+def test_graded_map_is_smooth_monotone_and_keeps_the_order():
+    """The map is monotone with g(0) = 0, g(1) = 1, its inverse is exact to 1e-13, and P2 on it
+    converges at order 4 (3.7-4.3) against cmc on the thin neck."""
+    fluid = dataclasses.replace(thin_neck(0.1), mu=0.0)
+    exact = cmc.solve(fluid)[0]
+    gmap = fe.graded_map_for(exact)
+    xi = np.linspace(0, 1, 1001)
+    g, gx = gmap(xi)
+    assert g[0] == 0.0 and g[-1] == 1.0 and np.all(np.diff(g) > 0) and np.all(gx > 0)
+    assert np.max(np.abs(gmap.inverse(g) - xi)) <= 1e-13
+    errs = [rel_error(fe.solve(fluid, elements=n, accuracy=None)[0], exact) for n in (32, 64, 128)]
+    rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all((rates > 3.7) & (rates < 4.3)), rates
+
+
+@pytest.mark.parametrize("case", ["red cell", "thin neck mu=0", "thin neck"])
+def test_error_estimate_bounds_the_true_error(case):
+    """info["error_estimate"] (Richardson from N/2) is within a factor 3 of the true max relative
+    error, on fixed meshes (accuracy=None) where the error is well above the reference's."""
+    if case == "red cell":
+        problem, reference, meshes = DEFAULT, shooting.solve(DEFAULT, tol=1e-11)[0], (8, 16)
+    elif case == "thin neck mu=0":
+        problem = dataclasses.replace(thin_neck(0.1), mu=0.0)
+        reference, meshes = cmc.solve(problem)[0], (16, 32, 64)
+    else:
+        problem = thin_neck(0.1)
+        reference, meshes = shooting.solve(problem, tol=1e-11)[0], (16, 32)
+    for n in meshes:
+        e = fe.solve(problem, elements=n, accuracy=None)[0]
+        true, est = rel_error(e, reference), e.info["error_estimate"]
+        assert true > 1e-8  # well above the reference's error
+        assert true / 3 <= est <= 3 * true, (n, true, est)
+        assert set(e.info["error_estimates"]) == {"internal_pressure_ratio", "length", "contact_angle", "rim_tension"}
+
+
+def test_refinement_reaches_the_accuracy_or_warns():
+    """From 8 elements the default target 1e-6 is reached by refinement (true error <= 1e-6 against
+    shooting); with a cap below what is needed, the result carries an honest warning."""
+    reference = shooting.solve(DEFAULT, tol=1e-11)[0]
+    e = fe.solve(DEFAULT, elements=8)[0]
+    assert e.info["elements"] > 8 and e.info["refinements"][0] == 8
+    assert e.info["error_estimate"] <= 1e-6 and rel_error(e, reference) <= 1e-6
+    assert e.info["warnings"] == []
+    capped = fe.solve(DEFAULT, elements=8, accuracy=1e-12, max_elements=32)[0]
+    assert capped.info["elements"] == 32
+    assert len(capped.info["warnings"]) == 1 and "exceeds the target accuracy" in capped.info["warnings"][0]
+    with pytest.raises(ValueError):
+        fe.solve(DEFAULT, accuracy=0.0)
+    with pytest.raises(ValueError):
+        fe.solve(DEFAULT, mesh="adaptive")
+
+
+def test_pipette_tension_vanishes_is_infeasible():
+    """Strong shear (P_bar = 0.05, mu = 40): the family from the fluid solution ends where P_c -> -1
+    (near mu ~ 3.1 on the red cell): InfeasibleGeometry naming it, with the end mu* between a
+    converged FE equilibrium (P_c > -1) and the target; at mu = 2.0 (P_c ~ -0.56) FE agrees with shooting."""
+    with pytest.raises(InfeasibleGeometry, match=r"tension in the pipette vanishes \(Pc/Pp -> -1") as info:
+        fe.solve(dataclasses.replace(DEFAULT, mu=40.0))
+    mu_star = float(re.search(r"at mu ~ ([0-9.]+)", str(info.value)).group(1))
+    near = fe.solve(dataclasses.replace(DEFAULT, mu=3.0))[0]
+    assert -1.0 < near.internal_pressure_ratio < -0.99
+    assert 3.0 < mu_star < 3.5
+    moderate = dataclasses.replace(DEFAULT, mu=2.0)
+    e, s = fe.solve(moderate)[0], shooting.solve(moderate, tol=1e-11)[0]
+    assert rel_error(e, s) <= 1e-6 and e.internal_pressure_ratio < -0.5
+
+
+def test_pressureless_needs_enough_shear():
+    """Pressure-less (P_c = 0, volume free) on the red cell exists only above mu ~ 1.1 (as the
+    shooting solver also finds): mu = 1.2 agrees with shooting to 1e-6 (this start used to land on
+    an unsealed equilibrium and be reported as 'cannot seal'); mu = 1.0 and 0.48 are plain
+    InfeasibleGeometry (the family turns back / loses its seal), not NotConverged."""
+    p = dataclasses.replace(DEFAULT, pressureless=True)
+    ok = dataclasses.replace(p, mu=1.2)
+    assert rel_error(fe.solve(ok)[0], shooting.solve(ok, tol=1e-11)[0]) <= 1e-6
+    with pytest.raises(InfeasibleGeometry, match="pressure-less family from the fluid solution turns back"):
+        fe.solve(dataclasses.replace(p, mu=1.0))
+    with pytest.raises(InfeasibleGeometry, match="pressure-less family"):
+        fe.solve(dataclasses.replace(p, mu=0.48))

@@ -49,8 +49,16 @@ HALF_PI = 0.5 * math.pi
 HEMISPHERE_AREA = 2.0 * math.pi
 HEMISPHERE_VOLUME = 2.0 * math.pi / 3.0
 INITIAL_NODES = 41
-MAX_CONTINUATION_STEPS = 40
-DIRECT_MAX_NODES = 5000
+MAX_CONTINUATION_STEPS = 30  # solve_bvp calls per continuation (accepted and rejected steps)
+MIN_CONTINUATION_STEP = 1e-4  # a step below this fraction of the path: the continuation has stalled
+DIRECT_MAX_NODES = 5000  # mesh cap of the direct attempt and of every continuation step
+DEFAULT_TIME_LIMIT = 20.0
+STEP_MIN_NODES = 5000  # mesh cap of a continuation step: max(4 x its start mesh, this), <= max_nodes
+EARLY_TENSION_END = 0.1  # P_c + 1 below this and falling towards -1 before the target: stop there
+
+
+class _Timeout(Exception):
+    """The wall-clock deadline passed inside a solve_bvp call (raised from the right-hand side)."""
 
 
 def _region_rhs(x, y, pressure_jump, mu, ref, use_u):
@@ -70,8 +78,9 @@ def _region_rhs(x, y, pressure_jump, mu, ref, use_u):
 class _System:
     """The stacked BVP for one problem, cap model and parameter set."""
 
-    def __init__(self, problem: Problem, cap: str, mu: float, fixed_pressure):
+    def __init__(self, problem: Problem, cap: str, mu: float, fixed_pressure, deadline: float = math.inf):
         self.problem = problem
+        self.deadline = deadline
         self.cap = cap
         self.mu = mu
         self.fixed_pressure = fixed_pressure
@@ -96,6 +105,9 @@ class _System:
         return np.array(p + [a_t])
 
     def rhs(self, t, y, p):
+        # one solve_bvp call on a growing mesh can take minutes: check the clock where it works
+        if time.monotonic() > self.deadline:
+            raise _Timeout()
         p_c, _, a_cap, a_t = self.unpack(p)
         a_rim = self.problem.rim_area
         free_rows = slice(6, 12) if self.cap == "free" else slice(0, 6)
@@ -154,36 +166,66 @@ def _fluid_guess(system: _System, fluid_eq: Equilibrium, nodes: int):
 
 def _run(system, mesh, y, p, tol, max_nodes, deadline):
     if time.monotonic() > deadline:
-        raise NotConverged("bvp: time limit reached")
+        raise _Timeout()
     with np.errstate(all="ignore"):
         sol = solve_bvp(system.rhs, system.bc, mesh, y, p=p, tol=tol, bc_tol=tol / 10.0, max_nodes=max_nodes)
     ok = sol.status == 0 and np.all(np.isfinite(sol.y)) and np.all(np.isfinite(sol.p))
     return sol, ok
 
 
-def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, history, first_step=1.0):
-    """Move a parameter from its start value (s = 0) to the target (s = 1) by halving steps.
+def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, history, first_step=1.0, trace=None,
+              stop=None):
+    """Move a parameter from its start value (s = 0) to the target (s = 1) by adaptive steps.
 
-    ``setter(s)`` sets the parameter of ``system``; each step starts from the last solution.
+    ``setter(s)`` sets the parameter of ``system``; each step starts from the last solution with
+    the parameters extrapolated along the secant of the last two. The step is halved on failure
+    and doubled on success; at most ``MAX_CONTINUATION_STEPS`` solve_bvp calls, and a step below
+    ``MIN_CONTINUATION_STEP`` means the continuation has stalled (NotConverged). Every solution
+    found is appended to ``trace`` as ``(s, P_c, Lcyl)`` (the start included); ``stop(trace)``,
+    called after each accepted step, may return the message of an InfeasibleGeometry that ends
+    the path there (the family has visibly reached the end of the model).
     """
     s_done, step, sol = 0.0, first_step, sol_start
+    previous = None  # (s, p) of the solution before the last one: the secant predictor
+    if trace is not None:
+        trace.append((0.0, *_pressure_and_cylinder(system, sol.p)))
+    trial_message = "no step tried"
     for _ in range(MAX_CONTINUATION_STEPS):
         s_new = min(1.0, s_done + step)
         setter(s_new)
-        trial, ok = _run(system, sol.x, sol.sol(sol.x), sol.p, tol, max_nodes, deadline)
+        p_guess = sol.p
+        if previous is not None:
+            p_guess = sol.p + (sol.p - previous[1]) * (s_new - s_done) / (s_done - previous[0])
+        # a step that needs the mesh refined more than 4 times over is too long: fail it cheaply
+        nodes = min(max_nodes, max(4 * sol.x.size, STEP_MIN_NODES))
+        trial, ok = _run(system, sol.x, sol.sol(sol.x), p_guess, tol, nodes, deadline)
+        trial_message = trial.message
         history.append(float(np.max(trial.rms_residuals)) if trial.rms_residuals.size else math.nan)
         if ok:
+            previous = (s_done, sol.p)
             s_done, sol = s_new, trial
+            if trace is not None:
+                trace.append((s_done, *_pressure_and_cylinder(system, sol.p)))
+                message = stop(trace) if stop is not None and s_done < 1.0 else None
+                if message is not None:
+                    raise InfeasibleGeometry(message)
             if s_done >= 1.0:
                 return sol
             step *= 2.0
         else:
-            step *= 0.5
-    raise NotConverged(f"bvp: continuation stalled at {s_done:.4g} of the parameter path ({trial.message})", history)
+            step = 0.5 * (s_new - s_done)  # the step actually tried (it may have been cut at s = 1)
+            if step < MIN_CONTINUATION_STEP:
+                break
+    raise NotConverged(f"bvp: continuation stalled at {s_done:.4g} of the parameter path ({trial_message})", history)
+
+
+def _pressure_and_cylinder(system, p):
+    p_c, _, a_cap, a_t = system.unpack(p)
+    return float(p_c), float((a_t - a_cap) / (2.0 * math.pi))
 
 
 def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: int = 20000,
-          time_limit: float = 300.0, profile_points: int = 201) -> list[Equilibrium]:
+          time_limit: float = DEFAULT_TIME_LIMIT, profile_points: int = 201) -> list[Equilibrium]:
     """Equilibria of ``problem`` by collocation (``scipy.integrate.solve_bvp``).
 
     Parameters
@@ -222,10 +264,12 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
         raise InfeasibleGeometry("no equilibrium: the pressure-less state (Pc = 0) needs a shear modulus mu > 0")
     fluid = replace(problem, mu=0.0, pressureless=False, reference=problem.reference)
     starts = cmc.solve(fluid)  # InfeasibleGeometry propagates: no fluid start
-    equilibria, failures = [], []
+    equilibria, failures, infeasible = [], [], []
     for branch, fluid_eq in enumerate(starts):
         history: list[float] = []
-        system = _System(problem, cap, problem.mu, None)
+        trace: list = []  # (s, P_c, Lcyl) along the shear continuation, s = mu / problem.mu
+        system = _System(problem, cap, problem.mu, None, deadline)
+        stage = "direct"
         try:
             mesh, y, p = _fluid_guess(system, fluid_eq, INITIAL_NODES)
             # the direct attempt may fail by mesh growth: cap it so that failing is cheap
@@ -233,15 +277,23 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
             calls = 1
             if not ok:
                 system.mu = 0.0
-                sol, ok = _run(system, mesh, y, p, tol, max_nodes, deadline)
+                sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
                 if not ok:
                     raise NotConverged(f"bvp: no convergence even at mu = 0 ({sol.message})", history)
 
                 def set_mu(s):
                     system.mu = s * problem.mu
 
-                sol = _continue(system, set_mu, sol, tol, max_nodes, deadline, history, first_step=0.5)
+                def physical_end(path):
+                    # stop where the family visibly ends: the seal lost, or P_c + 1 < 0.1 and falling to -1
+                    return shooting.path_verdict([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in path],
+                                                 problem.mu, "mu", tension_end=EARLY_TENSION_END)
+
+                stage = "shear"
+                sol = _continue(system, set_mu, sol, tol, max_nodes, deadline, history,
+                                first_step=0.5, trace=trace, stop=physical_end)
             if problem.pressureless:
+                stage = "pressure"
                 p_c, pole_tension, a_cap, a_t = system.unpack(sol.p)
                 start_pressure = p_c
                 system.fixed_pressure = p_c
@@ -252,8 +304,23 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
 
                 sol = _continue(system, set_pressure, sol, tol, max_nodes, deadline, history)
             calls += len(history)
-        except NotConverged as exc:
-            failures.append(exc)
+        except InfeasibleGeometry as exc:
+            infeasible.append(f"{exc} [family from fluid branch {branch}]")
+            continue
+        except (NotConverged, _Timeout) as exc:
+            # the physics of the path followed so far (the same verdict as the shooting solver's)
+            physics = shooting.path_verdict([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in trace], problem.mu, "mu") \
+                if stage == "shear" else None
+            if physics is not None:
+                infeasible.append(f"{physics} [family from fluid branch {branch}]")
+            elif isinstance(exc, _Timeout):
+                failures.append(NotConverged(
+                    f"bvp: time limit of {time_limit:g} s reached ({stage} stage, family from fluid branch {branch}"
+                    + (f", followed to mu = {trace[-1][0] * problem.mu:.4g}" if trace else "") + ")", history))
+            else:
+                failures.append(exc)
+            if time.monotonic() > deadline:
+                break
             continue
         x = system.unpack(sol.p)
         shooting._check_feasible(problem, x)
@@ -263,6 +330,8 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
             iterations=calls, residual=float(np.max(sol.rms_residuals)), tolerance=tol, nodes=int(sol.x.size),
             history=history, cap_model=cap, branch=branch), profile_points))
     if not equilibria:
+        if infeasible:
+            raise InfeasibleGeometry("; ".join(infeasible))
         raise NotConverged(str(failures[0]), failures[0].history)
     equilibria.sort(key=lambda e: e.free_area)
     return equilibria

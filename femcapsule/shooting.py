@@ -380,9 +380,10 @@ class Shooter:
 
         Forward differences (step ``sqrt(rtol)``) by default; ``central=True`` uses central
         differences with step ``rtol**(1/3)`` (twice the integrations, error ``~rtol**(2/3)``
-        instead of ``~sqrt(rtol)``), which :meth:`newton` switches to when its convergence is
-        only linear -- near the end of the model (P_c -> -1) the shooting problem is
-        ill-conditioned (cond ~ 1e6) and forward differences are not accurate enough for it.
+        instead of ``~sqrt(rtol)``). :meth:`newton` uses forward differences: near the end of
+        the model (P_c -> -1) the shooting problem is ill-conditioned (cond ~ 1e6) and Newton
+        converges only linearly with either; at thin necks the larger central step loses a
+        branch (tested: Dc = 0.05 Rp).
         Each call is one Newton iteration and spends one unit of ``iterations_left``.
         """
         self.iterations_left -= 1
@@ -431,7 +432,7 @@ class Shooter:
             raise NotConverged(f"shooting: the initial guess cannot be integrated ({exc})", history) from None
         norm = float(np.max(np.abs(f)))
         history.append(norm)
-        central = False
+        central = False  # forward differences: central ones did not help the ill-conditioned end (P_c -> -1)
         for iteration in range(max_iterations + 1):
             if norm <= tol:
                 return x, norm, iteration
@@ -459,8 +460,6 @@ class Shooter:
                     raise NotConverged(
                         f"shooting: Newton line search failed at residual {norm:.3e} after {iteration} iterations",
                         history)
-            # a full step that gains less than a factor 10: the Jacobian is not accurate enough
-            central = central or (damping == 1.0 and norm_trial > 0.1 * norm)
             x, f, ends, norm = trial, f_trial, ends_trial, norm_trial
             history.append(norm)
         raise NotConverged(
@@ -618,7 +617,8 @@ def _continue(shooter: Shooter, x_start, path, tol, max_iterations, history, max
 TENSION_END = 0.25  # P_c + 1 below this (Pc/Pp < -0.75) on a failing path: the tension is vanishing
 
 
-def path_verdict(points, target: float, name: str = "mu", unit: str = "", scale: float = 1.0) -> str | None:
+def path_verdict(points, target: float, name: str = "mu", unit: str = "", scale: float = 1.0,
+                 tension_end: float = TENSION_END) -> str | None:
     """Why a family followed by continuation ends before ``target``, if the physics says so.
 
     Shared by the shooting and collocation solvers, which both follow a family of solutions from
@@ -633,6 +633,8 @@ def path_verdict(points, target: float, name: str = "mu", unit: str = "", scale:
         The value the path was meant to reach.
     name, unit, scale : str, str, float
         How to print the parameter: ``value * scale`` followed by ``unit``.
+    tension_end : float
+        ``P_c + 1`` below which a falling pressure is read as the vanishing tension.
 
     Returns
     -------
@@ -642,11 +644,15 @@ def path_verdict(points, target: float, name: str = "mu", unit: str = "", scale:
 
         * the seal is lost: ``Lcyl`` changes sign from >= 0 to < 0 on the path (at the value
           interpolated linearly to ``Lcyl = 0``) -- the sealed family ends there ("cannot seal");
-        * the tension in the pipette vanishes: the last solution has ``P_c + 1 < TENSION_END``
+        * the tension in the pipette vanishes: the last solution has ``P_c + 1 < tension_end``
           with ``P_c`` falling along the path, and the secant through the last two solutions
           reaches ``P_c = -1`` before the target (physics.md: ``Pc <= -Pp`` is the hard end of
-          the model). The extrapolated value is an estimate ("~"): on the red cell it is 2.7
-          where the finite-element solution reaches P_c = -0.98 at mu = 2.8.
+          the model). ``P_c + 1`` falls to 0 tangentially (like ``(mu_end - mu)**2``), so the
+          secant of ``sqrt(P_c + 1)`` is extrapolated; the result is an estimate ("~"). On the
+          default red cell the shooting path stops at mu = 2.34 (P_c = -0.83: the cap problem
+          gets ill-conditioned, cond ~ 1e6, as its tension vanishes) and estimates mu ~ 2.9;
+          the finite-element solution has P_c = -0.982 at mu = 2.8, -0.998 at 3.0, -0.99989 at
+          3.1 and P_c + 1 < 1e-5 beyond 3.15 (a model with no tension left in the pipette).
     """
     pts = [(float(v), float(p), float(l)) for v, p, l in points]
     if not pts:
@@ -663,9 +669,11 @@ def path_verdict(points, target: float, name: str = "mu", unit: str = "", scale:
                     f"length Lcyl shrinks to 0 along the family) before the target {name} = {target * scale:.4g}{unit}")
     if len(pts) >= 2:
         (v0, p0, _), (v1, p1, _) = pts[-2], pts[-1]
-        falling = (p1 - p0) * sign * (v1 - v0) * sign < 0.0 and sign * (v1 - v0) > 0.0
-        if p1 + 1.0 < TENSION_END and falling:
-            v_end = v1 + (-1.0 - p1) * (v1 - v0) / (p1 - p0)
+        falling = p1 < p0 and sign * (v1 - v0) > 0.0
+        if p1 + 1.0 < tension_end and falling:
+            # P_c + 1 falls to 0 tangentially, like (mu_end - mu)**2: extrapolate sqrt(P_c + 1) linearly
+            w0, w1 = math.sqrt(max(p0 + 1.0, 0.0)), math.sqrt(max(p1 + 1.0, 0.0))
+            v_end = v1 + w1 * (v1 - v0) / (w0 - w1)
             if sign * (target - v_end) > 0.0:
                 return (f"no equilibrium: the tension in the pipette vanishes (Pc/Pp -> -1) at {show(v_end)} before "
                         f"the target {name} = {target * scale:.4g}{unit} (the family was followed to "
@@ -821,6 +829,17 @@ def _from_fluid_starts(problem: Problem, shooter: Shooter, tol, max_iterations):
         x = np.array([eq.internal_pressure_ratio, eq.internal_pressure_ratio + 1.0, HEMISPHERE_AREA, eq.wall_exit])
         its = steps = 0
         shooter.iterations_left = max_iterations
+        name = "shear"
+
+        def verdict():
+            # the physics of a path that could not be followed to its end (None: numerical failure)
+            if name == "shear" and shooter.params.fixed_pressure is None:
+                return path_verdict(_trace_points(shooter.trace, lambda t: t * mu), mu, "mu")
+            if name == "volume" and shooter.params.fixed_pressure is None:
+                return path_verdict(_trace_points(shooter.trace, lambda t: fluid_volume + t * (volume - fluid_volume)),
+                                    volume, "V", " um^3", rp3)
+            return None
+
         try:
             stages = [("shear", lambda t: _Parameters(t * mu, fluid_volume, None))]
             if volume != fluid_volume:
@@ -836,10 +855,17 @@ def _from_fluid_starts(problem: Problem, shooter: Shooter, tol, max_iterations):
             results.append((x, norm, its, steps, history, branch))
         except _Unreachable as exc:
             params = shooter.params
-            if name == "shear" and not problem.pressureless:
+            physics = verdict()
+            if physics is not None:
+                infeasible.append(f"{physics} [family from fluid branch {branch}]")
+            elif name == "shear" and not problem.pressureless and not exc.asymptote:
+                # a genuine fold in mu with the capsule sealed: the family has no solution beyond it
+                infeasible.append(
+                    f"no equilibrium on this family beyond mu ~ {exc.fold_t * mu:.4g} (the family from fluid "
+                    f"branch {branch} turns back there, before the target mu = {mu:.4g})")
+            elif name == "shear" and not problem.pressureless:
                 failures.append(NotConverged(
-                    f"shooting: the family from fluid branch {branch} "
-                    f"{'runs off near' if exc.asymptote else 'turns back at'} mu = {exc.fold_t * mu:.6g} "
+                    f"shooting: the family from fluid branch {branch} runs off near mu = {exc.fold_t * mu:.6g} "
                     f"before reaching mu = {mu:.6g}", history))
             elif problem.pressureless and (name != "shear" or params.fixed_pressure is not None):
                 infeasible.append(
@@ -851,10 +877,14 @@ def _from_fluid_starts(problem: Problem, shooter: Shooter, tol, max_iterations):
                     f"from fluid branch {branch} {'approaches' if exc.asymptote else 'turns back at'} "
                     f"{(fluid_volume + exc.fold_t * (volume - fluid_volume)) * rp3:.4f} um^3"
                     f"{', Pc/Pp -> infinity' if exc.asymptote else ''})")
-        except NotConverged as exc:
-            failures.append(exc)
-        except _BudgetExhausted:
-            failures.append(NotConverged(_budget_message(max_iterations, history), history))
+        except (NotConverged, _BudgetExhausted) as exc:
+            physics = verdict()
+            if physics is not None:
+                infeasible.append(f"{physics} [family from fluid branch {branch}]")
+            elif isinstance(exc, NotConverged):
+                failures.append(exc)
+            else:
+                failures.append(NotConverged(_budget_message(max_iterations, history), history))
     if not results:
         if infeasible:
             raise InfeasibleGeometry("; ".join(infeasible))

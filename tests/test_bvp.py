@@ -3,6 +3,7 @@ solver, which integrates the same equations with a different method (Runge-Kutta
 and Newton on the end conditions vs. 4th-order collocation on an adaptive mesh)."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -79,3 +80,32 @@ def test_infeasible():
 def test_not_converged_with_too_small_a_mesh():
     with pytest.raises(NotConverged, match="bvp"):
         bvp.solve(Problem(mu=RED_CELL_MU, **RED_CELL), max_nodes=45)
+
+
+# ---- where a family ends: the same physics as the shooting solver reports ----------------------
+def test_default_time_limit_is_short():
+    """The stability contract: fail within ~20 s by default, never hang."""
+    import inspect
+
+    assert inspect.signature(bvp.solve).parameters["time_limit"].default <= 20.0
+
+
+def test_tension_vanishes_before_strong_shear():
+    """mu = 40 (P_bar = 0.05): P_c -> -1 at mu ~ 3, as in shooting (estimate 2.92 from mu = 2.34)
+    and FE (P_c = -0.982 at mu = 2.8, P_c + 1 < 1e-5 beyond 3.15); achieved 2.94 from mu = 2.5."""
+    with pytest.raises(InfeasibleGeometry, match=r"tension in the pipette vanishes") as info:
+        bvp.solve(Problem(mu=40.0, **RED_CELL), tol=1e-6)
+    end = float(re.search(r"at mu ~ ([0-9.]+)", str(info.value)).group(1))
+    assert 2.6 < end < 3.3
+
+
+def test_lost_seal_is_cannot_seal():
+    """Volume 0.1 % above the fluid minimum: the seal is lost at mu ~ 0.40 (shooting: 0.4009)."""
+    _, lo, hi = cmc.feasible_volume_ranges(Problem(mu=0.0, **RED_CELL))[0]
+    problem = Problem(mu=RED_CELL_MU, **dict(RED_CELL, volume=lo + 0.001 * (hi - lo)))
+    with pytest.raises(InfeasibleGeometry, match="cannot seal") as info:
+        bvp.solve(problem, tol=1e-6)
+    end = float(re.search(r"beyond mu ~ ([0-9.]+)", str(info.value)).group(1))
+    with pytest.raises(InfeasibleGeometry, match="cannot seal") as reference:
+        shooting.solve(problem)
+    assert end == pytest.approx(float(re.search(r"beyond mu ~ ([0-9.]+)", str(reference.value)).group(1)), abs=0.02)

@@ -7,6 +7,7 @@ agreement with the collocation solver is tested in test_bvp.py.
 """
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -217,3 +218,57 @@ def test_one_iteration_is_not_enough():
 def test_bad_cap_model():
     with pytest.raises(ValueError, match="cap"):
         shooting.solve(Problem(mu=0.0, **RED_CELL), cap="cone")
+
+
+# ---- where a family ends (the stability matrix's hard cases) ------------------------------------
+def lowest_branch_volume(where, **changes):
+    """A volume at fraction ``where`` of the fluid-feasible range of the lowest branch."""
+    _, lo, hi = cmc.feasible_volume_ranges(Problem(mu=0.0, **dict(RED_CELL, **changes)))[0]
+    return lo + where * (hi - lo)
+
+
+def test_tension_vanishes_before_strong_shear():
+    """mu = 40 (P_bar = 0.05): P_c falls to -1 along the family at mu ~ 3 (physics.md: the hard
+    end of the model). Independent check: the FE solution (P2, 64 elements) has P_c = -0.982 at
+    mu = 2.8 and P_c + 1 < 1e-5 beyond mu = 3.15; the estimate must lie in [2.6, 3.3]."""
+    with pytest.raises(InfeasibleGeometry, match=r"tension in the pipette vanishes \(Pc/Pp -> -1\)") as info:
+        shooting.solve(Problem(mu=40.0, **RED_CELL))
+    end = float(re.search(r"at mu ~ ([0-9.]+)", str(info.value)).group(1))
+    assert 2.6 < end < 3.3
+
+
+def test_lost_seal_is_cannot_seal():
+    """Volume 0.1 % above the fluid minimum: Lcyl shrinks to 0 at mu ~ 0.40 < 0.48 (the fold at
+    mu = 0.44 lies on the unsealed part, Lcyl < 0). Independent check: the sealed solution at
+    mu = 0.3 exists with 0 < Lcyl, and at mu = 0.42 the Newton solution has Lcyl < 0."""
+    volume = lowest_branch_volume(0.001)
+    with pytest.raises(InfeasibleGeometry, match="cannot seal") as info:
+        shooting.solve(Problem(mu=RED_CELL_MU, **dict(RED_CELL, volume=volume)))
+    end = float(re.search(r"beyond mu ~ ([0-9.]+)", str(info.value)).group(1))
+    assert 0.3 < end < 0.42
+    assert shooting.solve(Problem(mu=0.3, **dict(RED_CELL, volume=volume)))[0].cylinder_length > 0
+    with pytest.raises(InfeasibleGeometry, match="cannot seal"):
+        shooting.solve(Problem(mu=0.42, **dict(RED_CELL, volume=volume)))
+
+
+@pytest.mark.parametrize("rc, where", [(0.025, 0.5), (0.05, 0.9)])
+def test_thin_neck_fluid_matches_cmc(rc, where):
+    """Thin necks (Dc = 0.05 Rp and 0.1 Rp) at mu = 0: every equilibrium matches cmc (achieved
+    <= 1.4e-10 relative; residual <= 1e-10 at the exact solution)."""
+    problem = Problem(mu=0.0, **dict(RED_CELL, contact_radius=rc, volume=lowest_branch_volume(where, contact_radius=rc)))
+    exact, found = cmc.solve(problem), shooting.solve(problem)
+    assert len(found) == len(exact)
+    for eq, ref in zip(found, exact):
+        np.testing.assert_allclose(scalars(eq), scalars(ref), rtol=1e-9)
+
+
+def test_path_verdict():
+    """The reading of a failed path, on synthetic paths with known ends."""
+    # Lcyl from 0.2 to -0.1 between mu = 0.2 and 0.4: the seal is lost at mu = 0.2 + 0.2 * 2/3
+    msg = shooting.path_verdict([(0.0, 1.6, 0.3), (0.2, 1.4, 0.2), (0.4, 1.0, -0.1)], 0.48)
+    assert "cannot seal" in msg and "mu ~ 0.3333" in msg
+    # P_c + 1 = (3 - mu)**2 / 4: sqrt(P_c + 1) is linear and vanishes at mu = 3 exactly
+    pts = [(mu, (3 - mu) ** 2 / 4 - 1, 1.0) for mu in (2.0, 2.2)]
+    assert "vanishes (Pc/Pp -> -1) at mu ~ 3 " in shooting.path_verdict(pts, 40.0)
+    assert shooting.path_verdict(pts, 2.9) is None  # the target lies before the end: no verdict
+    assert shooting.path_verdict([(0.0, 2.0, 1.0), (0.1, 1.9, 1.0)], 1.0) is None  # far from the end

@@ -1006,13 +1006,13 @@ def build_equilibrium(system: System, state: State, ev, info: dict, cylinder_poi
 # driver: direct Newton, continuation in mu and in P_c
 # ---------------------------------------------------------------------------------------------
 def _continue(system: System, state: State, set_parameter, *, tol, max_iterations, history, describe,
-              first_step=0.25, min_step=1.0 / 256):
+              first_step=0.25, min_step=1.0 / 256, max_step=1.0):
     """Follow the solution along a path t in [0, 1] (state valid at t = 0) with adaptive steps.
 
     ``set_parameter(system, t)`` puts the path point into the system, ``describe(t)`` names it in
     the history. Each step starts Newton from a secant predictor (linear extrapolation of the last
-    two converged points); a failed step is halved, a converged one lets the next step double.
-    Raises NotConverged when the step falls below ``min_step``.
+    two converged points); a failed step is halved, a converged one lets the next step double (up
+    to ``max_step``). Raises NotConverged when the step falls below ``min_step``.
     """
     t, dt = 0.0, first_step
     prev = None  # (t, u, sc) of the previous converged point
@@ -1052,7 +1052,7 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
         path_pc.append(state.pc)
         if system.pc_fixed is None and state.pc <= -1.0:
             _raise_if_tension_vanishes(system, path_mu, path_pc, describe(t), final=True)
-        dt = min(2.0 * dt, 1.0)
+        dt = min(2.0 * dt, max_step)
     return state, ev
 
 
@@ -1281,15 +1281,39 @@ def _total_volume(system: System, state: State) -> float:
 
 def _reach_mu(system: System, start: State, start_mu: float, target_mu: float, *, tol, max_iterations,
               stage_iterations, history, direct):
-    """Volume-constrained (or fixed-P_c, as the system is set) solution at target_mu from start."""
+    """Volume-constrained (or fixed-P_c, as the system is set) solution at target_mu from start.
+
+    The reported equilibrium is the one *continued* from ``start`` (physics.md: the family from the
+    fluid solution). A Newton jump straight to target_mu from start can land on another family
+    (e.g. contact diameter ~ 2 Rp at mu = 0.48: P_c = 1.51 instead of the continued 0.78), so with
+    ``direct`` the path is followed cheaply on a coarse mesh (:func:`_coarse_continuation`) and its
+    end state, interpolated, starts the Newton solve on ``system``'s mesh; the result is accepted if
+    it agrees with the coarse end within the coarse mesh's error (:func:`_same_family`). Otherwise
+    (or when the coarse path fails) the path is followed on ``system``'s mesh itself.
+    """
     pc_fixed = system.pc_fixed
     system.mu = target_mu
-    if direct or target_mu == start_mu:
+    if target_mu == start_mu:
         try:
             return newton(system, start, tol=tol, max_iterations=max_iterations, history=history,
                           stage=f"mu={target_mu:.6g}")[:2]
         except NotConverged:
             pass
+    elif direct and system.disc.elements > COARSE_ELEMENTS:
+        coarse = _coarse_continuation(system, start, start_mu, target_mu, tol=tol,
+                                      stage_iterations=stage_iterations, history=history)
+        system.mu, system.pc_fixed = target_mu, pc_fixed
+        if coarse is not None:
+            coarse_system, coarse_state = coarse
+            guess = _transfer(coarse_system, coarse_state, system)
+            try:
+                state, ev, _ = newton(system, guess, tol=tol, max_iterations=max_iterations, history=history,
+                                      stage=f"mu={target_mu:.6g}")
+                if _same_family(state, coarse_state, system.problem):
+                    return state, ev
+                history[-1]["note"] = "left the coarse continuation's family: continuing on this mesh"
+            except NotConverged:
+                pass
     system.mu = start_mu
     state, _, _ = newton(system, start, tol=tol, max_iterations=max_iterations, history=history,
                          stage=f"mu={start_mu:.6g}")
@@ -1303,6 +1327,53 @@ def _reach_mu(system: System, start: State, start_mu: float, target_mu: float, *
     min_step = min(1.0 / 256, 0.02 / max(abs(target_mu - start_mu), 1e-300))
     return _continue(system, state, set_mu, tol=tol, max_iterations=stage_iterations, history=history,
                      describe=lambda t: f"mu={start_mu + t * (target_mu - start_mu):.6g}", min_step=min_step)
+
+
+# the coarse mesh of the family-following continuation (P2, elements per region) and its largest
+# step in mu (absolute): small enough that the secant predictor stays on the family
+COARSE_ELEMENTS = 8
+COARSE_MAX_DMU = 0.125
+# relative agreement of a fine solution with the coarse continuation's end (the coarse P2/8 error
+# is ~1e-4 on the red cell; distinct families differ by O(0.1 - 1))
+FAMILY_RTOL = 1e-2
+
+
+def _coarse_continuation(system: System, start: State, start_mu: float, target_mu: float, *, tol,
+                         stage_iterations, history):
+    """Continue ``start`` (valid at start_mu) to target_mu on the P2 mesh of COARSE_ELEMENTS
+    elements (same maps, P_c mode and volume target as ``system``), steps <= COARSE_MAX_DMU.
+
+    Returns (coarse_system, coarse_state) or None when the coarse path fails (NotConverged or
+    InfeasibleGeometry: on so coarse a mesh neither is a verdict; the caller continues on its own
+    mesh). Costs a few ms (each Newton iteration on 2 x 51 unknowns is ~0.1 ms)."""
+    coarse = _clone_system(system, discretization(2, COARSE_ELEMENTS))
+    coarse.pc_fixed = system.pc_fixed
+    pc_fixed = system.pc_fixed
+    span = target_mu - start_mu
+    first = min(0.25, COARSE_MAX_DMU / abs(span))
+    try:
+        coarse.mu = start_mu
+        state, _, _ = newton(coarse, _transfer(system, start, coarse), tol=max(tol, 1e-10),
+                             max_iterations=stage_iterations, history=history,
+                             stage=f"coarse P2/{COARSE_ELEMENTS}, mu={start_mu:.6g}")
+
+        def set_mu(sys_, t):
+            sys_.mu, sys_.pc_fixed = start_mu + t * span, pc_fixed
+
+        state = _continue(coarse, state, set_mu, tol=max(tol, 1e-10), max_iterations=stage_iterations,
+                          history=history, describe=lambda t: f"coarse P2/{COARSE_ELEMENTS}, mu={start_mu + t * span:.6g}",
+                          first_step=first, min_step=first / 16, max_step=first)[0]
+    except (NotConverged, InfeasibleGeometry):
+        return None
+    return coarse, state
+
+
+def _same_family(state: State, coarse_state: State, problem: Problem) -> bool:
+    """Does the fine solution ``state`` continue the coarse one (P_c, a_cap, a_t within FAMILY_RTOL)?"""
+    scale = max(float(problem.area), 1.0)
+    return (abs(state.pc - coarse_state.pc) <= FAMILY_RTOL * (1.0 + abs(coarse_state.pc))
+            and abs(state.a_t - coarse_state.a_t) <= FAMILY_RTOL * scale
+            and abs(state.a_cap - coarse_state.a_cap) <= FAMILY_RTOL * scale)
 
 
 def _fluid_starts(problem: Problem) -> list[Equilibrium]:

@@ -185,20 +185,7 @@ class Scene:
     @classmethod
     def from_toml(cls, path) -> "Scene":
         """Read and validate a TOML scene file."""
-        import tomllib
-
-        path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise SceneError(f"scene file {str(path)!r} does not exist", "scene") from None
-        except OSError as exc:
-            raise SceneError(f"cannot read scene file {str(path)!r}: {exc.strerror}", "scene") from None
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise SceneError(f"scene file {path.name}: invalid TOML: {exc}", "scene") from None
-        return cls.from_dict(data, source=str(path))
+        return cls.from_dict(read_toml(path, "scene"), source=str(path))
 
     @classmethod
     def default(cls) -> "Scene":
@@ -387,6 +374,24 @@ class Scene:
             ),
             "solver": dataclasses.asdict(self.solver),
         }
+
+
+def read_toml(path, what: str) -> dict:
+    """Parse the TOML file ``path``; a missing, unreadable or malformed file is a SceneError
+    naming ``what`` ("scene", "sweep")."""
+    import tomllib
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SceneError(f"{what} file {str(path)!r} does not exist", what) from None
+    except OSError as exc:
+        raise SceneError(f"cannot read {what} file {str(path)!r}: {exc.strerror}", what) from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"{what} file {path.name}: invalid TOML: {exc}", what) from None
 
 
 def _finite(name, value):

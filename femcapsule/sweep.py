@@ -213,20 +213,10 @@ class SweepSpec:
 
 def load_sweep(path) -> SweepSpec:
     """Read and validate a sweep file (format: module docstring); raises SceneError naming the key."""
-    import tomllib
+    from .scene import read_toml
 
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SceneError(f"sweep file {str(path)!r} does not exist", "sweep") from None
-    except OSError as exc:
-        raise SceneError(f"cannot read sweep file {str(path)!r}: {exc.strerror}", "sweep") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SceneError(f"sweep file {path.name}: invalid TOML: {exc}", "sweep") from None
-    return SweepSpec.from_dict(data, base_dir=path.parent, source=str(path))
+    return SweepSpec.from_dict(read_toml(path, "sweep"), base_dir=path.parent, source=str(path))
 
 
 def point_id(scene: Scene) -> str:

@@ -141,3 +141,22 @@ def test_pressureless_needs_enough_shear():
         fe.solve(dataclasses.replace(p, mu=1.0))
     with pytest.raises(InfeasibleGeometry, match="pressure-less family"):
         fe.solve(dataclasses.replace(p, mu=0.48))
+
+
+def test_direct_start_stays_on_the_family_from_the_fluid_solution():
+    """Contact diameter 0.999 * 2 Rp at mu = 0.48 (stability matrix case 'Dc=1.998Rp'): a Newton
+    jump from the fluid solution (P_c = 1.004) straight to mu = 0.48 lands on another family
+    (P_c ~ 1.51); the reported equilibrium must be the one continued in mu (P_c ~ 0.78), as found
+    by the independent shooting solver (tol 1e-11): agreement <= 1e-6 on P_c, L, theta_c, tau_c,
+    and the same as FE continued by hand through mu = 0.05 ... 0.4 (<= 1e-9)."""
+    base = Scene.default()
+    case = [c for c in studies.stability_cases(base) if c.name == "Dc=1.998Rp"][0]
+    problem = studies._case_scene(base, case).problem()
+    reference = shooting.solve(problem, tol=1e-11)[0]
+    e = fe.solve(problem)[0]
+    assert rel_error(e, reference) <= 1e-6
+    assert abs(e.internal_pressure_ratio - cmc.solve(dataclasses.replace(problem, mu=0.0))[0].internal_pressure_ratio) < 0.3
+    by_hand = fe.solve(dataclasses.replace(problem, mu=0.05))[0]
+    for mu in (0.1, 0.2, 0.3, 0.4, problem.mu):
+        by_hand = fe.solve(dataclasses.replace(problem, mu=mu), initial=by_hand)[0]
+    assert rel_error(e, by_hand) <= 1e-9

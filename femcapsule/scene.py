@@ -305,7 +305,8 @@ class Scene:
                 f"2 Rp = {2 * self.pipette_radius:g} um (allowed range 0 < Dc < {2 * self.pipette_radius:g} um)",
                 "contact.diameter",
             )
-        if self.contact_diameter > self.sphere_diameter:
+        # Dc = Dp written in other units can exceed Dp by a rounding error: that is still Dc = Dp
+        if self.contact_diameter > self.sphere_diameter * (1 + 1e-12):
             raise SceneError(
                 f"contact.diameter = {self.contact_diameter:g} um exceeds the sphere diameter "
                 f"{self.sphere_diameter:g} um (allowed range 0 < Dc <= Dp)",

@@ -58,11 +58,21 @@ The discrete unknowns are the nodal values of (r, theta, tau) on each region plu
 nodal unknowns, where N is the number of elements *per region*; the scalar equations are theta_cap(1)
 = pi/2, r_free(1) = rc and the volume. Newton's method with the exact Jacobian solves the system;
 each step is a bordered solve: the sparse field block A (block-diagonal, factorised once with
-``scipy.sparse.linalg.splu``) and a Schur complement for the scalars. The iteration starts from
-the analytic fluid solution (:mod:`femcapsule.cmc`, interpolated onto the nodes) and, when a direct
-start fails, continues in mu with adaptive steps and a secant predictor. With several fluid
-equilibria each is continued in mu (a direct jump could land on another's branch); coinciding
-results are merged. Pressure-less variant: direct (mu, P_c = 0), else the path
+``scipy.sparse.linalg.splu``) and a Schur complement for the scalars. The assembly is vectorised
+over regions, elements and quadrature points with element-independent kernels (:class:`Kernels`)
+and a cached sparsity pattern.
+
+The reported equilibrium is the family continued in mu from the fluid solution (physics.md): a
+Newton jump from the fluid shape straight to the target mu can land on another family (contact
+diameter ~ 2 Rp at mu = 0.48: P_c 1.51 instead of the continued 0.78). So the fluid solution
+(:mod:`femcapsule.cmc`, interpolated onto the nodes; cached per problem) is first continued in mu
+on a coarse P2 mesh of 8 elements (Euler-Newton: exact tangent predictor, steps <= 0.25 in mu,
+accepted only when the corrector converges in a few undamped iterations; ~1-3 ms), and the
+interpolated end state starts Newton on the requested mesh; the result is accepted if it agrees
+with the coarse end to 1e-2 (far above the coarse mesh's error, far below the distance between
+families), else -- or when the coarse path fails -- the path is followed on the requested mesh
+(adaptive steps, secant predictor). With several fluid equilibria each is continued in mu on the
+requested mesh; coinciding results are merged. Pressure-less variant: direct (mu, P_c = 0), else the path
 (t mu, (1 - t) P_c0) with the volume free, else mu at fixed volume followed by P_c -> 0.
 
 Non-spherical references (Evans-Fung disc) are evaluated through a Chebyshev proxy of r0(a)^2 of
@@ -93,7 +103,7 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
-import scipy.linalg
+import scipy.linalg.lapack
 import scipy.sparse as sp
 from scipy.interpolate import CubicSpline
 from scipy.sparse.linalg import splu
@@ -392,11 +402,12 @@ class RegionTerms:
     """Residual blocks and derivatives of one region (see :func:`region_terms`)."""
 
     res: np.ndarray          # (3, ntest): K, N, F rows (scaled by 1/h)
-    jac: list                # jac[eq][field] -> (nv, nu, N) local matrices (quadrature part)
+    blocks: np.ndarray       # (len(JACOBIAN_BLOCKS), N, nv * nu) local matrices (quadrature part), [j, i] order
     f_ends: np.ndarray       # (2, 3, N): dF/d(r, theta, tau) at the left/right vertex of each element
     d_a0: np.ndarray         # (3, ntest) d res / d a0
     d_a1: np.ndarray         # (3, ntest) d res / d a1
     d_p: np.ndarray          # (3, ntest) d res / d p
+    d_mu: np.ndarray         # (ntest,) d res_N / d mu (the residuals are affine in mu)
     volume: float
     d_volume: np.ndarray     # (3, ndof) dV / d(r, theta, tau) nodal
     d_volume_a0: float
@@ -404,112 +415,254 @@ class RegionTerms:
     min_radius: float
 
 
+# (equation, field) of the quadrature part of the local Jacobian blocks, in RegionTerms.blocks order
+# (equations K, N, F = 0, 1, 2; fields r, theta, tau = 0, 1, 2; (K, tau) is identically zero)
+JACOBIAN_BLOCKS = ((0, 0), (0, 1), (1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2))
+
+
+@dataclass(frozen=True, eq=False)
+class Kernels:
+    """Element-independent quadrature kernels of a uniform :class:`Discretization` (for speed).
+
+    On the uniform mesh every element has the same basis values at its quadrature points, so
+    each local integral sum_q w_q c(x_q) phi_i(x_q) v_j(x_q) is the product of the coefficient
+    values (N, nq) with a fixed (nq, nv nu) matrix: one BLAS call per group of coefficients instead
+    of one einsum per block. (The per-element arrays of the Discretization agree with the first
+    element's to ~1e-14 relative: round-off of the mapping.)
+
+    Attributes (nq quadrature points, nu = k + 1 trial and nv = k test functions per element)
+    ----------
+    values : (nu, 2 nq)   trial values then xi-derivatives at the points (interpolation by matmul)
+    pair_value_value, pair_grad_value, pair_value_grad : (nq, nv nu)
+        w_q phi_i v_j, w_q phi_i' v_j, w_q phi_i v_j' (reference weights w = dx / h), [j, i] order.
+    project_value, project_grad : (nq, nv)   w_q v_j and w_q v_j'.
+    volume_value : (nq, nu)   dx_q phi_i (true weights: the volume integral).
+    dx : (nq,)   true weights; ``w`` = dx / h.
+    test_index : (N nv,)   test dof of (element, j), element-major (the order of the projections).
+    trial_index : (N nu,)   trial dof of (element, i).
+    xi : (N, nq)   the quadrature points (the Discretization's array).
+    cap_map, uniform_map : ((N, nq), (N, nq))   g and g_xi of the cap map (xi^2) and the uniform map.
+    kinematic_block : (nv nu,)   sum_q w_q phi_i' v_j: the (K, r) block of the constant coefficient 1.
+    map_cache : dict   (g, g_xi) of region-map tuples (:func:`_maps_at_quadrature`).
+    """
+
+    values: np.ndarray
+    pair_value_value: np.ndarray
+    pair_grad_value: np.ndarray
+    pair_value_grad: np.ndarray
+    project_value: np.ndarray
+    project_grad: np.ndarray
+    volume_value: np.ndarray
+    dx: np.ndarray
+    w: np.ndarray
+    test_index: np.ndarray
+    trial_index: np.ndarray
+    xi: np.ndarray
+    cap_map: tuple
+    uniform_map: tuple
+    kinematic_block: np.ndarray
+    map_cache: dict
+
+
+@functools.lru_cache(maxsize=32)
+def kernels(order: int, elements: int) -> Kernels:
+    """The cached :class:`Kernels` of ``discretization(order, elements)``."""
+    disc = discretization(order, elements)
+    phi, dphi, psi, dpsi = (np.ascontiguousarray(x[:, 0, :]) for x in (disc.phi, disc.dphi, disc.psi, disc.dpsi))
+    dx = disc.dx[0].copy()
+    w = dx / disc.h
+
+    def pair(trial_basis, test_basis):
+        return np.einsum("q,iq,jq->qji", w, trial_basis, test_basis).reshape(w.size, -1)
+
+    xi = disc.xi
+    grad_value = pair(dphi, psi)
+    return Kernels(
+        values=np.concatenate([phi, dphi], axis=1), pair_value_value=pair(phi, psi), pair_grad_value=grad_value,
+        pair_value_grad=pair(phi, dpsi), project_value=(w * psi).T.copy(), project_grad=(w * dpsi).T.copy(),
+        volume_value=(dx * phi).T.copy(), dx=dx, w=w, test_index=disc.vdofs.T.ravel().copy(),
+        trial_index=disc.udofs.T.ravel().copy(), xi=xi,
+        cap_map=(xi * xi, 2.0 * xi), uniform_map=(xi, np.ones_like(xi)),
+        kinematic_block=grad_value.sum(axis=0),   # (K, r): the constant coefficient 1 of r_xi
+        map_cache={},
+    )
+
+
 def region_terms(disc: Discretization, kind: str, fields: np.ndarray, a0: float, a1: float, p: float,
                  mu: float, reference) -> RegionTerms:
     """Evaluate the weak forms (K), (N), (F) and the volume on one region, with exact derivatives.
 
     ``fields`` is (3, ndof): nodal r, theta, tau. Rows are scaled by 1/h (so residuals are
-    pointwise-sized). Vectorised over elements and quadrature points; no Python loop over cells.
+    pointwise-sized). One region of :func:`regions_terms`.
     """
-    r_n, th_n, tau_n = fields
-    ud = disc.udofs
-    loc = fields[:, ud]                                   # (3, nu, N)
-    val = np.einsum("fie,ieq->feq", loc, disc.phi)        # (3, N, nq)
-    der = np.einsum("fie,ieq->feq", loc, disc.dphi)
-    r, th, tau = val
-    rx, thx = der[0], der[1]
-    a, ax, g, gx = material_map(kind, disc.xi, a0, a1, cache=True)
-    w = disc.dx / disc.h                                  # reference weights: rows scaled by 1/h
-    min_radius = float(r.min())
-    r_safe = np.where(r > 0, r, np.nan)                   # a non-positive radius is a failed iterate
+    return regions_terms(disc, (kind,), np.asarray(fields, dtype=float)[None], (a0,), (a1,), (p,), mu, reference)[0]
+
+
+def _maps_at_quadrature(ker: Kernels, kinds: tuple):
+    """(g, g_xi), each (R, N, nq), of the region maps ``kinds`` at the quadrature points (cached
+    per tuple of map objects: the maps are fixed for a System)."""
+    key = tuple(k if isinstance(k, str) else id(k) for k in kinds)
+    entry = ker.map_cache.get(key)
+    if entry is not None and all(a is b for a, b in zip(entry[0], kinds)):
+        return entry[1], entry[2]
+    gs, gxs = [], []
+    for kind in kinds:
+        if kind == CAP_MAP:
+            g, gx = ker.cap_map
+        elif isinstance(kind, GradedMap):
+            g, gx = kind(ker.xi)
+        else:
+            g, gx = ker.uniform_map
+        gs.append(g)
+        gxs.append(gx)
+    g, gx = np.array(gs), np.array(gxs)
+    if len(ker.map_cache) > 16:
+        ker.map_cache.clear()
+    ker.map_cache[key] = (kinds, g, gx)
+    return g, gx
+
+
+def regions_terms(disc: Discretization, kinds: tuple, fields: np.ndarray, a0, a1, p, mu: float,
+                  reference) -> list:
+    """:class:`RegionTerms` of R regions at once (one numpy call per operation for all regions).
+
+    ``kinds``: R region maps (CAP_MAP, FREE_MAP or a GradedMap); ``fields``: (R, 3, ndof) nodal r,
+    theta, tau; ``a0``, ``a1``, ``p``: R numbers each (material interval and twice the pressure
+    difference). Vectorised over regions, elements and quadrature points (:class:`Kernels`); no
+    Python loop over cells. Returns a list of R RegionTerms (views into shared arrays).
+    """
+    ker = kernels(disc.order, disc.elements)
+    n_el, nq = ker.xi.shape
+    n_reg = len(kinds)
+    col = (n_reg, 1, 1)
+    a0 = np.asarray(a0, dtype=float).reshape(col)
+    span = np.asarray(a1, dtype=float).reshape(col) - a0
+    p = np.asarray(p, dtype=float).reshape(col)
+    r_n, th_n, tau_n = fields[:, 0], fields[:, 1], fields[:, 2]          # (R, ndof)
+    loc = fields[:, :, ker.trial_index].reshape(n_reg, 3, n_el, -1)     # (R, 3, N, nu)
+    both = loc @ ker.values                                             # (R, 3, N, 2 nq)
+    r, th, tau = both[:, 0, :, :nq], both[:, 1, :, :nq], both[:, 2, :, :nq]
+    rx, thx = both[:, 0, :, nq:], both[:, 1, :, nq:]
+    g, gx = _maps_at_quadrature(ker, tuple(kinds))
+    a, ax = a0 + span * g, span * gx
+    min_radius = r.min(axis=(1, 2))
+    r_safe = np.where(r > 0, r, np.nan) if min_radius.min() <= 0 else r   # a non-positive radius is a failed iterate
 
     r0sq = reference.radius_squared(a)
     dr0sq = reference.d_radius_squared(a)
-    x = r_safe * r_safe / r0sq                            # lambda_phi^2
-    d_shear, dd_dx = shear_difference_sq(x, mu)
+    inv_r0sq = 1.0 / r0sq
+    x = r_safe * r_safe * inv_r0sq                                  # lambda_phi^2
+    # the law is linear in mu: D = mu D_1(x)
+    d_unit, dd_dx_unit = shear_difference_sq(x, 1.0)
+    d_shear, dd_dx = mu * d_unit, mu * dd_dx_unit
     tphi = tau - d_shear
-    dtphi_dr = -dd_dx * 2.0 * r_safe / r0sq
-    dtphi_da = dd_dx * x * dr0sq / r0sq
     inv_r = 1.0 / r_safe
-    sx = ax * inv_r / TWO_PI
-    dsx_dr = -sx * inv_r
+    dtphi_dr = -2.0 * dd_dx * r_safe * inv_r0sq
+    dtphi_da = dd_dx * x * dr0sq * inv_r0sq
     dsx_dax = inv_r / TWO_PI
+    sx = ax * dsx_dax
+    dsx_dr = -sx * inv_r
     c, s = np.cos(th), np.sin(th)
+    s_r = s * inv_r
+    sx_s_r = sx * s_r
 
-    # (K) r_xi - s_xi cos(theta)
-    ik = rx - sx * c
-    k_r, k_rx, k_th, k_ax = -dsx_dr * c, 1.0, sx * s, -dsx_dax * c
-    # (N) tau theta_xi + s_xi ((tau - D) sin(theta)/r - p)
-    gn = tphi * s * inv_r - p
-    i_n = tau * thx + sx * gn
-    n_r = dsx_dr * gn + sx * (dtphi_dr * s * inv_r - tphi * s * inv_r * inv_r)
-    n_th, n_thx, n_tau = sx * tphi * c * inv_r, tau, thx + sx * s * inv_r
-    n_a, n_ax, n_p = sx * dtphi_da * s * inv_r, dsx_dax * gn, -sx
-    # (F) axial force at quadrature points and at the vertices
+    # (K) r_xi - s_xi cos(theta);  (N) tau theta_xi + s_xi ((tau - D) sin(theta)/r - p)
+    gn = tphi * s_r - p
+    n_ax = dsx_dax * gn
+    n_a = sx_s_r * dtphi_da
+    k_ax = -dsx_dax * c
+    # (F) axial force at quadrature points
     fq = r * tau * s - 0.5 * p * r * r
-    f_r, f_th, f_tau, f_p = tau * s - p * r, r * tau * c, r * s, -0.5 * r * r
 
-    psi, dpsi, phi, dphi = disc.psi, disc.dpsi, disc.phi, disc.dphi
-    vd = disc.vdofs
-    ntest = disc.ntest
+    # coefficients of the local matrices, written into one buffer (np.stack costs more than the math)
+    coef = np.empty((n_reg, 8, n_el, nq))
+    np.multiply(dsx_dr, -c, out=coef[:, 0])                                             # K: r
+    np.multiply(sx, s, out=coef[:, 1])                                                  # K: theta
+    coef[:, 2] = dsx_dr * gn + sx_s_r * (dtphi_dr - tphi * inv_r)                       # N: r
+    coef[:, 3] = sx * tphi * c * inv_r                                                  # N: theta
+    np.add(thx, sx_s_r, out=coef[:, 4])                                                 # N: tau
+    coef[:, 5] = tau * s - p * r                                                        # F: r
+    coef[:, 6] = r * tau * c                                                            # F: theta
+    np.multiply(r, s, out=coef[:, 7])                                                   # F: tau
+    blocks = np.empty((n_reg, len(JACOBIAN_BLOCKS), n_el, ker.pair_value_value.shape[1]))
+    np.matmul(coef[:, :5], ker.pair_value_value, out=blocks[:, :5])
+    blocks[:, 0] += ker.kinematic_block                        # the constant coefficient 1 of r_xi
+    blocks[:, 3] += tau @ ker.pair_grad_value                  # N: tau theta_xi
+    np.matmul(coef[:, 5:], ker.pair_value_grad, out=blocks[:, 5:])
+    np.negative(blocks[:, 5:], out=blocks[:, 5:])              # (F) interior: - int F v_xi
 
-    def project(integrand, basis=psi):          # sum_q w I v_j -> (nv, N)
-        return np.einsum("eq,jeq->je", w * integrand, basis)
-
-    def matrix(coef, trial_basis, test_basis=psi):   # sum_q w c phi_i v_j -> (nv, nu, N)
-        return np.einsum("eq,ieq,jeq->jie", w * coef, trial_basis, test_basis)
-
-    def full(x_):
-        return np.broadcast_to(x_, disc.xi.shape)
+    # projections onto the test functions (N, nv), element-major
+    integrands = np.empty((n_reg, 8, n_el, nq))
+    integrands[:, 0] = rx - sx * c                     # (K)
+    integrands[:, 1] = tau * thx + sx * gn             # (N)
+    k_ax_gx = k_ax * gx
+    np.negative(k_ax_gx, out=integrands[:, 2])         # d(K)/d a0, d a1
+    integrands[:, 3] = k_ax_gx
+    n_ax_gx = n_ax * gx
+    n_a_g = n_a * g
+    integrands[:, 4] = n_a - n_a_g - n_ax_gx           # d(N)/d a0, d a1
+    np.add(n_a_g, n_ax_gx, out=integrands[:, 5])
+    np.negative(sx, out=integrands[:, 6])              # d(N)/d p
+    integrands[:, 7] = integrands[:, 6] * d_unit * s_r    # d(N)/d mu
+    proj_v = integrands @ ker.project_value            # (R, 8, N, nv)
+    f_integrands = np.empty((n_reg, 2, n_el, nq))
+    f_integrands[:, 0] = fq
+    np.multiply(r, -0.5 * r, out=f_integrands[:, 1])
+    proj_g = f_integrands @ ker.project_grad           # (R, 2, N, nv)
 
     # vertex values of F (exact ends) and derivatives there
-    f_nodes = r_n * tau_n * np.sin(th_n) - 0.5 * p * r_n * r_n
-    pl, pr = disc.psi_ends[:, 0], disc.psi_ends[:, 1]      # (nv,)
-    left, right = ud[0], ud[1]
-    fe_right = f_nodes[right][None, :] * pr[:, None]
-    fe_left = f_nodes[left][None, :] * pl[:, None]
-
-    res = np.empty((3, ntest))
-    res[0, vd] = project(ik)
-    res[1, vd] = project(i_n)
-    res[2, vd] = (fe_right - fe_left) / disc.h - project(fq, dpsi)
-
-    jac = [
-        [matrix(k_r, phi) + matrix(full(k_rx), dphi), matrix(k_th, phi), None],
-        [matrix(n_r, phi), matrix(n_th, phi) + matrix(n_thx, dphi), matrix(n_tau, phi)],
-        [-matrix(f_r, phi, dpsi), -matrix(f_th, phi, dpsi), -matrix(f_tau, phi, dpsi)],
-    ]
     s_n, c_n = np.sin(th_n), np.cos(th_n)
-    fn_r = tau_n * s_n - p * r_n
-    fn_th = r_n * tau_n * c_n
-    fn_tau = r_n * s_n
-    f_ends = np.array([[fn_r[left], fn_th[left], fn_tau[left]],
-                       [fn_r[right], fn_th[right], fn_tau[right]]]) / disc.h   # (2, 3, N)
+    f_nodes = np.empty((n_reg, 2, disc.ndof))
+    f_nodes[:, 1] = -0.5 * r_n * r_n                   # dF/dp
+    f_nodes[:, 0] = r_n * tau_n * s_n + p[:, :, 0] * f_nodes[:, 1]
+    pl, pr = disc.psi_ends[:, 0], disc.psi_ends[:, 1]      # (nv,)
+    left, right = disc.udofs[0], disc.udofs[1]
+    inv_h = 1.0 / disc.h
+    # [v psi(1) - v psi(0)]_e / h  -> (R, 2, N, nv)
+    end_terms = (f_nodes[:, :, right, None] * pr - f_nodes[:, :, left, None] * pl) * inv_h
 
-    d_a0 = np.zeros((3, ntest))
-    d_a1 = np.zeros((3, ntest))
-    d_p = np.zeros((3, ntest))
-    da0, da1, dax0, dax1 = 1.0 - g, g, -gx, gx
-    d_a0[0, vd] = project(k_ax * dax0)
-    d_a1[0, vd] = project(k_ax * dax1)
-    d_a0[1, vd] = project(n_a * da0 + n_ax * dax0)
-    d_a1[1, vd] = project(n_a * da1 + n_ax * dax1)
-    d_p[1, vd] = project(n_p)
-    fn_p = -0.5 * r_n * r_n
-    d_p[2, vd] = (fn_p[right][None, :] * pr[:, None] - fn_p[left][None, :] * pl[:, None]) / disc.h \
-        - project(f_p, dpsi)
+    ntest = disc.ntest
+    ti = ker.test_index
+    res = np.empty((n_reg, 3, ntest))
+    res[:, 0, ti] = proj_v[:, 0].reshape(n_reg, -1)
+    res[:, 1, ti] = proj_v[:, 1].reshape(n_reg, -1)
+    res[:, 2, ti] = (end_terms[:, 0] - proj_g[:, 0]).reshape(n_reg, -1)
+
+    fn = np.empty((n_reg, 3, disc.ndof))
+    fn[:, 0] = tau_n * s_n - p[:, :, 0] * r_n
+    fn[:, 1] = r_n * tau_n * c_n
+    fn[:, 2] = r_n * s_n
+    f_ends = np.empty((n_reg, 2, 3, n_el))
+    f_ends[:, 0] = fn[:, :, left]
+    f_ends[:, 1] = fn[:, :, right]
+    f_ends *= inv_h
+
+    derivs = np.zeros((n_reg, 3, 3, ntest))            # d/d(a0, a1, p) of the rows K, N, F
+    derivs[:, 0, 0, ti] = proj_v[:, 2].reshape(n_reg, -1)
+    derivs[:, 1, 0, ti] = proj_v[:, 3].reshape(n_reg, -1)
+    derivs[:, 0, 1, ti] = proj_v[:, 4].reshape(n_reg, -1)
+    derivs[:, 1, 1, ti] = proj_v[:, 5].reshape(n_reg, -1)
+    derivs[:, 2, 1, ti] = proj_v[:, 6].reshape(n_reg, -1)
+    derivs[:, 2, 2, ti] = (end_terms[:, 1] - proj_g[:, 1]).reshape(n_reg, -1)
+    d_mu = np.empty((n_reg, ntest))
+    d_mu[:, ti] = proj_v[:, 7].reshape(n_reg, -1)
 
     # volume int r sin(theta) a_xi / 2 dxi (true weights dx)
-    iv = 0.5 * r * s * ax
-    volume = float(np.sum(disc.dx * iv))
-    dv_loc_r = np.einsum("eq,ieq->ie", disc.dx * 0.5 * s * ax, phi)
-    dv_loc_th = np.einsum("eq,ieq->ie", disc.dx * 0.5 * r * c * ax, phi)
-    d_volume = np.zeros((3, disc.ndof))
-    np.add.at(d_volume[0], ud, dv_loc_r)
-    np.add.at(d_volume[1], ud, dv_loc_th)
-    dv_dax = float(np.sum(disc.dx * 0.5 * r * s * gx))   # d/d(a1 - a0) of a_xi = (a1 - a0) g_xi
-    return RegionTerms(res=res, jac=jac, f_ends=f_ends, d_a0=d_a0, d_a1=d_a1, d_p=d_p, volume=volume,
-                       d_volume=d_volume, d_volume_a0=-dv_dax, d_volume_a1=dv_dax, min_radius=min_radius)
+    half_s_ax = 0.5 * s * ax
+    volume = ((r * half_s_ax) @ ker.dx).sum(axis=1)
+    dv_coef = np.empty((n_reg, 2, n_el, nq))
+    dv_coef[:, 0] = half_s_ax
+    dv_coef[:, 1] = 0.5 * r * c * ax
+    dv_loc = dv_coef @ ker.volume_value                # (R, 2, N, nu)
+    nd = disc.ndof
+    d_volume = np.zeros((n_reg, 3, nd))
+    index = (np.arange(2 * n_reg)[:, None] * nd + ker.trial_index).ravel()
+    d_volume[:, :2] = np.bincount(index, weights=dv_loc.ravel(), minlength=2 * n_reg * nd).reshape(n_reg, 2, nd)
+    dv_dax = ((0.5 * r * s * gx) @ ker.dx).sum(axis=1)   # d/d(a1 - a0) of a_xi = (a1 - a0) g_xi
+    return [RegionTerms(res=res[i], blocks=blocks[i], f_ends=f_ends[i], d_a0=derivs[i, 0], d_a1=derivs[i, 1],
+                        d_p=derivs[i, 2], d_mu=d_mu[i], volume=float(volume[i]), d_volume=d_volume[i],
+                        d_volume_a0=-float(dv_dax[i]), d_volume_a1=float(dv_dax[i]), min_radius=float(min_radius[i]))
+            for i in range(n_reg)]
 
 
 def skfem_forms(kind: str, a0: float, a1: float, p: float, mu: float, reference):
@@ -636,24 +789,23 @@ class System:
         scal = {n: i for i, n in enumerate(self.scalar_names)}
         m = len(scal)
         pc = state.pc if self.pc_fixed is None else float(self.pc_fixed)
-        terms = {}
         if "cap" in self.regions:
-            terms["cap"] = region_terms(disc, CAP_MAP, state.fields["cap"], 0.0, state.a_cap, 2.0 * (pc + 1.0),
-                                        self.mu, self.reference)
-        terms["free"] = region_terms(disc, self.free_map, state.fields["free"], state.a_t, prob.rim_area, 2.0 * pc,
-                                     self.mu, self.reference)
+            batch = regions_terms(disc, (CAP_MAP, self.free_map), np.array([state.fields["cap"], state.fields["free"]]),
+                                  (0.0, state.a_t), (state.a_cap, prob.rim_area), (2.0 * (pc + 1.0), 2.0 * pc),
+                                  self.mu, self.reference)
+        else:
+            batch = regions_terms(disc, (self.free_map,), state.fields["free"][None], (state.a_t,), (prob.rim_area,),
+                                  (2.0 * pc,), self.mu, self.reference)
+        terms = dict(zip(self.regions, batch))
         min_radius = min(t.min_radius for t in terms.values())
 
-        rf = np.zeros(self.field_size)
-        rows, cols, vals = [], [], []
+        rf = np.empty(self.field_size)
         bmat = np.zeros((self.field_size, m))
         cmat = np.zeros((m, self.field_size))
         dmat = np.zeros((m, m))
         rs = np.zeros(m)
-        vd, ud = disc.vdofs, disc.udofs
-        nv, nu = vd.shape[0], ud.shape[0]
-        row_rep = np.broadcast_to(vd[:, None, :], (nv, nu, disc.elements))
-        col_rep = np.broadcast_to(ud[None, :, :], (nv, nu, disc.elements))
+        signed_ends = np.array([-disc.psi_ends[:, 0], disc.psi_ends[:, 1]])     # (2, nv): left, right
+        vals = []
         volume = 0.0
         for ireg, name in enumerate(self.regions):
             t = terms[name]
@@ -663,43 +815,24 @@ class System:
             bc = off + 3 * nt
             if name == "cap":
                 rf[bc:bc + 3] = (f[0, disc.first], f[1, disc.first], f[0, disc.last] - 1.0)
-                bc_cols = (off + disc.first, off + nd + disc.first, off + disc.last)
                 a0_col, a1_col = None, scal.get("a_cap")
-                dp_dpc = 2.0
             else:
                 rf[bc:bc + 3] = (f[0, disc.first] - 1.0, f[1, disc.first] - HALF_PI, f[2, disc.first] - (pc + 1.0))
-                bc_cols = (off + disc.first, off + nd + disc.first, off + 2 * nd + disc.first)
                 a0_col, a1_col = scal.get("a_t"), None
-                dp_dpc = 2.0
                 if "pc" in scal:
                     bmat[bc + 2, scal["pc"]] = -1.0
             volume += t.volume
             if jacobian:
-                for eq in range(3):
-                    for fld in range(3):
-                        blk = t.jac[eq][fld]
-                        if blk is None:
-                            continue
-                        rows.append((off + eq * nt + row_rep).ravel())
-                        cols.append((off + fld * nd + col_rep).ravel())
-                        vals.append(blk.ravel())
+                vals.append(t.blocks.ravel())
                 # exact end terms of (F): d/d(vertex value) of F(right) psi(1) - F(left) psi(0)
-                pl, pr = disc.psi_ends[:, 0], disc.psi_ends[:, 1]
-                for side, sign, ends in ((1, 1.0, pr), (0, -1.0, pl)):
-                    vert = ud[side]
-                    for fld in range(3):
-                        rows.append((off + 2 * nt + vd).ravel())
-                        cols.append(np.broadcast_to(off + fld * nd + vert, vd.shape).ravel())
-                        vals.append((sign * ends[:, None] * t.f_ends[side, fld][None, :]).ravel())
-                rows.append(np.arange(bc, bc + 3))
-                cols.append(np.array(bc_cols))
+                vals.append((signed_ends[:, None, :, None] * t.f_ends[:, :, None, :]).ravel())
                 vals.append(np.ones(3))
                 if a0_col is not None:
                     bmat[off:off + 3 * nt, a0_col] = t.d_a0.ravel()
                 if a1_col is not None:
                     bmat[off:off + 3 * nt, a1_col] = t.d_a1.ravel()
                 if "pc" in scal:
-                    bmat[off:off + 3 * nt, scal["pc"]] = dp_dpc * t.d_p.ravel()
+                    bmat[off:off + 3 * nt, scal["pc"]] = 2.0 * t.d_p.ravel()   # p = 2 (P_c + 1) or 2 P_c
 
         # scalar equations
         irow = 0
@@ -727,25 +860,147 @@ class System:
         out = {"field": rf, "scalar": rs, "terms": terms, "min_radius": min_radius,
                "volume": volume}
         if jacobian:
-            out.update(A=self._assemble(rows, cols, vals), B=bmat, C=cmat, D=dmat)
+            out = _Evaluation(out)
+            out.update(A_data=self._assemble_data(np.concatenate(vals)), B=bmat, C=cmat, D=dmat, system=self)
         return out
 
-    def _assemble(self, rows, cols, vals):
-        """CSC matrix of the field block; the pattern (same every call) is sorted once and cached."""
-        n = self.field_size
+    def _layout(self):
+        """Rows and columns of the field block's entries, in the order :meth:`evaluate` lists
+        their values (per region: RegionTerms.blocks, the (F) end terms, the boundary rows)."""
+        disc = self.disc
+        nd, nt = disc.ndof, disc.ntest
+        vd, ud = disc.vdofs, disc.udofs
+        test_e = vd.T[:, :, None]          # (N, nv, 1): element-major, [j, i] within an element
+        trial_e = ud.T[:, None, :]         # (N, 1, nu)
+        rows, cols = [], []
+        for ireg, name in enumerate(self.regions):
+            off = ireg * 3 * nd
+            for eq, fld in JACOBIAN_BLOCKS:
+                r_, c_ = np.broadcast_arrays(off + eq * nt + test_e, off + fld * nd + trial_e)
+                rows.append(r_.ravel())
+                cols.append(c_.ravel())
+            for vert in (ud[0], ud[1]):                      # left, right vertex of each element
+                for fld in range(3):
+                    r_, c_ = np.broadcast_arrays(off + 2 * nt + vd, off + fld * nd + vert[None, :])
+                    rows.append(r_.ravel())
+                    cols.append(c_.ravel())
+            bc = off + 3 * nt
+            if name == "cap":
+                bc_cols = (off + disc.first, off + nd + disc.first, off + disc.last)
+            else:
+                bc_cols = (off + disc.first, off + nd + disc.first, off + 2 * nd + disc.first)
+            rows.append(np.arange(bc, bc + 3))
+            cols.append(np.array(bc_cols))
+        return np.concatenate(rows), np.concatenate(cols)
+
+    def _pattern_of(self):
         pattern = getattr(self, "_pattern", None)
         if pattern is None:
-            key = np.concatenate(cols).astype(np.int64) * n + np.concatenate(rows)
-            unique, inverse = np.unique(key, return_inverse=True)
-            indptr = np.searchsorted(unique // n, np.arange(n + 1))
-            pattern = self._pattern = (inverse, (unique % n).astype(np.int32), indptr.astype(np.int32), unique.size)
-        inverse, indices, indptr, nnz = pattern
-        data = np.bincount(inverse, weights=np.concatenate(vals), minlength=nnz)
+            pattern = self._pattern = _sparsity_pattern(self.disc.order, self.disc.elements, self.regions)
+        return pattern
+
+    def _assemble_data(self, vals):
+        """The field block's CSC data array (summed duplicates) on the cached pattern."""
+        inverse, _, _, nnz = self._pattern_of()
+        return np.bincount(inverse, weights=vals, minlength=nnz)
+
+    def _assemble(self, data):
+        """CSC matrix of the field block from its data array (the pattern is sorted once and cached)."""
+        n = self.field_size
+        _, indices, indptr, _ = self._pattern_of()
         return sp.csc_matrix((data, indices, indptr), shape=(n, n))
+
+    def mu_derivative(self, ev) -> np.ndarray:
+        """d(field residuals)/d(mu) at the evaluated state (the scalar rows do not depend on mu)."""
+        nd, nt = self.disc.ndof, self.disc.ntest
+        out = np.zeros(self.field_size)
+        for ireg, name in enumerate(self.regions):
+            off = ireg * 3 * nd
+            out[off + nt:off + 2 * nt] = ev["terms"][name].d_mu
+        return out
 
     def full_jacobian(self, ev) -> np.ndarray:
         """Dense [[A, B], [C, D]] (for tests and diagnostics)."""
         return np.block([[ev["A"].toarray(), ev["B"]], [ev["C"], ev["D"]]])
+
+
+class _Evaluation(dict):
+    """The dict returned by :meth:`System.evaluate`; the sparse field block ``"A"`` (CSC) is built
+    on first access from ``"A_data"`` (the banded solver of :func:`bordered_solve` does not need it)."""
+
+    def __missing__(self, key):
+        if key == "A" and "A_data" in self:
+            self["A"] = self["system"]._assemble(self["A_data"])
+            return self["A"]
+        raise KeyError(key)
+
+
+@dataclass(frozen=True, eq=False)
+class BandLayout:
+    """The field block of a System as a band matrix (LAPACK gbsv storage) after permuting rows and
+    columns: unknowns interleaved node by node along xi (r, theta, tau of node 0, node 1, ...), rows
+    in the same order (a region's boundary rows at xi = 0 first, then the K, N, F rows of each test
+    function along xi, then the boundary row at xi = 1). Each row then couples only the nodes of
+    one element: half-bandwidths ~ 3 (k + 1), independent of N, so the LU costs O(N) with no
+    fill-in search (vs splu's ordering and symbolic analysis on every Newton step).
+
+    Attributes: ``kl``, ``ku`` (sub-/super-diagonals), ``flat`` (position of every CSC data entry in
+    the C-ordered (n, 2 kl + ku + 1) transpose of the band array), ``row_order`` (old row of every
+    new row), ``column_rank`` (new column of every old column), ``n``.
+    """
+
+    kl: int
+    ku: int
+    flat: np.ndarray
+    row_order: np.ndarray
+    column_rank: np.ndarray
+    n: int
+
+
+@functools.lru_cache(maxsize=32)
+def _band_layout(order: int, elements: int, regions: tuple):
+    """The :class:`BandLayout` of the field block, or None if the permuted bandwidth is not small."""
+    disc = discretization(order, elements)
+    nd, nt = disc.ndof, disc.ntest
+    _, indices, indptr, nnz = _sparsity_pattern(order, elements, regions)
+    n = 3 * nd * len(regions)
+    rank = np.empty(nd, dtype=np.int64)
+    rank[disc.node_order] = np.arange(nd)
+    test_along = disc.vdofs.T.ravel()
+    row_order, column_rank = [], np.empty(n, dtype=np.int64)
+    for ireg, name in enumerate(regions):
+        off = ireg * 3 * nd
+        bc = off + 3 * nt
+        left, right = ([bc, bc + 1], [bc + 2]) if name == "cap" else ([bc, bc + 1, bc + 2], [])
+        rows = (off + np.arange(3)[None, :] * nt + test_along[:, None]).ravel()   # K, N, F of each test dof
+        row_order.append(np.concatenate([left, rows, right]).astype(np.int64))
+        for f in range(3):
+            column_rank[off + f * nd + np.arange(nd)] = off + 3 * rank + f
+    row_order = np.concatenate(row_order)
+    row_rank = np.empty(n, dtype=np.int64)
+    row_rank[row_order] = np.arange(n)
+    cols = np.repeat(np.arange(n), np.diff(indptr))
+    new_rows, new_cols = row_rank[indices], column_rank[cols]
+    kl, ku = int(np.max(new_rows - new_cols)), int(np.max(new_cols - new_rows))
+    if kl < 0 or ku < 0 or 2 * kl + ku + 1 > n // 2:
+        return None
+    ldab = 2 * kl + ku + 1
+    flat = new_cols * ldab + (kl + ku + new_rows - new_cols)
+    return BandLayout(kl=kl, ku=ku, flat=flat, row_order=row_order, column_rank=column_rank, n=n)
+
+
+@functools.lru_cache(maxsize=32)
+def _sparsity_pattern(order: int, elements: int, regions: tuple):
+    """(inverse, indices, indptr, nnz): the CSC pattern of the field block of a System with these
+    regions, and for every listed entry (:meth:`System._layout` order) its position in the data."""
+    system = System.__new__(System)
+    system.disc, system.regions = discretization(order, elements), regions
+    rows, cols = System._layout(system)
+    n = 3 * system.disc.ndof * len(regions)
+    key = cols.astype(np.int64) * n + rows
+    unique, inverse = np.unique(key, return_inverse=True)
+    indptr = np.searchsorted(unique // n, np.arange(n + 1))
+    return inverse, (unique % n).astype(np.int32), indptr.astype(np.int32), unique.size
 
 
 def _residual_norm(ev) -> float:
@@ -753,24 +1008,48 @@ def _residual_norm(ev) -> float:
     return float(r) if np.isfinite(r) else math.inf
 
 
-def bordered_solve(ev):
+def bordered_solve(ev, field=None, scalar=None):
     """Newton correction from the bordered system [[A, B], [C, D]] (du, ds) = (R_f, R_s).
 
     A (the field block) is factorised once (splu); the scalars follow from the small Schur
-    complement S = D - C A^-1 B. Raises numpy.linalg.LinAlgError / RuntimeError if singular.
+    complement S = D - C A^-1 B. ``field``, ``scalar`` (optional): right-hand sides (R_f, R_s) to
+    use instead of ev's residuals, 1-D or with k columns ((n, k) and (m, k)), solved with the same
+    factorisation. Raises numpy.linalg.LinAlgError / RuntimeError if singular.
     """
-    lu = splu(ev["A"])
-    rhs = np.column_stack([ev["field"], ev["B"]])
-    sol = lu.solve(rhs)
-    x_r, x_b = sol[:, 0], sol[:, 1:]
+    field = ev["field"] if field is None else field
+    scalar = ev["scalar"] if scalar is None else scalar
+    columns = 1 if field.ndim == 1 else field.shape[1]
+    rhs = np.column_stack([field, ev["B"]])
+    system = ev.get("system")
+    band = _band_layout(system.disc.order, system.disc.elements, system.regions) if system is not None else None
+    if band is not None:
+        sol = _band_solve(band, ev["A_data"], rhs)
+    else:
+        sol = splu(ev["A"]).solve(rhs)
+    x_r, x_b = sol[:, :columns], sol[:, columns:]
     if ev["scalar"].size:
         schur = ev["D"] - ev["C"] @ x_b
-        ds = scipy.linalg.solve(schur, ev["scalar"] - ev["C"] @ x_r)
+        ds = np.linalg.solve(schur, scalar.reshape(-1, columns) - ev["C"] @ x_r)
         du = x_r - x_b @ ds
     else:
-        ds = np.zeros(0)
+        ds = np.zeros((0, columns))
         du = x_r
+    if field.ndim == 1:
+        return du[:, 0], ds[:, 0]
     return du, ds
+
+
+def _band_solve(band: BandLayout, data: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve A x = rhs (A given by its CSC data on the cached pattern) with LAPACK dgbsv (LU with
+    partial pivoting) on the permuted band layout. Raises numpy.linalg.LinAlgError if singular."""
+    ldab = 2 * band.kl + band.ku + 1
+    ab_t = np.zeros((band.n, ldab))
+    ab_t.flat[band.flat] = data
+    b = np.asfortranarray(rhs[band.row_order])
+    _, _, x, info = scipy.linalg.lapack.dgbsv(band.kl, band.ku, ab_t.T, b, overwrite_ab=1, overwrite_b=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"singular field block (dgbsv info {info})")
+    return x[band.column_rank]
 
 
 def newton(system: System, state: State, *, tol: float, max_iterations: int, history: list, stage: str,
@@ -909,11 +1188,9 @@ def _arc_and_height(disc: Discretization, kind: str, fields, a0, a1):
     Each element's segment from its left vertex to each of its nodes is integrated with 8-point
     Gauss-Legendre on the element polynomials (error far below the discretisation error).
     """
-    elem = disc.trial.elem
     ud = disc.udofs
     loc = fields[:, ud]                                     # (3, nu, N)
-    local_nodes = (disc.nodes[ud] - disc.nodes[ud[0]][None, :]) / disc.h   # (nu, N), in [0, 1]
-    targets = local_nodes[:, 0]                             # same for every element (uniform mesh)
+    targets, segment_basis = _segment_quadrature(disc.order, disc.elements)
     ds_local = np.zeros((ud.shape[0], disc.elements))
     dz_local = np.zeros((ud.shape[0], disc.elements))
     x0 = disc.nodes[ud[0]]
@@ -922,8 +1199,7 @@ def _arc_and_height(disc: Discretization, kind: str, fields, a0, a1):
             continue
         t = 0.5 * t_end * (_GAUSS_X + 1.0)
         wts = 0.5 * t_end * _GAUSS_W * disc.h
-        basis_vals = np.array([elem.lbasis(t[None, :], i)[0] for i in range(ud.shape[0])])   # (nu, ng)
-        vals = np.einsum("fie,ig->feg", loc, basis_vals)
+        vals = np.einsum("fie,ig->feg", loc, segment_basis[j])
         r, th = vals[0], vals[1]
         xi = x0[:, None] + disc.h * t[None, :]
         _, ax, _, _ = material_map(kind, xi, a0, a1)
@@ -940,6 +1216,24 @@ def _arc_and_height(disc: Discretization, kind: str, fields, a0, a1):
         s_nodes[ud[j]] = s_left + ds_local[j]
         z_nodes[ud[j]] = z_left + dz_local[j]
     return s_nodes, z_nodes
+
+
+@functools.lru_cache(maxsize=32)
+def _segment_quadrature(order: int, elements: int):
+    """(targets, basis): local coordinates (in [0, 1]) of the element's nodes, the same for every
+    element of the uniform mesh, and per target the (nu, 8) trial basis values at the Gauss points
+    of the segment [0, target] (None for target 0), for :func:`_arc_and_height`."""
+    disc = discretization(order, elements)
+    ud = disc.udofs
+    targets = ((disc.nodes[ud] - disc.nodes[ud[0]][None, :]) / disc.h)[:, 0]
+    basis = []
+    for t_end in targets:
+        if t_end <= 0.0:
+            basis.append(None)
+            continue
+        t = 0.5 * t_end * (_GAUSS_X + 1.0)
+        basis.append(np.array([disc.trial.elem.lbasis(t[None, :], i)[0] for i in range(ud.shape[0])]))
+    return targets, basis
 
 
 def _stretch(reference, a, r):
@@ -1329,10 +1623,13 @@ def _reach_mu(system: System, start: State, start_mu: float, target_mu: float, *
                      describe=lambda t: f"mu={start_mu + t * (target_mu - start_mu):.6g}", min_step=min_step)
 
 
-# the coarse mesh of the family-following continuation (P2, elements per region) and its largest
-# step in mu (absolute): small enough that the secant predictor stays on the family
+# the coarse mesh of the family-following continuation (P2, elements per region), its largest
+# step in mu (absolute) and its Newton tolerance (the coarse state only has to start the fine
+# Newton in the right basin: its own discretisation error is ~1e-4)
 COARSE_ELEMENTS = 8
-COARSE_MAX_DMU = 0.125
+COARSE_MAX_DMU = 0.25
+COARSE_TOL = 1e-4
+COARSE_CORRECTOR_ITERATIONS = 4
 # relative agreement of a fine solution with the coarse continuation's end (the coarse P2/8 error
 # is ~1e-4 on the red cell; distinct families differ by O(0.1 - 1))
 FAMILY_RTOL = 1e-2
@@ -1341,29 +1638,69 @@ FAMILY_RTOL = 1e-2
 def _coarse_continuation(system: System, start: State, start_mu: float, target_mu: float, *, tol,
                          stage_iterations, history):
     """Continue ``start`` (valid at start_mu) to target_mu on the P2 mesh of COARSE_ELEMENTS
-    elements (same maps, P_c mode and volume target as ``system``), steps <= COARSE_MAX_DMU.
+    elements (same maps, P_c mode and volume target as ``system``): Euler-Newton, i.e. steps
+    <= COARSE_MAX_DMU in mu from the tangent predictor u + dmu du/dmu (J du/dmu = -dR/dmu, exact:
+    the residual is affine in mu), each corrected by Newton to COARSE_TOL.
 
-    Returns (coarse_system, coarse_state) or None when the coarse path fails (NotConverged or
-    InfeasibleGeometry: on so coarse a mesh neither is a verdict; the caller continues on its own
-    mesh). Costs a few ms (each Newton iteration on 2 x 51 unknowns is ~0.1 ms)."""
+    Step control keeps the path on its family: a step is accepted only if its corrector converges
+    in at most COARSE_CORRECTOR_ITERATIONS full (undamped) Newton steps -- a predictor that is off
+    the path, the way a jump reaches another family, needs more or needs damping (observed: 6-9
+    iterations to the wrong family near Dc = 2 Rp, 1-2 on the path). A rejected step is halved
+    (down to 1/64 of the first), an easy one (<= 1 iteration) lets the next one double.
+
+    Returns (coarse_system, coarse_state) or None when the coarse path fails (on so coarse a mesh a
+    failure is no verdict: the caller continues on its own mesh). Costs ~1-3 ms on smooth paths."""
     coarse = _clone_system(system, discretization(2, COARSE_ELEMENTS))
     coarse.pc_fixed = system.pc_fixed
-    pc_fixed = system.pc_fixed
+    loose = max(tol, COARSE_TOL)
     span = target_mu - start_mu
-    first = min(0.25, COARSE_MAX_DMU / abs(span))
+    max_step = span / max(1, math.ceil(abs(span) / COARSE_MAX_DMU))
+    step = max_step
+    min_step = abs(max_step) / 64.0
+    label = f"coarse P2/{COARSE_ELEMENTS}"
     try:
         coarse.mu = start_mu
-        state, _, _ = newton(coarse, _transfer(system, start, coarse), tol=max(tol, 1e-10),
-                             max_iterations=stage_iterations, history=history,
-                             stage=f"coarse P2/{COARSE_ELEMENTS}, mu={start_mu:.6g}")
-
-        def set_mu(sys_, t):
-            sys_.mu, sys_.pc_fixed = start_mu + t * span, pc_fixed
-
-        state = _continue(coarse, state, set_mu, tol=max(tol, 1e-10), max_iterations=stage_iterations,
-                          history=history, describe=lambda t: f"coarse P2/{COARSE_ELEMENTS}, mu={start_mu + t * span:.6g}",
-                          first_step=first, min_step=first / 16, max_step=first)[0]
-    except (NotConverged, InfeasibleGeometry):
+        # the start is not corrected on its own: its Newton correction and the tangent share one
+        # factorisation, and the step's Newton corrects both
+        state = coarse.unpack(*coarse.pack(_transfer(system, start, coarse)), start)
+        ev = coarse.evaluate(state)
+        corrected = False
+        mu = start_mu
+        while mu != target_mu:
+            dmu = step if abs(step) < abs(target_mu - mu) else target_mu - mu
+            u, sc = coarse.pack(state)
+            zeros = np.zeros(ev["scalar"].size)
+            if corrected:
+                du, ds = bordered_solve(ev, coarse.mu_derivative(ev), zeros)
+            else:   # Newton correction and tangent from one factorisation
+                du2, ds2 = bordered_solve(ev, np.column_stack([ev["field"], coarse.mu_derivative(ev)]),
+                                          np.column_stack([ev["scalar"], zeros]))
+                u, sc = u - du2[:, 0], sc - ds2[:, 0]
+                du, ds = du2[:, 1], ds2[:, 1]
+            coarse.mu = mu + dmu
+            stage = f"{label}, mu={mu + dmu:.6g}"
+            begin = len(history)
+            try:
+                new_state, new_ev, _ = newton(coarse, coarse.unpack(u - dmu * du, sc - dmu * ds, state), tol=loose,
+                                              max_iterations=COARSE_CORRECTOR_ITERATIONS, history=history, stage=stage,
+                                              backtracking=0)
+                steps = [h["damping"] for h in history[begin:] if h["damping"] > 0]
+                if any(d != 1.0 for d in steps):
+                    raise NotConverged(f"damped corrector at {stage}")
+            except NotConverged:
+                step *= 0.5
+                if abs(step) < min_step:
+                    return None
+                coarse.mu = mu
+                continue
+            state, ev = new_state, new_ev
+            mu += dmu
+            corrected = True
+            if coarse.pc_fixed is None and state.pc <= -1.0:
+                return None
+            if len(steps) <= 1:
+                step = max_step if abs(2.0 * step) >= abs(max_step) else 2.0 * step
+    except (NotConverged, RuntimeError, np.linalg.LinAlgError, ValueError):
         return None
     return coarse, state
 
@@ -1374,6 +1711,32 @@ def _same_family(state: State, coarse_state: State, problem: Problem) -> bool:
     return (abs(state.pc - coarse_state.pc) <= FAMILY_RTOL * (1.0 + abs(coarse_state.pc))
             and abs(state.a_t - coarse_state.a_t) <= FAMILY_RTOL * scale
             and abs(state.a_cap - coarse_state.a_cap) <= FAMILY_RTOL * scale)
+
+
+def _start_maps(eq0: Equilibrium, mesh: str) -> tuple:
+    """The free-region maps to try from start ``eq0`` (None = uniform). With mesh="auto", a start
+    that fails on its graded map is retried on the uniform one: the map is built from the start's
+    shape, which for a pressure-less problem (volume free) can be far from the solution's and lead
+    Newton to another, unsealed equilibrium."""
+    free_map = None
+    if mesh != "uniform":
+        free_map = graded_map_for(eq0, threshold=3.0 if mesh == "auto" else 1.0)
+    return (free_map,) + ((None,) if free_map is not None and mesh == "auto" else ())
+
+
+@functools.lru_cache(maxsize=32)
+def _fluid_plan(problem: Problem, mesh: str) -> tuple:
+    """((fluid equilibrium, maps to try), ...) for every fluid start of ``problem`` (cached: the
+    equilibria and maps are only read)."""
+    return tuple((e, _start_maps(e, mesh)) for e in _fluid_starts(problem))
+
+
+@functools.lru_cache(maxsize=64)
+def _fluid_start_state(problem: Problem, mesh: str, index: int, map_index: int, order: int, elements: int) -> State:
+    """The fluid start ``index`` of :func:`_fluid_plan` on its map ``map_index`` and the nodes of
+    discretization(order, elements) (cached: callers copy it)."""
+    eq0, maps = _fluid_plan(problem, mesh)[index]
+    return state_from_equilibrium(eq0, discretization(order, elements), problem, free_map=maps[map_index])
 
 
 def _fluid_starts(problem: Problem) -> list[Equilibrium]:
@@ -1407,6 +1770,27 @@ def _quantities(eq: Equilibrium) -> dict:
     return {name: float(get(eq)) for name, (get, _) in ESTIMATED_QUANTITIES.items()}
 
 
+def _solution_quantities(system: System, state: State) -> dict:
+    """The ESTIMATED_QUANTITIES of a solution without building its Profile (same arithmetic as
+    :func:`build_equilibrium` followed by the Equilibrium properties; for the comparison meshes)."""
+    prob, disc = system.problem, system.disc
+    if system.cap == "free":
+        _, z_c = _arc_and_height(disc, CAP_MAP, state.fields["cap"], 0.0, state.a_cap)
+        cap_length, a_cap = float(z_c[disc.last]), state.a_cap
+    else:
+        cap_length, a_cap = 1.0, HEMISPHERE_AREA
+    f = state.fields["free"]
+    _, z_f = _arc_and_height(disc, system.free_map, f, state.a_t, prob.rim_area)
+    free_area = float(prob.rim_area - state.a_t)
+    lcyl = (prob.rim_area - free_area - float(a_cap)) / TWO_PI      # as Equilibrium.cylinder_length
+    if -1e-12 * prob.area < lcyl < 0.0:
+        lcyl = 0.0
+    return {"internal_pressure_ratio": float(state.pc),
+            "length": cap_length + lcyl + max(float(np.max(z_f)), float(z_f[disc.last])),
+            "contact_angle": math.pi - abs(float(f[1, disc.last]) - prob.contact_half_angle),
+            "rim_tension": float(f[2, disc.last])}
+
+
 def richardson_estimate(fine: dict, coarse: dict, ratio: float, order: int) -> dict:
     """Relative error estimate of each quantity of the finer solution from two meshes.
 
@@ -1423,19 +1807,45 @@ def richardson_estimate(fine: dict, coarse: dict, ratio: float, order: int) -> d
 
 def _transfer(system: System, state: State, new_system: System) -> State:
     """The state of ``system`` interpolated onto the nodes of ``new_system`` (same maps): exact
-    injection when the new nodes are a subset (coarser mesh), cubic splines otherwise."""
+    injection when the new nodes are a subset (coarser mesh), cubic splines otherwise (P1: linear).
+    Small meshes apply the spline as a cached matrix (:func:`_transfer_plan`: the spline is linear
+    in the nodal values)."""
     src, dst = system.disc, new_system.disc
+    kind, data = _transfer_plan(src.order, src.elements, dst.order, dst.elements)
+    if kind == "inject":
+        fields = {name: f[:, data] for name, f in state.fields.items()}
+    elif kind == "matrix":
+        fields = {name: f @ data for name, f in state.fields.items()}
+    else:
+        xs = src.nodes[src.node_order]
+        fields = {name: np.array([np.interp(dst.nodes, xs, row[src.node_order]) if src.order == 1
+                                  else CubicSpline(xs, row[src.node_order])(dst.nodes) for row in f])
+                  for name, f in state.fields.items()}
+    return State(fields, state.a_cap, state.a_t, state.pc)
+
+
+TRANSFER_MATRIX_MAX_DOFS = 300
+
+
+@functools.lru_cache(maxsize=64)
+def _transfer_plan(src_order: int, src_elements: int, dst_order: int, dst_elements: int):
+    """("inject", source dof of every new node) | ("matrix", (ndof_src, ndof_dst) M with
+    values_dst = values_src @ M, for meshes up to TRANSFER_MATRIX_MAX_DOFS) | ("direct", None)."""
+    src, dst = discretization(src_order, src_elements), discretization(dst_order, dst_elements)
     xs = src.nodes[src.node_order]
     pos = np.clip(np.searchsorted(xs, dst.nodes - 1e-12), 0, xs.size - 1)
-    exact = np.all(np.abs(xs[pos] - dst.nodes) <= 1e-12)
-    fields = {}
-    for name, f in state.fields.items():
-        if exact:
-            fields[name] = f[:, src.node_order[pos]].copy()
-        else:
-            fields[name] = np.array([np.interp(dst.nodes, xs, row[src.node_order]) if src.order == 1
-                                     else CubicSpline(xs, row[src.node_order])(dst.nodes) for row in f])
-    return State(fields, state.a_cap, state.a_t, state.pc)
+    if np.all(np.abs(xs[pos] - dst.nodes) <= 1e-12):
+        return "inject", src.node_order[pos]
+    if max(src.ndof, dst.ndof) > TRANSFER_MATRIX_MAX_DOFS:
+        return "direct", None
+    unit = np.eye(src.ndof)
+    if src.order == 1:
+        sorted_rows = np.array([np.interp(dst.nodes, xs, row) for row in unit])
+    else:
+        sorted_rows = CubicSpline(xs, unit, axis=1)(dst.nodes)     # row k: the spline of e_k
+    matrix = np.zeros((src.ndof, dst.ndof))
+    matrix[src.node_order] = sorted_rows
+    return "matrix", matrix
 
 
 def _clone_system(system: System, disc: Discretization) -> System:
@@ -1462,15 +1872,18 @@ def _estimate_and_refine(system: System, state: State, ev, *, tol, accuracy, max
     order = system.disc.order
     warnings: list = []
     refinements = [system.disc.elements]
+    # the comparison solution only has to be accurate to a fraction of the difference it measures,
+    # |Q_N - Q_N/2| = (2^2k - 1) e: an algebraic error ~ accuracy moves the estimate by < accuracy / 15
+    estimate_tol = max(tol, min(accuracy, 1e-6) if accuracy is not None else 1e-9)
     fine_eq = build_equilibrium(system, state, ev, {})
     fine_q = _quantities(fine_eq)
     estimates = None
     n = system.disc.elements
     if n >= 2 and n % 2 == 0:
         try:
-            half_system, half_state, half_ev = _resolve(system, state, discretization(order, n // 2), tol=tol,
+            half_system, half_state, half_ev = _resolve(system, state, discretization(order, n // 2), tol=estimate_tol,
                                                         history=history, label=f"error estimate, {n // 2} elements")
-            coarse_q = _quantities(build_equilibrium(half_system, half_state, half_ev, {}))
+            coarse_q = _solution_quantities(half_system, half_state)
             estimates = richardson_estimate(fine_q, coarse_q, 2.0, order)
         except NotConverged:
             estimates = None   # the coarse mesh is too coarse to solve: refine (below) to estimate
@@ -1587,25 +2000,22 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         raise InfeasibleGeometry("no equilibrium: the pressure-less variant (Pc = 0) needs a shear modulus mu > 0")
     disc = discretization(order, elements)
     if initial is None:
-        fluid = _fluid_starts(problem)
-        starts = [(e, 0.0, e.info.get("branch")) for e in fluid]
+        # the fluid starts (cmc, maps, interpolation) depend on the problem only: cached
+        plan = _fluid_plan(problem, mesh)
+        starts = [(e, 0.0, e.info.get("branch"), maps, index) for index, (e, maps) in enumerate(plan)]
     else:
         initial = initial if isinstance(initial, (list, tuple)) else [initial]
-        starts = [(e, float(e.problem.mu), e.info.get("branch")) for e in initial]
+        starts = [(e, float(e.problem.mu), e.info.get("branch"), _start_maps(e, mesh), None) for e in initial]
     solutions, failures = [], []
-    for eq0, mu0, branch in starts:
-        free_map = None
-        if mesh != "uniform":
-            free_map = graded_map_for(eq0, threshold=3.0 if mesh == "auto" else 1.0)
-        # with mesh="auto", a start that fails on its graded map is retried on the uniform one: the
-        # map is built from the start's shape, which for a pressure-less problem (volume free) can
-        # be far from the solution's and lead Newton to another, unsealed equilibrium
-        maps = [free_map] + ([None] if free_map is not None and mesh == "auto" else [])
-        for free_map in maps:
+    for eq0, mu0, branch, maps, index in starts:
+        for map_index, free_map in enumerate(maps):
             history: list = []
             system = System(problem, disc, cap, mu0, free_map=free_map)
             try:
-                start = state_from_equilibrium(eq0, disc, problem, free_map=free_map)
+                if index is None:
+                    start = state_from_equilibrium(eq0, disc, problem, free_map=free_map)
+                else:
+                    start = _fluid_start_state(problem, mesh, index, map_index, order, elements).copy()
                 if cap == "hemisphere":
                     start.a_cap = HEMISPHERE_AREA
                 state, ev = _solve_from(problem, system, start, mu0, tol=tol, max_iterations=max_iterations,

@@ -150,8 +150,6 @@ def test_sequence_restart_starts_new_families():
 def test_sequence_with_shear_follows_newton_from_the_previous_step():
     """Shear (FE, started from the previous step's equilibrium): the same equilibria as fresh solves."""
     scene = Scene.default()  # mu = 6e-3 mN/m
-    if not analysis.method_available("fe"):
-        pytest.skip("femcapsule.fe not available")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         seq = sequence(scene, [3.0, 2.8, 2.6], method="fe")
@@ -185,8 +183,6 @@ def test_suction_sweep_fluid_curve_is_the_uniform_tension(monkeypatch):
 
 def test_suction_sweep_full_tends_to_fluid_at_high_suction():
     """Seed Fig. 6: the full solution approaches the pressurized one as P_bar grows (FE)."""
-    if not analysis.method_available("fe"):
-        pytest.skip("femcapsule.fe not available")
     scene = Scene.default()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -320,8 +316,6 @@ def test_fit_reports_every_row_and_writes_outputs(noisy_fit):
 
 def test_fit_with_shear_recovers_the_full_model():
     """Data from the FE model with shear, fitted with the full model from a nearby start."""
-    if not analysis.method_available("fe"):
-        pytest.skip("femcapsule.fe not available")
     import tempfile
     from pathlib import Path
 

@@ -182,7 +182,8 @@ def test_run_out_is_a_regular_file(tmp_path, capsys, no_solve, scene_file):
 @pytest.mark.parametrize("base", ["/proc", "/sys"])
 def test_run_out_on_a_pseudo_or_read_only_file_system(capsys, no_solve, scene_file, base):
     """/proc refuses new directories (ENOENT) and /sys is read-only in containers (EPERM/EROFS):
-    both refuse root too, unlike permission bits."""
+    both refuse root too, unlike permission bits. The skips below are environment guards (a
+    machine without /proc or /sys, or with them writable), never taken on Linux CI machines."""
     if not os.path.isdir(base):
         pytest.skip(f"{base} not available")
     target = Path(base) / "femcapsule-test-output"

@@ -228,8 +228,9 @@ def test_hemisphere_cap_equals_free_cap_without_shear_and_differs_with_shear():
 # Newton, Jacobian, forms
 # ---------------------------------------------------------------------------------------------
 def test_newton_converges_quadratically():
-    """Direct start from the fluid solution at mu = 0.48: undamped steps with r_{k+1} / r_k^2 <= 5
-    once r_k < 0.5 (above the round-off floor 1e-13), within 8 iterations."""
+    """Newton at mu = 0.48 on the requested mesh, from the end state of the coarse continuation
+    of the fluid solution: undamped steps with r_{k+1} / r_k^2 <= 5 once r_k < 0.5 (above the
+    round-off floor 1e-13), within 8 iterations."""
     e = fe.solve(RED_CELL, order=2, elements=32)[0]
     hist = [h for h in e.info["history"] if h["stage"].startswith("mu=")]  # the solve, not the error estimate
     assert len({h["stage"] for h in hist}) == 1  # no continuation needed
@@ -371,3 +372,19 @@ def test_family_that_loses_its_seal_is_reported_as_infeasible():
     assert lengths[0] > lengths[1] > lengths[2] > 0
     with pytest.raises(InfeasibleGeometry, match="cannot seal"):
         fe.solve(problem)
+
+
+def test_mu_derivative_matches_finite_differences():
+    """d(residual)/d(mu) used by the tangent predictor of the coarse continuation equals the
+    difference quotient (the residual is affine in mu, so exact up to round-off: 1e-9), and the
+    scalar rows do not depend on mu."""
+    disc = fe.discretization(2, 6)
+    system = fe.System(RED_CELL, disc, "free", RED_CELL.mu)
+    state = fe.state_from_equilibrium(cmc.solve(FLUID)[0], disc, RED_CELL)
+    ev = system.evaluate(state)
+    derivative = system.mu_derivative(ev)
+    system.mu += 0.5
+    shifted = system.evaluate(state, jacobian=False)
+    assert np.max(np.abs((shifted["field"] - ev["field"]) / 0.5 - derivative)) <= 1e-9 * np.max(np.abs(derivative))
+    assert np.array_equal(shifted["scalar"], ev["scalar"])
+    assert np.max(np.abs(derivative)) > 0.1   # the shear terms are there

@@ -32,7 +32,7 @@ import sys
 import tempfile
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from hypothesis.configuration import set_hypothesis_home_dir
 
@@ -48,8 +48,10 @@ from femcapsule.fuzzing import (
 )
 
 DOCUMENTED = ("solved", "rejected", "infeasible", "not_converged")
+# no shrinking: a failure is reported with the scene that failed, and fails fast in CI
+NO_SHRINK = (Phase.explicit, Phase.reuse, Phase.generate)
 CASE_TIME_LIMIT = 10.0  # seconds; a hang guard (cmc cases take milliseconds, the slowest ~5 s)
-FLUID_SETTINGS = settings(max_examples=300, derandomize=True, database=None, deadline=None,
+FLUID_SETTINGS = settings(max_examples=300, derandomize=True, database=None, deadline=None, phases=NO_SHRINK,
                           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 HAS_FE = importlib.util.find_spec("femcapsule.fe") is not None
 HAS_BVP = importlib.util.find_spec("femcapsule.bvp") is not None
@@ -110,7 +112,7 @@ def test_every_fluid_scene_ends_verified_or_documented(data):
         assert outcome.planted == "found", _describe(case, outcome) + f"; planted P_c = {case['planted']!r}"
 
 
-@settings(max_examples=100, derandomize=True, database=None, deadline=None,
+@settings(max_examples=100, derandomize=True, database=None, deadline=None, phases=NO_SHRINK,
           suppress_health_check=[HealthCheck.too_slow])
 @given(st.data())
 def test_planted_fluid_scenes_are_solved_and_verified(data):
@@ -121,8 +123,7 @@ def test_planted_fluid_scenes_are_solved_and_verified(data):
 
 
 # ---- a few shear scenes through the finite elements --------------------------------------------
-@pytest.mark.skipif(not HAS_FE, reason="femcapsule/fe.py not present")
-@settings(max_examples=8, derandomize=True, database=None, deadline=None,
+@settings(max_examples=8, derandomize=True, database=None, deadline=None, phases=NO_SHRINK,
           suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data(), shear_modulus=st.floats(1e-4, 2e-2))
 def test_shear_scenes_through_fe_end_verified_or_documented(data, shear_modulus):
@@ -159,7 +160,7 @@ def _no_constants(name):
     raise ValueError(f"JSON holds {name}")
 
 
-@settings(max_examples=8, derandomize=True, database=None, deadline=None,
+@settings(max_examples=8, derandomize=True, database=None, deadline=None, phases=NO_SHRINK,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_cli_solve_json_contract_on_generated_scenes(data, tmp_path):

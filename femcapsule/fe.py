@@ -962,7 +962,7 @@ def _band_layout(order: int, elements: int, regions: tuple):
     """The :class:`BandLayout` of the field block, or None if the permuted bandwidth is not small."""
     disc = discretization(order, elements)
     nd, nt = disc.ndof, disc.ntest
-    _, indices, indptr, nnz = _sparsity_pattern(order, elements, regions)
+    _, indices, indptr, _ = _sparsity_pattern(order, elements, regions)
     n = 3 * nd * len(regions)
     rank = np.empty(nd, dtype=np.int64)
     rank[disc.node_order] = np.arange(nd)
@@ -1186,54 +1186,50 @@ def _arc_and_height(disc: Discretization, kind: str, fields, a0, a1):
     """s(xi) and z(xi) at every trial node (arrays over dofs), integrating s_xi and s_xi sin(theta).
 
     Each element's segment from its left vertex to each of its nodes is integrated with 8-point
-    Gauss-Legendre on the element polynomials (error far below the discretisation error).
+    Gauss-Legendre on the element polynomials (error far below the discretisation error); all
+    segments of all elements in one vectorised evaluation.
     """
     ud = disc.udofs
+    nu = ud.shape[0]
     loc = fields[:, ud]                                     # (3, nu, N)
-    targets, segment_basis = _segment_quadrature(disc.order, disc.elements)
-    ds_local = np.zeros((ud.shape[0], disc.elements))
-    dz_local = np.zeros((ud.shape[0], disc.elements))
-    x0 = disc.nodes[ud[0]]
-    for j, t_end in enumerate(targets):
-        if t_end <= 0.0:
-            continue
-        t = 0.5 * t_end * (_GAUSS_X + 1.0)
-        wts = 0.5 * t_end * _GAUSS_W * disc.h
-        vals = np.einsum("fie,ig->feg", loc, segment_basis[j])
-        r, th = vals[0], vals[1]
-        xi = x0[:, None] + disc.h * t[None, :]
-        _, ax, _, _ = material_map(kind, xi, a0, a1)
-        sx = ax / (TWO_PI * r)
-        ds_local[j] = np.sum(wts * sx, axis=1)
-        dz_local[j] = np.sum(wts * sx * np.sin(th), axis=1)
+    targets, basis, points, weights = _segment_quadrature(disc.order, disc.elements)
+    vals = np.einsum("fie,ig->feg", loc[:2], basis)         # (2, N, n_seg * 8)
+    r, th = vals[0], vals[1]
+    xi = disc.nodes[ud[0]][:, None] + disc.h * points[None, :]
+    _, ax, _, _ = material_map(kind, xi, a0, a1)
+    sx = ax / (TWO_PI * r)
+    n_seg = weights.shape[0]
+    ds_seg = np.einsum("esg,sg->se", (sx).reshape(disc.elements, n_seg, -1), weights)
+    dz_seg = np.einsum("esg,sg->se", (sx * np.sin(th)).reshape(disc.elements, n_seg, -1), weights)
+    ds_local = np.zeros((nu, disc.elements))
+    dz_local = np.zeros((nu, disc.elements))
+    nonzero = targets > 0.0
+    ds_local[nonzero], dz_local[nonzero] = ds_seg, dz_seg
     # cumulative along elements: value at each element's left vertex
-    right = [j for j, t in enumerate(targets) if t == 1.0][0]
+    right = int(np.flatnonzero(targets == 1.0)[0])
     s_left = np.concatenate([[0.0], np.cumsum(ds_local[right])[:-1]])
     z_left = np.concatenate([[0.0], np.cumsum(dz_local[right])[:-1]])
     s_nodes = np.zeros(disc.ndof)
     z_nodes = np.zeros(disc.ndof)
-    for j in range(ud.shape[0]):
-        s_nodes[ud[j]] = s_left + ds_local[j]
-        z_nodes[ud[j]] = z_left + dz_local[j]
+    s_nodes[ud] = s_left + ds_local
+    z_nodes[ud] = z_left + dz_local
     return s_nodes, z_nodes
 
 
 @functools.lru_cache(maxsize=32)
 def _segment_quadrature(order: int, elements: int):
-    """(targets, basis): local coordinates (in [0, 1]) of the element's nodes, the same for every
-    element of the uniform mesh, and per target the (nu, 8) trial basis values at the Gauss points
-    of the segment [0, target] (None for target 0), for :func:`_arc_and_height`."""
+    """(targets, basis, points, weights) for :func:`_arc_and_height`: local coordinates (in [0, 1])
+    of the element's nodes (the same for every element of the uniform mesh); for the segments
+    [0, target] with target > 0, the 8 Gauss points of each, concatenated (``points``, local), the
+    trial basis there (nu, n_seg * 8) and the weights times h (n_seg, 8)."""
     disc = discretization(order, elements)
     ud = disc.udofs
     targets = ((disc.nodes[ud] - disc.nodes[ud[0]][None, :]) / disc.h)[:, 0]
-    basis = []
-    for t_end in targets:
-        if t_end <= 0.0:
-            basis.append(None)
-            continue
-        t = 0.5 * t_end * (_GAUSS_X + 1.0)
-        basis.append(np.array([disc.trial.elem.lbasis(t[None, :], i)[0] for i in range(ud.shape[0])]))
-    return targets, basis
+    ends = targets[targets > 0.0]
+    points = (0.5 * ends[:, None] * (_GAUSS_X + 1.0)[None, :]).ravel()
+    basis = np.array([disc.trial.elem.lbasis(points[None, :], i)[0] for i in range(ud.shape[0])])
+    weights = 0.5 * ends[:, None] * _GAUSS_W[None, :] * disc.h
+    return targets, basis, points, weights
 
 
 def _stretch(reference, a, r):
@@ -1881,7 +1877,7 @@ def _estimate_and_refine(system: System, state: State, ev, *, tol, accuracy, max
     n = system.disc.elements
     if n >= 2 and n % 2 == 0:
         try:
-            half_system, half_state, half_ev = _resolve(system, state, discretization(order, n // 2), tol=estimate_tol,
+            half_system, half_state, _ = _resolve(system, state, discretization(order, n // 2), tol=estimate_tol,
                                                         history=history, label=f"error estimate, {n // 2} elements")
             coarse_q = _solution_quantities(half_system, half_state)
             estimates = richardson_estimate(fine_q, coarse_q, 2.0, order)

@@ -150,7 +150,7 @@ def test_direct_start_stays_on_the_family_from_the_fluid_solution():
     by the independent shooting solver (tol 1e-11): agreement <= 1e-6 on P_c, L, theta_c, tau_c,
     and the same as FE continued by hand through mu = 0.05 ... 0.4 (<= 1e-9)."""
     base = Scene.default()
-    case = [c for c in studies.stability_cases(base) if c.name == "Dc=1.998Rp"][0]
+    case = next(c for c in studies.stability_cases(base) if c.name == "Dc=1.998Rp")
     problem = studies._case_scene(base, case).problem()
     reference = shooting.solve(problem, tol=1e-11)[0]
     e = fe.solve(problem)[0]

@@ -1400,6 +1400,15 @@ def _raise_if_seal_lost(system: System, state: State, t, t_next, prev, prev_lcyl
             f"{2 * system.problem.contact_radius * rp:.4g} um)")
 
 
+# a result whose error estimate exceeds both this multiple of the requested accuracy and
+# UNUSABLE_ESTIMATE (relative) after refinement is not returned: it is not an answer
+UNUSABLE_ACCURACY_FACTOR = 100.0
+UNUSABLE_ESTIMATE = 1e-4
+# P_c + 1 below this: the tension in the pipette (P_c + 1 in units of Pp Rp / 2) has vanished for
+# all practical purposes; the model's hard end (physics.md), not an equilibrium to report
+PIPETTE_TENSION_FLOOR = 1e-3
+
+
 def _check_feasible(problem: Problem, state: State, ev) -> None:
     lcyl = (state.a_t - state.a_cap) / TWO_PI
     if lcyl < 0:
@@ -1407,9 +1416,10 @@ def _check_feasible(problem: Problem, state: State, ev) -> None:
         raise InfeasibleGeometry(
             f"no equilibrium: the capsule cannot seal in the pipette (cylinder length Lcyl = {lcyl * rp:.4g} um < 0 "
             f"at contact diameter {2 * problem.contact_radius * rp:.4g} um)")
-    if state.pc <= -1.0:
+    if state.pc + 1.0 <= PIPETTE_TENSION_FLOOR:
         raise InfeasibleGeometry(
-            f"no equilibrium: internal pressure Pc/Pp = {state.pc:.6g} <= -1 (tension in the pipette vanishes)")
+            f"no equilibrium: the tension in the pipette vanishes (Pc/Pp = {state.pc:.6g}, within "
+            f"{PIPETTE_TENSION_FLOOR:g} of -1: the hard end of the model)")
 
 
 def _solve_from(problem: Problem, system: System, start: State, start_mu: float, *, tol, max_iterations,
@@ -2046,6 +2056,16 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         }
         if branch is not None:
             info["branch"] = branch
+        estimate = info.get("error_estimate")
+        if accuracy is not None and estimate is not None and estimate > max(UNUSABLE_ACCURACY_FACTOR * accuracy,
+                                                                            UNUSABLE_ESTIMATE):
+            # even the finest mesh leaves an error estimate far above the target: not an answer
+            failures.append(NotConverged(
+                f"FE result rejected: discretisation error estimate {estimate:.2g} stays above "
+                f"{max(UNUSABLE_ACCURACY_FACTOR * accuracy, UNUSABLE_ESTIMATE):.2g} at "
+                f"{system.disc.elements} elements per region (P_c = {final_eq.internal_pressure_ratio:.6g})",
+                history=[h["residual"] for h in history]))
+            continue
         solutions.append(replace(final_eq, info=info))
     if not solutions:
         infeasible = [f for f in failures if isinstance(f, InfeasibleGeometry)]

@@ -161,7 +161,9 @@ def physical_scene(chooser, shear_methods=(), kind: str | None = None) -> tuple[
         rs = rc + (4.0 - rc) * chooser.real(0.0, 1.0) ** 2
         q = rc * chooser.real(0.02, 0.98)
         branch = chooser.choice((0, 0, 1))
-        lcyl = chooser.real(0.0, 3.0)
+        # not exactly 0: at Lcyl = 0 the rounding of the scene's numbers (unit conversions) decides
+        # whether the equilibrium seals, amplified by the conditioning of the volume constraint
+        lcyl = chooser.real(1e-6, 3.0)
         rim = unduloid(q, float(rim_parameter(q, rc, branch)))
         alpha = math.asin(rc / rs)
         h = rs * 2.0 * math.sin(alpha / 2.0) ** 2

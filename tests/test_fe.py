@@ -187,8 +187,8 @@ def test_infeasible_geometry_is_reported():
     with pytest.raises(InfeasibleGeometry, match="cannot seal"):
         fe._check_feasible(RED_CELL, unsealed, None)
     slack = state.copy()
-    slack.pc = -1.0
-    with pytest.raises(InfeasibleGeometry, match="<= -1"):
+    slack.pc = -1.0 + 0.5 * fe.PIPETTE_TENSION_FLOOR
+    with pytest.raises(InfeasibleGeometry, match="tension in the pipette vanishes"):
         fe._check_feasible(RED_CELL, slack, None)
     with pytest.raises(InfeasibleGeometry, match="mu > 0"):
         fe.solve(replace(FLUID, pressureless=True))

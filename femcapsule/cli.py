@@ -208,6 +208,24 @@ def cmd_sequence(args) -> int:
     return 0
 
 
+def cmd_suction_sweep(args) -> int:
+    """Tension at the rim against suction at a fixed contact (seed Fig. 6)."""
+    from .analysis import VARIANTS, parse_values, suction_sweep
+    from .outputs import json_text
+
+    scene = _apply_method(_scene(args.scene), args)
+    variants = tuple(v.strip() for v in args.variants.split(",")) if args.variants else VARIANTS
+    for v in variants:
+        if v not in VARIANTS:
+            raise SceneError(f"--variants {v!r}: allowed values are {', '.join(VARIANTS)}", "--variants")
+    result = suction_sweep(scene, parse_values(args.suctions, "--suctions"), variants=variants)
+    if args.json:
+        sys.stdout.write(json_text(result.to_dict()))
+    else:
+        print(result.summary_table())
+    return 0
+
+
 def cmd_fit(args) -> int:
     """Estimate A and V from a detachment experiment, then analyse every step."""
     from .analysis import fit_experiment
@@ -290,6 +308,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=methods, help="override [solver] method")
     p.add_argument("--json", action="store_true", help='print {"steps": [...], "events": [...]} on stdout')
     p.set_defaults(func=cmd_sequence)
+
+    p = sub.add_parser("suction-sweep", help="tension at the rim against suction at a fixed contact (seed Fig. 6)")
+    p.add_argument("scene", nargs="?", help="TOML scene file with shear_modulus > 0 (default: embedded)")
+    p.add_argument("--suctions", required=True, help="Pa: start:stop:count or a comma list, e.g. 2:40:20")
+    p.add_argument("--variants", help="comma list of full, fluid, pressureless (default: all three)")
+    p.add_argument("--method", choices=methods, help="override [solver] method for the shear variants")
+    p.add_argument("--json", action="store_true", help="print the sweep document on stdout")
+    p.set_defaults(func=cmd_suction_sweep)
 
     p = sub.add_parser("fit", help="estimate area and volume from a detachment experiment CSV, analyse each step")
     p.add_argument("experiment", help="CSV with columns suction_<unit>, contact_diameter_um, length_um")

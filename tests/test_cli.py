@@ -141,3 +141,24 @@ def test_run_writes_the_outputs_a_scene_asks_for(tmp_path):
 
     mesh = meshio.read(out / "capsule.vtu")
     assert "tension_meridional_mN_per_m" in mesh.point_data
+
+
+def test_sequence_and_suction_sweep_commands(tmp_path):
+    """The analysis commands print their documented JSON; numbers equal the library's."""
+    from femcapsule.analysis import sequence
+
+    proc = run_cli("sequence", write_scene(tmp_path, 130), "--contact-diameters", "3.0:2.0:3", "--json")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    assert [s["contact_diameter_um"] for s in doc["steps"]] == [3.0, 2.5, 2.0]
+    assert all(CONTRACT_KEYS <= set(s) and "suction_Pa" in s for s in doc["steps"] if s["status"] == "ok")
+    lib = sequence(Scene.from_toml(write_scene(tmp_path, 130)), [3.0, 2.5, 2.0]).to_dict()
+    assert [s.get("internal_pressure_ratio") for s in doc["steps"]] == \
+        [s.get("internal_pressure_ratio") for s in lib["steps"]]
+    proc = run_cli("suction-sweep", "--suctions", "10,20", "--variants", "fluid", "--json")
+    assert proc.returncode == 0, proc.stderr
+    json.loads(proc.stdout)
+    proc = run_cli("suction-sweep", "--suctions", "10,20", "--variants", "sideways")
+    assert proc.returncode == 2 and proc.stderr.startswith("error: --variants 'sideways'")
+    proc = run_cli("sequence", "--contact-diameters", "3.0:x:3")
+    assert proc.returncode == 2 and proc.stderr.startswith("error: --contact-diameters")

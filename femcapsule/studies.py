@@ -193,7 +193,8 @@ def plot_convergence(study: ConvergenceStudy, path_dofs, path_time):
     for path, xkey, xlabel in ((path_dofs, "dofs", "degrees of freedom"), (path_time, "seconds", "run time (s)")):
         fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=120)
         for label, rows in groups.items():
-            rows = sorted(rows, key=lambda r: r[xkey])
+            # in order of refinement (more elements, tighter tolerance): a work-precision line
+            rows = sorted(rows, key=lambda r: (r["elements"] or 0, -(r["tolerance"] or 0.0)))
             err = [max(r[f"err_{q}"] for q in QUANTITIES) for r in rows]
             ax.loglog([r[xkey] for r in rows], err, "o-", label=label)
         ax.set_xlabel(xlabel)

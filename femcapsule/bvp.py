@@ -52,7 +52,7 @@ INITIAL_NODES = 41
 MAX_CONTINUATION_STEPS = 30  # solve_bvp calls per continuation (accepted and rejected steps)
 MIN_CONTINUATION_STEP = 1e-4  # a step below this fraction of the path: the continuation has stalled
 DIRECT_MAX_NODES = 5000  # mesh cap of the direct attempt and of every continuation step
-DEFAULT_TIME_LIMIT = 20.0
+DEFAULT_TIME_LIMIT = 15.0
 STEP_MIN_NODES = 5000  # mesh cap of a continuation step: max(4 x its start mesh, this), <= max_nodes
 EARLY_TENSION_END = 0.1  # P_c + 1 below this and falling towards -1 before the target: stop there
 

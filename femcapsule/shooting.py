@@ -690,7 +690,7 @@ def _trace_points(trace, value_of):
 # public entry point
 # --------------------------------------------------------------------------------------------
 def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterations: int = 100,
-          time_limit: float = 300.0, initial=None, profile_points: int = 201) -> list[Equilibrium]:
+          time_limit: float = 15.0, initial=None, profile_points: int = 201) -> list[Equilibrium]:
     """Equilibria of ``problem`` by shooting, continued from the fluid (cmc) equilibria.
 
     Parameters

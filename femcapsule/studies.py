@@ -311,6 +311,11 @@ def _run_limited(method, scene, options, time_limit):
     return out
 
 
+def _distance(a: dict, b: dict) -> float:
+    """Largest relative difference of the reported quantities of two equilibria."""
+    return max(abs(a[k] - b[k]) / max(abs(b[k]), 1e-300) for k in QUANTITIES)
+
+
 def _scene_fields(scene: Scene) -> dict:
     import dataclasses
 
@@ -361,11 +366,12 @@ def stability(base: Scene, *, quick: bool = False, methods=None, time_limit: flo
                 for other in check_order[method]:
                     ref = results.get(other)
                     if ref and ref["status"] == "ok":
-                        # the other method's equilibrium of the same family: the nearest one
-                        row["check"] = min(
-                            max(abs(out["values"][k] - other_values[k]) / max(abs(other_values[k]), 1e-300)
-                                for k in QUANTITIES)
-                            for other_values in ref["all_values"])
+                        # each equilibrium against the nearest of the other method's (same family);
+                        # check: the primary's distance; verified: how many have a counterpart
+                        distances = [min(_distance(mine, theirs) for theirs in ref["all_values"])
+                                     for mine in out["all_values"]]
+                        row["check"] = distances[0]
+                        row["verified"] = f"{sum(d <= 1e-5 for d in distances)} of {len(distances)}"
                         row["check_against"] = other
                         break
                 row["warnings"] = "; ".join(out.get("warnings", []))
@@ -379,6 +385,8 @@ def stability_table(rows) -> str:
     lines = [head]
     for r in rows:
         check = f"{r['check']:.1e} vs {r['check_against']}" if r.get("check") is not None else ""
+        if r.get("verified") and not r["verified"].startswith("1 of 1"):
+            check += f" ({r['verified']} equilibria matched)"
         detail = (r.get("message") or r.get("warnings") or "").replace("|", "/")
         res = r.get("residual")
         seconds = "" if r.get("seconds") is None else f"{r['seconds']:.3f}"

@@ -15,7 +15,7 @@ InfeasibleGeometry, NotConverged. Anything else -- other exception types, NaN/in
 constraint, a case overrunning its time limit (a hang guard, not a performance assertion) -- fails.
 
 The ``TestKnownBugs`` tests pin inputs found by ``python -m femcapsule.fuzzing`` that currently
-end in a non-femcapsule exception or a non-finite number (see tests/README_fuzz.md for the
+end in a non-femcapsule exception or a non-finite number (see the README section "Reliability" for the
 diagnosis and the proposed fix of each); they fail until the fix lands.
 
 Hypothesis: derandomize=True (CI deterministic), database=None (no .hypothesis directory).

@@ -158,7 +158,9 @@ def physical_scene(chooser, shear_methods=(), kind: str | None = None) -> tuple[
         from .cmc import rim_parameter, unduloid
 
         rc = chooser.real(0.05, 0.95)
-        rs = rc + (4.0 - rc) * chooser.real(0.0, 1.0) ** 2
+        # not Rs = rc exactly: at a hemispherical contact alpha = asin(rc / Rs) amplifies a rounding
+        # error of 1e-16 in the written scene to 1e-8, and P_c moves far more than the planted check allows
+        rs = rc * (1.0 + 1e-6) + (4.0 - rc) * chooser.real(0.0, 1.0) ** 2
         q = rc * chooser.real(0.02, 0.98)
         branch = chooser.choice((0, 0, 1))
         # not exactly 0: at Lcyl = 0 the rounding of the scene's numbers (unit conversions) decides

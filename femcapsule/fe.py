@@ -60,7 +60,8 @@ nodal unknowns, where N is the number of elements *per region*; the scalar equat
 each step is a bordered solve: the sparse field block A (block-diagonal, factorised once with
 ``scipy.sparse.linalg.splu``) and a Schur complement for the scalars. The assembly is vectorised
 over regions, elements and quadrature points with element-independent kernels (:class:`Kernels`)
-and a cached sparsity pattern.
+and a cached sparsity pattern; the Jacobian half of the assembly is evaluated lazily (only when a
+Newton step or a tangent needs it: a converged iterate pays for its residual only).
 
 The reported equilibrium is the family continued in mu from the fluid solution (physics.md): a
 Newton jump from the fluid shape straight to the target mu can land on another family (contact
@@ -195,6 +196,11 @@ def discretization(order: int, elements: int) -> Discretization:
     udofs = trial.element_dofs
     nodes = trial.doflocs[0]
     assert np.all(nodes[udofs[0]] < nodes[udofs[1]]), "MeshLine elements must run along xi"
+    # the vectorised assembly (_regions_residual) relies on this numbering: the vertices are the
+    # dofs 0..N in order along xi and the test dofs are numbered element by element
+    assert (np.array_equal(udofs[0], np.arange(elements)) and np.array_equal(udofs[1], np.arange(1, elements + 1))
+            and np.array_equal(test.element_dofs.T.ravel(), np.arange(test.N))), \
+        "unexpected dof numbering of scikit-fem's line elements"
     return Discretization(
         order=order, elements=elements, mesh=mesh, trial=trial, test=test, xi=xi, dx=trial.dx,
         phi=phi, dphi=dphi, psi=psi, dpsi=dpsi, psi_ends=psi_ends, udofs=udofs, vdofs=test.element_dofs,
@@ -488,6 +494,13 @@ def kernels(order: int, elements: int) -> Kernels:
     )
 
 
+@functools.lru_cache(maxsize=64)
+def _volume_scatter(order: int, elements: int, n_reg: int) -> np.ndarray:
+    """Flat (region, field, trial dof) index of every local volume derivative (for np.bincount)."""
+    ker, nd = kernels(order, elements), discretization(order, elements).ndof
+    return (np.arange(2 * n_reg)[:, None] * nd + ker.trial_index).ravel()
+
+
 def region_terms(disc: Discretization, kind: str, fields: np.ndarray, a0: float, a1: float, p: float,
                  mu: float, reference) -> RegionTerms:
     """Evaluate the weak forms (K), (N), (F) and the volume on one region, with exact derivatives.
@@ -501,9 +514,11 @@ def region_terms(disc: Discretization, kind: str, fields: np.ndarray, a0: float,
 def _maps_at_quadrature(ker: Kernels, kinds: tuple):
     """(g, g_xi), each (R, N, nq), of the region maps ``kinds`` at the quadrature points (cached
     per tuple of map objects: the maps are fixed for a System)."""
-    key = tuple(k if isinstance(k, str) else id(k) for k in kinds)
+    # GradedMap has identity equality and hash, so the tuple itself is the key (the entry keeps
+    # the maps alive: an id cannot be reused while it is cached)
+    key = kinds
     entry = ker.map_cache.get(key)
-    if entry is not None and all(a is b for a, b in zip(entry[0], kinds)):
+    if entry is not None:
         return entry[1], entry[2]
     gs, gxs = [], []
     for kind in kinds:
@@ -531,6 +546,25 @@ def regions_terms(disc: Discretization, kinds: tuple, fields: np.ndarray, a0, a1
     difference). Vectorised over regions, elements and quadrature points (:class:`Kernels`); no
     Python loop over cells. Returns a list of R RegionTerms (views into shared arrays).
     """
+    return _region_terms_list(_regions_jacobian(_regions_residual(disc, kinds, fields, a0, a1, p, mu, reference)))
+
+
+def _region_terms_list(j: dict) -> list:
+    """The R RegionTerms of :func:`_regions_jacobian`'s arrays (views)."""
+    derivs, dv_dax = j["derivs"], j["dv_dax"]
+    return [RegionTerms(res=j["res"][i], blocks=j["blocks"][i], f_ends=j["f_ends"][i], d_a0=derivs[i, 0],
+                        d_a1=derivs[i, 1], d_p=derivs[i, 2], d_mu=j["d_mu"][i], volume=float(j["volume"][i]),
+                        d_volume=j["d_volume"][i], d_volume_a0=-float(dv_dax[i]), d_volume_a1=float(dv_dax[i]),
+                        min_radius=float(j["min_radius"][i]))
+            for i in range(len(derivs))]
+
+
+def _regions_residual(disc: Discretization, kinds: tuple, fields: np.ndarray, a0, a1, p, mu: float, reference):
+    """First half of :func:`regions_terms`: the residual rows ``res`` (R, 3, ntest), the volumes and
+    the minimum radii, plus the quadrature values the derivatives need (a dict, the argument of
+    :func:`_regions_jacobian`). Split so that an evaluation whose Jacobian is never used (a
+    converged Newton iterate) does not pay for it. Relies on the dof layout checked by
+    :func:`discretization` (test dofs element-major, vertices = dofs 0..N along xi)."""
     ker = kernels(disc.order, disc.elements)
     n_el, nq = ker.xi.shape
     n_reg = len(kinds)
@@ -538,7 +572,6 @@ def regions_terms(disc: Discretization, kinds: tuple, fields: np.ndarray, a0, a1
     a0 = np.asarray(a0, dtype=float).reshape(col)
     span = np.asarray(a1, dtype=float).reshape(col) - a0
     p = np.asarray(p, dtype=float).reshape(col)
-    r_n, th_n, tau_n = fields[:, 0], fields[:, 1], fields[:, 2]          # (R, ndof)
     loc = fields[:, :, ker.trial_index].reshape(n_reg, 3, n_el, -1)     # (R, 3, N, nu)
     both = loc @ ker.values                                             # (R, 3, N, 2 nq)
     r, th, tau = both[:, 0, :, :nq], both[:, 1, :, :nq], both[:, 2, :, :nq]
@@ -549,30 +582,72 @@ def regions_terms(disc: Discretization, kinds: tuple, fields: np.ndarray, a0, a1
     r_safe = np.where(r > 0, r, np.nan) if min_radius.min() <= 0 else r   # a non-positive radius is a failed iterate
 
     r0sq = reference.radius_squared(a)
-    dr0sq = reference.d_radius_squared(a)
     inv_r0sq = 1.0 / r0sq
     x = r_safe * r_safe * inv_r0sq                                  # lambda_phi^2
-    # the law is linear in mu: D = mu D_1(x)
-    d_unit, dd_dx_unit = shear_difference_sq(x, 1.0)
-    d_shear, dd_dx = mu * d_unit, mu * dd_dx_unit
-    tphi = tau - d_shear
+    # the law is linear in mu: D = mu D_1(x) with D_1 = 1/x - x (membrane.shear_difference_sq at
+    # mu = 1, inlined: its derivative is only needed by the Jacobian)
+    inv_x = 1.0 / x
+    d_unit = inv_x - x
+    tphi = tau - mu * d_unit
     inv_r = 1.0 / r_safe
-    dtphi_dr = -2.0 * dd_dx * r_safe * inv_r0sq
-    dtphi_da = dd_dx * x * dr0sq * inv_r0sq
     dsx_dax = inv_r / TWO_PI
     sx = ax * dsx_dax
-    dsx_dr = -sx * inv_r
     c, s = np.cos(th), np.sin(th)
     s_r = s * inv_r
-    sx_s_r = sx * s_r
 
     # (K) r_xi - s_xi cos(theta);  (N) tau theta_xi + s_xi ((tau - D) sin(theta)/r - p)
     gn = tphi * s_r - p
+    # (F) axial force at quadrature points
+    fq = r * tau * s - 0.5 * p * r * r
+
+    # projections onto the test functions (N, nv), element-major = test dof order
+    ntest = disc.ntest
+    res = np.empty((n_reg, 3, ntest))
+    integrands = np.empty((n_reg, 2, n_el, nq))
+    integrands[:, 0] = rx - sx * c                     # (K)
+    integrands[:, 1] = tau * thx + sx * gn             # (N)
+    np.matmul(integrands, ker.project_value, out=res[:, :2].reshape(n_reg, 2, n_el, -1))
+    proj_g = fq @ ker.project_grad                     # (R, N, nv)
+
+    # vertex values of F (exact ends): [F psi(1) - F psi(0)]_e / h  -> (R, N, nv)
+    nv1 = n_el + 1
+    r_v, th_v, tau_v = fields[:, 0, :nv1], fields[:, 1, :nv1], fields[:, 2, :nv1]   # vertices 0..N
+    s_v = np.sin(th_v)
+    f_v = r_v * tau_v * s_v + p[:, :, 0] * (-0.5 * r_v * r_v)
+    pl, pr = disc.psi_ends[:, 0], disc.psi_ends[:, 1]      # (nv,)
+    inv_h = 1.0 / disc.h
+    end_f = (f_v[:, 1:, None] * pr - f_v[:, :-1, None] * pl) * inv_h
+    np.subtract(end_f, proj_g, out=res[:, 2].reshape(n_reg, n_el, -1))
+
+    # volume int r sin(theta) a_xi / 2 dxi (true weights dx)
+    half_s_ax = 0.5 * s * ax
+    volume = ((r * half_s_ax) @ ker.dx).sum(axis=1)
+    return dict(disc=disc, ker=ker, n_reg=n_reg, n_el=n_el, nq=nq, p=p, r_v=r_v, th_v=th_v, tau_v=tau_v, s_v=s_v,
+                r=r, tau=tau, thx=thx, g=g, gx=gx, a=a, ax=ax, r_safe=r_safe, reference=reference,
+                inv_r0sq=inv_r0sq, x=x, inv_x=inv_x, mu=mu, d_unit=d_unit, tphi=tphi, inv_r=inv_r, dsx_dax=dsx_dax,
+                sx=sx, c=c, s=s, s_r=s_r, gn=gn, res=res, half_s_ax=half_s_ax, volume=volume, min_radius=min_radius)
+
+
+def _regions_jacobian(q: dict) -> dict:
+    """Second half of :func:`regions_terms`: the exact derivatives, from :func:`_regions_residual`'s
+    values; returns the arrays of the R RegionTerms stacked over regions (:func:`_region_terms_list`)."""
+    disc, ker, n_reg, n_el, nq, p = q["disc"], q["ker"], q["n_reg"], q["n_el"], q["nq"], q["p"]
+    r, tau, thx = q["r"], q["tau"], q["thx"]
+    g, gx, a, ax, r_safe = q["g"], q["gx"], q["a"], q["ax"], q["r_safe"]
+    inv_r0sq, x, mu = q["inv_r0sq"], q["x"], q["mu"]
+    d_unit, tphi, inv_r, dsx_dax, sx, c, s, s_r, gn = (q["d_unit"], q["tphi"], q["inv_r"], q["dsx_dax"], q["sx"],
+                                                        q["c"], q["s"], q["s_r"], q["gn"])
+    res, half_s_ax, volume, min_radius = q["res"], q["half_s_ax"], q["volume"], q["min_radius"]
+    dr0sq = q["reference"].d_radius_squared(a)
+    inv_x = q["inv_x"]
+    dd_dx = mu * -(inv_x * inv_x + 1.0)        # dD/dx = -mu (1/x^2 + 1) (membrane.shear_difference_sq)
+    dtphi_dr = -2.0 * dd_dx * r_safe * inv_r0sq
+    dtphi_da = dd_dx * x * dr0sq * inv_r0sq
+    dsx_dr = -sx * inv_r
+    sx_s_r = sx * s_r
     n_ax = dsx_dax * gn
     n_a = sx_s_r * dtphi_da
     k_ax = -dsx_dax * c
-    # (F) axial force at quadrature points
-    fq = r * tau * s - 0.5 * p * r * r
 
     # coefficients of the local matrices, written into one buffer (np.stack costs more than the math)
     coef = np.empty((n_reg, 8, n_el, nq))
@@ -591,78 +666,52 @@ def regions_terms(disc: Discretization, kinds: tuple, fields: np.ndarray, a0, a1
     np.matmul(coef[:, 5:], ker.pair_value_grad, out=blocks[:, 5:])
     np.negative(blocks[:, 5:], out=blocks[:, 5:])              # (F) interior: - int F v_xi
 
-    # projections onto the test functions (N, nv), element-major
-    integrands = np.empty((n_reg, 8, n_el, nq))
-    integrands[:, 0] = rx - sx * c                     # (K)
-    integrands[:, 1] = tau * thx + sx * gn             # (N)
+    # d/d(a0, a1, p) of the rows K, N, F: derivs[:, parameter, row]; projections element-major
+    ntest = disc.ntest
+    derivs = np.zeros((n_reg, 3, 3, ntest))
+    integrands = np.empty((n_reg, 6, n_el, nq))
     k_ax_gx = k_ax * gx
-    np.negative(k_ax_gx, out=integrands[:, 2])         # d(K)/d a0, d a1
-    integrands[:, 3] = k_ax_gx
+    np.negative(k_ax_gx, out=integrands[:, 0])         # d(K)/d a0, d a1
+    integrands[:, 1] = k_ax_gx
     n_ax_gx = n_ax * gx
     n_a_g = n_a * g
-    integrands[:, 4] = n_a - n_a_g - n_ax_gx           # d(N)/d a0, d a1
-    np.add(n_a_g, n_ax_gx, out=integrands[:, 5])
-    np.negative(sx, out=integrands[:, 6])              # d(N)/d p
-    integrands[:, 7] = integrands[:, 6] * d_unit * s_r    # d(N)/d mu
-    proj_v = integrands @ ker.project_value            # (R, 8, N, nv)
-    f_integrands = np.empty((n_reg, 2, n_el, nq))
-    f_integrands[:, 0] = fq
-    np.multiply(r, -0.5 * r, out=f_integrands[:, 1])
-    proj_g = f_integrands @ ker.project_grad           # (R, 2, N, nv)
-
-    # vertex values of F (exact ends) and derivatives there
-    s_n, c_n = np.sin(th_n), np.cos(th_n)
-    f_nodes = np.empty((n_reg, 2, disc.ndof))
-    f_nodes[:, 1] = -0.5 * r_n * r_n                   # dF/dp
-    f_nodes[:, 0] = r_n * tau_n * s_n + p[:, :, 0] * f_nodes[:, 1]
-    pl, pr = disc.psi_ends[:, 0], disc.psi_ends[:, 1]      # (nv,)
-    left, right = disc.udofs[0], disc.udofs[1]
+    integrands[:, 2] = n_a - n_a_g - n_ax_gx           # d(N)/d a0, d a1
+    np.add(n_a_g, n_ax_gx, out=integrands[:, 3])
+    np.negative(sx, out=integrands[:, 4])              # d(N)/d p
+    integrands[:, 5] = integrands[:, 4] * d_unit * s_r    # d(N)/d mu
+    proj_v = (integrands @ ker.project_value).reshape(n_reg, 6, ntest)
+    derivs[:, 0:2, 0] = proj_v[:, 0:2]
+    derivs[:, 0:2, 1] = proj_v[:, 2:4]
+    derivs[:, 2, 1] = proj_v[:, 4]
+    d_mu = proj_v[:, 5]
+    # d(F row)/dp: end terms of dF/dp = -r^2/2 minus the interior projection
+    r_v, th_v, tau_v, s_v = q["r_v"], q["th_v"], q["tau_v"], q["s_v"]
+    pl, pr = disc.psi_ends[:, 0], disc.psi_ends[:, 1]
     inv_h = 1.0 / disc.h
-    # [v psi(1) - v psi(0)]_e / h  -> (R, 2, N, nv)
-    end_terms = (f_nodes[:, :, right, None] * pr - f_nodes[:, :, left, None] * pl) * inv_h
+    fp_v = -0.5 * r_v * r_v
+    end_p = (fp_v[:, 1:, None] * pr - fp_v[:, :-1, None] * pl) * inv_h
+    np.subtract(end_p, (r * (-0.5 * r)) @ ker.project_grad, out=derivs[:, 2, 2].reshape(n_reg, n_el, -1))
 
-    ntest = disc.ntest
-    ti = ker.test_index
-    res = np.empty((n_reg, 3, ntest))
-    res[:, 0, ti] = proj_v[:, 0].reshape(n_reg, -1)
-    res[:, 1, ti] = proj_v[:, 1].reshape(n_reg, -1)
-    res[:, 2, ti] = (end_terms[:, 0] - proj_g[:, 0]).reshape(n_reg, -1)
-
-    fn = np.empty((n_reg, 3, disc.ndof))
-    fn[:, 0] = tau_n * s_n - p[:, :, 0] * r_n
-    fn[:, 1] = r_n * tau_n * c_n
-    fn[:, 2] = r_n * s_n
+    # dF/d(r, theta, tau) at the vertices (dofs 0..N), scaled by 1/h, at each element's left/right end
+    fn = np.empty((n_reg, 3, n_el + 1))
+    fn[:, 0] = tau_v * s_v - p[:, :, 0] * r_v
+    fn[:, 1] = r_v * tau_v * np.cos(th_v)
+    np.multiply(r_v, s_v, out=fn[:, 2])
     f_ends = np.empty((n_reg, 2, 3, n_el))
-    f_ends[:, 0] = fn[:, :, left]
-    f_ends[:, 1] = fn[:, :, right]
-    f_ends *= inv_h
+    np.multiply(fn[:, :, :n_el], inv_h, out=f_ends[:, 0])
+    np.multiply(fn[:, :, 1:], inv_h, out=f_ends[:, 1])
 
-    derivs = np.zeros((n_reg, 3, 3, ntest))            # d/d(a0, a1, p) of the rows K, N, F
-    derivs[:, 0, 0, ti] = proj_v[:, 2].reshape(n_reg, -1)
-    derivs[:, 1, 0, ti] = proj_v[:, 3].reshape(n_reg, -1)
-    derivs[:, 0, 1, ti] = proj_v[:, 4].reshape(n_reg, -1)
-    derivs[:, 1, 1, ti] = proj_v[:, 5].reshape(n_reg, -1)
-    derivs[:, 2, 1, ti] = proj_v[:, 6].reshape(n_reg, -1)
-    derivs[:, 2, 2, ti] = (end_terms[:, 1] - proj_g[:, 1]).reshape(n_reg, -1)
-    d_mu = np.empty((n_reg, ntest))
-    d_mu[:, ti] = proj_v[:, 7].reshape(n_reg, -1)
-
-    # volume int r sin(theta) a_xi / 2 dxi (true weights dx)
-    half_s_ax = 0.5 * s * ax
-    volume = ((r * half_s_ax) @ ker.dx).sum(axis=1)
     dv_coef = np.empty((n_reg, 2, n_el, nq))
     dv_coef[:, 0] = half_s_ax
     dv_coef[:, 1] = 0.5 * r * c * ax
     dv_loc = dv_coef @ ker.volume_value                # (R, 2, N, nu)
     nd = disc.ndof
     d_volume = np.zeros((n_reg, 3, nd))
-    index = (np.arange(2 * n_reg)[:, None] * nd + ker.trial_index).ravel()
+    index = _volume_scatter(disc.order, disc.elements, n_reg)
     d_volume[:, :2] = np.bincount(index, weights=dv_loc.ravel(), minlength=2 * n_reg * nd).reshape(n_reg, 2, nd)
     dv_dax = ((0.5 * r * s * gx) @ ker.dx).sum(axis=1)   # d/d(a1 - a0) of a_xi = (a1 - a0) g_xi
-    return [RegionTerms(res=res[i], blocks=blocks[i], f_ends=f_ends[i], d_a0=derivs[i, 0], d_a1=derivs[i, 1],
-                        d_p=derivs[i, 2], d_mu=d_mu[i], volume=float(volume[i]), d_volume=d_volume[i],
-                        d_volume_a0=-float(dv_dax[i]), d_volume_a1=float(dv_dax[i]), min_radius=float(min_radius[i]))
-            for i in range(n_reg)]
+    return dict(res=res, blocks=blocks, f_ends=f_ends, derivs=derivs, d_mu=d_mu, volume=volume, d_volume=d_volume,
+                dv_dax=dv_dax, min_radius=min_radius)
 
 
 def skfem_forms(kind: str, a0: float, a1: float, p: float, mu: float, reference):
@@ -745,6 +794,10 @@ class System:
         self.regions = ("cap", "free") if cap == "free" else ("free",)
         self.reference = fast_reference(problem.reference)
         self.volume_target = float(problem.volume)
+        # constants of the scene read on every evaluation (Problem computes them from the contact cap)
+        self._rim_area = float(problem.rim_area)
+        self._indent_volume = float(problem.indent_volume)
+        self._contact_radius = float(problem.contact_radius)
 
     # -- layout ------------------------------------------------------------------------------
     @property
@@ -767,10 +820,11 @@ class System:
 
     def unpack(self, u, sc, template: State) -> State:
         nd = self.disc.ndof
-        fields = {name: u[i * 3 * nd:(i + 1) * 3 * nd].reshape(3, nd).copy() for i, name in enumerate(self.regions)}
+        whole = np.array(u[:self.field_size]).reshape(len(self.regions), 3, nd)   # one copy for all regions
+        fields = dict(zip(self.regions, whole))
         st = State(fields, template.a_cap, template.a_t, template.pc)
-        for n, v in zip(self.scalar_names, sc):
-            setattr(st, n, float(v))
+        for n, v in zip(self.scalar_names, sc.tolist()):
+            setattr(st, n, v)
         if self.pc_fixed is not None:
             st.pc = float(self.pc_fixed)
         if self.cap == "hemisphere":
@@ -779,90 +833,115 @@ class System:
 
     # -- evaluation --------------------------------------------------------------------------
     def evaluate(self, state: State, jacobian: bool = True):
-        """Residuals (field rows, scalar rows) and, if asked, the blocks A, B, C, D of the Jacobian.
+        """Residuals (field rows, scalar rows) and the blocks A, B, C, D of the Jacobian.
 
         Field rows per region: K, N, F (k N each) then 3 boundary rows; scalar rows: cap tangency
         (free cap), rim radius, volume (unless P_c is fixed). Columns: region fields, then scalars.
+        Returns an :class:`_Evaluation`: "field", "scalar", "volumes" (per region), "min_radius",
+        "volume" at once; the Jacobian ("jacobian_values", "A_data", "A", "B", "C", "D") and the
+        full "terms" (RegionTerms per region) are computed on first access, from values frozen at this call
+        (later changes of mu or P_c mode do not affect them). ``jacobian`` is accepted for
+        compatibility: the Jacobian is always lazy (a converged iterate never pays for it).
         """
-        prob, disc = self.problem, self.disc
+        disc = self.disc
         nd, nt = disc.ndof, disc.ntest
         scal = {n: i for i, n in enumerate(self.scalar_names)}
         m = len(scal)
         pc = state.pc if self.pc_fixed is None else float(self.pc_fixed)
         if "cap" in self.regions:
-            batch = regions_terms(disc, (CAP_MAP, self.free_map), np.array([state.fields["cap"], state.fields["free"]]),
-                                  (0.0, state.a_t), (state.a_cap, prob.rim_area), (2.0 * (pc + 1.0), 2.0 * pc),
-                                  self.mu, self.reference)
+            fc, ff = state.fields["cap"], state.fields["free"]
+            partial = _regions_residual(disc, (CAP_MAP, self.free_map), np.array([fc, ff]),
+                                        (0.0, state.a_t), (state.a_cap, self._rim_area), (2.0 * (pc + 1.0), 2.0 * pc),
+                                        self.mu, self.reference)
         else:
-            batch = regions_terms(disc, (self.free_map,), state.fields["free"][None], (state.a_t,), (prob.rim_area,),
-                                  (2.0 * pc,), self.mu, self.reference)
-        terms = dict(zip(self.regions, batch))
-        min_radius = min(t.min_radius for t in terms.values())
+            ff = state.fields["free"]
+            partial = _regions_residual(disc, (self.free_map,), ff[None], (state.a_t,), (self._rim_area,),
+                                        (2.0 * pc,), self.mu, self.reference)
+        res_all, volumes_all = partial["res"], partial["volume"]
+        volumes = {name: float(volumes_all[i]) for i, name in enumerate(self.regions)}
+        min_radius = float(partial["min_radius"].min())
 
         rf = np.empty(self.field_size)
-        bmat = np.zeros((self.field_size, m))
-        cmat = np.zeros((m, self.field_size))
-        dmat = np.zeros((m, m))
         rs = np.zeros(m)
-        signed_ends = np.array([-disc.psi_ends[:, 0], disc.psi_ends[:, 1]])     # (2, nv): left, right
-        vals = []
         volume = 0.0
+        first, last = disc.first, disc.last
         for ireg, name in enumerate(self.regions):
-            t = terms[name]
             f = state.fields[name]
             off = ireg * 3 * nd
-            rf[off:off + 3 * nt] = t.res.ravel()
+            rf[off:off + 3 * nt] = res_all[ireg].ravel()
             bc = off + 3 * nt
             if name == "cap":
-                rf[bc:bc + 3] = (f[0, disc.first], f[1, disc.first], f[0, disc.last] - 1.0)
-                a0_col, a1_col = None, scal.get("a_cap")
+                rf[bc:bc + 3] = (f[0, first], f[1, first], f[0, last] - 1.0)
             else:
-                rf[bc:bc + 3] = (f[0, disc.first] - 1.0, f[1, disc.first] - HALF_PI, f[2, disc.first] - (pc + 1.0))
-                a0_col, a1_col = scal.get("a_t"), None
-                if "pc" in scal:
-                    bmat[bc + 2, scal["pc"]] = -1.0
-            volume += t.volume
-            if jacobian:
-                vals.append(t.blocks.ravel())
-                # exact end terms of (F): d/d(vertex value) of F(right) psi(1) - F(left) psi(0)
-                vals.append((signed_ends[:, None, :, None] * t.f_ends[:, :, None, :]).ravel())
-                vals.append(np.ones(3))
-                if a0_col is not None:
-                    bmat[off:off + 3 * nt, a0_col] = t.d_a0.ravel()
-                if a1_col is not None:
-                    bmat[off:off + 3 * nt, a1_col] = t.d_a1.ravel()
-                if "pc" in scal:
-                    bmat[off:off + 3 * nt, scal["pc"]] = 2.0 * t.d_p.ravel()   # p = 2 (P_c + 1) or 2 P_c
+                rf[bc:bc + 3] = (f[0, first] - 1.0, f[1, first] - HALF_PI, f[2, first] - (pc + 1.0))
+            volume += volumes[name]
 
         # scalar equations
         irow = 0
-        free_off = (len(self.regions) - 1) * 3 * nd
         if self.cap == "free":
-            rs[irow] = state.fields["cap"][1, disc.last] - HALF_PI
-            cmat[irow, nd + disc.last] = 1.0
+            rs[irow] = state.fields["cap"][1, last] - HALF_PI
             irow += 1
-        rs[irow] = state.fields["free"][0, disc.last] - prob.contact_radius
-        cmat[irow, free_off + disc.last] = 1.0
+        rs[irow] = ff[0, last] - self._contact_radius
         irow += 1
         if self.pc_fixed is None:
             if self.cap == "free":
-                v_cap, a_cap = terms["cap"].volume, state.a_cap
+                v_cap, a_cap = volumes["cap"], state.a_cap
             else:
                 v_cap, a_cap = HEMISPHERE_VOLUME, HEMISPHERE_AREA
-            v_free = terms["free"].volume
-            rs[irow] = v_cap + 0.5 * (state.a_t - a_cap) + v_free - prob.indent_volume - self.volume_target
-            if jacobian:
-                for ireg, name in enumerate(self.regions):
-                    cmat[irow, ireg * 3 * nd:(ireg + 1) * 3 * nd] = terms[name].d_volume.ravel()
-                dmat[irow, scal["a_t"]] = 0.5 + terms["free"].d_volume_a0
-                if self.cap == "free":
-                    dmat[irow, scal["a_cap"]] = -0.5 + terms["cap"].d_volume_a1
-        out = {"field": rf, "scalar": rs, "terms": terms, "min_radius": min_radius,
-               "volume": volume}
-        if jacobian:
-            out = _Evaluation(out)
-            out.update(A_data=self._assemble_data(np.concatenate(vals)), B=bmat, C=cmat, D=dmat, system=self)
+            v_free = volumes["free"]
+            rs[irow] = v_cap + 0.5 * (state.a_t - a_cap) + v_free - self._indent_volume - self.volume_target
+        out = _Evaluation(field=rf, scalar=rs, volumes=volumes, min_radius=min_radius, volume=volume, system=self)
+        out.pending = (partial, scal, self.pc_fixed is None)
         return out
+
+    def _jacobian(self, ev) -> None:
+        """Fill ev's "jacobian_arrays", "jacobian_values", "B", "C", "D" (the lazy part of :meth:`evaluate`)."""
+        partial, scal, pc_free = ev.pending
+        ev.pending = None
+        disc = self.disc
+        nd, nt = disc.ndof, disc.ntest
+        m = len(scal)
+        jac = _regions_jacobian(partial)
+        blocks, f_ends, derivs = jac["blocks"], jac["f_ends"], jac["derivs"]
+        d_volume, dv_dax = jac["d_volume"], jac["dv_dax"]
+        bmat = np.zeros((self.field_size, m))
+        cmat = np.zeros((m, self.field_size))
+        dmat = np.zeros((m, m))
+        signed_ends = _signed_ends(disc.order, disc.elements)     # (2, 1, nv, 1): -psi(0), psi(1)
+        pc_col = scal.get("pc")
+        vals = []
+        # exact end terms of (F): d/d(vertex value) of F(right) psi(1) - F(left) psi(0), all regions
+        ends = signed_ends * f_ends[:, :, :, None, :]                   # (R, 2, 3, nv, N)
+        for ireg, name in enumerate(self.regions):
+            off = ireg * 3 * nd
+            bc = off + 3 * nt
+            vals.append(blocks[ireg].ravel())
+            vals.append(ends[ireg].ravel())
+            vals.append(_BOUNDARY_ONES)
+            if name == "cap":
+                if "a_cap" in scal:
+                    bmat[off:bc, scal["a_cap"]] = derivs[ireg, 1].ravel()
+            else:
+                if "a_t" in scal:
+                    bmat[off:bc, scal["a_t"]] = derivs[ireg, 0].ravel()
+                if pc_col is not None:
+                    bmat[bc + 2, pc_col] = -1.0
+            if pc_col is not None:
+                np.multiply(derivs[ireg, 2].ravel(), 2.0, out=bmat[off:bc, pc_col])   # p = 2 (P_c + 1) or 2 P_c
+        irow = 0
+        free_off = (len(self.regions) - 1) * 3 * nd
+        if self.cap == "free":
+            cmat[irow, nd + disc.last] = 1.0
+            irow += 1
+        cmat[irow, free_off + disc.last] = 1.0
+        irow += 1
+        if pc_free:
+            cmat[irow] = d_volume.ravel()              # regions in order, (3, ndof) each
+            free = self.regions.index("free")
+            dmat[irow, scal["a_t"]] = 0.5 + -float(dv_dax[free])
+            if self.cap == "free":
+                dmat[irow, scal["a_cap"]] = -0.5 + float(dv_dax[self.regions.index("cap")])
+        ev.update(jacobian_arrays=jac, jacobian_values=np.concatenate(vals), B=bmat, C=cmat, D=dmat)
 
     def _layout(self):
         """Rows and columns of the field block's entries, in the order :meth:`evaluate` lists
@@ -916,7 +995,7 @@ class System:
         out = np.zeros(self.field_size)
         for ireg, name in enumerate(self.regions):
             off = ireg * 3 * nd
-            out[off + nt:off + 2 * nt] = ev["terms"][name].d_mu
+            out[off + nt:off + 2 * nt] = ev["jacobian_arrays"]["d_mu"][ireg]
         return out
 
     def full_jacobian(self, ev) -> np.ndarray:
@@ -924,12 +1003,36 @@ class System:
         return np.block([[ev["A"].toarray(), ev["B"]], [ev["C"], ev["D"]]])
 
 
+_BOUNDARY_ONES = np.ones(3)        # the boundary rows' entries (d(value - target)/d(value))
+
+
+@functools.lru_cache(maxsize=32)
+def _signed_ends(order: int, elements: int) -> np.ndarray:
+    """(2, 1, nv, 1): -psi(0) and psi(1), the signs of the (F) end terms at the left/right vertex."""
+    disc = discretization(order, elements)
+    return np.array([-disc.psi_ends[:, 0], disc.psi_ends[:, 1]])[:, None, :, None]
+
+
 class _Evaluation(dict):
-    """The dict returned by :meth:`System.evaluate`; the sparse field block ``"A"`` (CSC) is built
-    on first access from ``"A_data"`` (the banded solver of :func:`bordered_solve` does not need it)."""
+    """The dict returned by :meth:`System.evaluate`. The Jacobian ("jacobian_values": the field
+    block's entries in System._layout order, "B", "C", "D") and the full RegionTerms ("terms") are
+    computed on first access (:meth:`System._jacobian`); the CSC data ``"A_data"`` and the sparse
+    field block ``"A"`` likewise (the banded solver of :func:`bordered_solve` needs neither)."""
+
+    pending = None
+    LAZY = ("jacobian_arrays", "jacobian_values", "B", "C", "D")
 
     def __missing__(self, key):
-        if key == "A" and "A_data" in self:
+        if key in self.LAZY and self.pending is not None:
+            self["system"]._jacobian(self)
+            return self[key]
+        if key == "A_data":
+            self["A_data"] = self["system"]._assemble_data(self["jacobian_values"])
+            return self["A_data"]
+        if key == "terms":
+            self["terms"] = dict(zip(self["system"].regions, _region_terms_list(self["jacobian_arrays"])))
+            return self["terms"]
+        if key == "A":
             self["A"] = self["system"]._assemble(self["A_data"])
             return self["A"]
         raise KeyError(key)
@@ -955,6 +1058,7 @@ class BandLayout:
     row_order: np.ndarray
     column_rank: np.ndarray
     n: int
+    entries: np.ndarray   # flat band position of every listed entry (System._layout order): duplicates sum
 
 
 @functools.lru_cache(maxsize=32)
@@ -962,7 +1066,7 @@ def _band_layout(order: int, elements: int, regions: tuple):
     """The :class:`BandLayout` of the field block, or None if the permuted bandwidth is not small."""
     disc = discretization(order, elements)
     nd, nt = disc.ndof, disc.ntest
-    _, indices, indptr, _ = _sparsity_pattern(order, elements, regions)
+    inverse, indices, indptr, _ = _sparsity_pattern(order, elements, regions)
     n = 3 * nd * len(regions)
     rank = np.empty(nd, dtype=np.int64)
     rank[disc.node_order] = np.arange(nd)
@@ -986,7 +1090,8 @@ def _band_layout(order: int, elements: int, regions: tuple):
         return None
     ldab = 2 * kl + ku + 1
     flat = new_cols * ldab + (kl + ku + new_rows - new_cols)
-    return BandLayout(kl=kl, ku=ku, flat=flat, row_order=row_order, column_rank=column_rank, n=n)
+    return BandLayout(kl=kl, ku=ku, flat=flat, row_order=row_order, column_rank=column_rank, n=n,
+                      entries=flat[inverse])
 
 
 @functools.lru_cache(maxsize=32)
@@ -1004,7 +1109,7 @@ def _sparsity_pattern(order: int, elements: int, regions: tuple):
 
 
 def _residual_norm(ev) -> float:
-    r = max(np.max(np.abs(ev["field"])), np.max(np.abs(ev["scalar"])) if ev["scalar"].size else 0.0)
+    r = max(np.abs(ev["field"]).max(), np.abs(ev["scalar"]).max() if ev["scalar"].size else 0.0)
     return float(r) if np.isfinite(r) else math.inf
 
 
@@ -1019,17 +1124,23 @@ def bordered_solve(ev, field=None, scalar=None):
     field = ev["field"] if field is None else field
     scalar = ev["scalar"] if scalar is None else scalar
     columns = 1 if field.ndim == 1 else field.shape[1]
-    rhs = np.column_stack([field, ev["B"]])
+    bmat = ev["B"]
+    rhs = np.empty((bmat.shape[0], columns + bmat.shape[1]))
+    rhs[:, :columns] = field.reshape(bmat.shape[0], columns)
+    rhs[:, columns:] = bmat
     system = ev.get("system")
     band = _band_layout(system.disc.order, system.disc.elements, system.regions) if system is not None else None
     if band is not None:
-        sol = _band_solve(band, ev["A_data"], rhs)
+        sol = _band_solve(band, ev["jacobian_values"], rhs, listed=True)
     else:
         sol = splu(ev["A"]).solve(rhs)
     x_r, x_b = sol[:, :columns], sol[:, columns:]
     if ev["scalar"].size:
         schur = ev["D"] - ev["C"] @ x_b
-        ds = np.linalg.solve(schur, scalar.reshape(-1, columns) - ev["C"] @ x_r)
+        # LAPACK gesv directly (what numpy.linalg.solve calls, without its Python overhead)
+        _, _, ds, info = scipy.linalg.lapack.dgesv(schur, scalar.reshape(-1, columns) - ev["C"] @ x_r)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"singular Schur complement (dgesv info {info})")
         du = x_r - x_b @ ds
     else:
         ds = np.zeros((0, columns))
@@ -1039,12 +1150,16 @@ def bordered_solve(ev, field=None, scalar=None):
     return du, ds
 
 
-def _band_solve(band: BandLayout, data: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Solve A x = rhs (A given by its CSC data on the cached pattern) with LAPACK dgbsv (LU with
-    partial pivoting) on the permuted band layout. Raises numpy.linalg.LinAlgError if singular."""
+def _band_solve(band: BandLayout, data: np.ndarray, rhs: np.ndarray, listed: bool = False) -> np.ndarray:
+    """Solve A x = rhs (A given by its CSC data on the cached pattern, or with ``listed`` by the
+    entries in System._layout order, duplicates summed straight into the band) with LAPACK dgbsv
+    (LU with partial pivoting) on the permuted band layout. Raises numpy.linalg.LinAlgError if singular."""
     ldab = 2 * band.kl + band.ku + 1
-    ab_t = np.zeros((band.n, ldab))
-    ab_t.flat[band.flat] = data
+    if listed:
+        ab_t = np.bincount(band.entries, weights=data, minlength=band.n * ldab).reshape(band.n, ldab)
+    else:
+        ab_t = np.zeros((band.n, ldab))
+        ab_t.flat[band.flat] = data
     b = np.asfortranarray(rhs[band.row_order])
     _, _, x, info = scipy.linalg.lapack.dgbsv(band.kl, band.ku, ab_t.T, b, overwrite_ab=1, overwrite_b=1)
     if info != 0:
@@ -1081,11 +1196,11 @@ def newton(system: System, state: State, *, tol: float, max_iterations: int, his
                                 note=f"singular Jacobian: {exc}"))
             break
         u, sc = system.pack(state)
-        step = float(max(np.max(np.abs(du)), np.max(np.abs(ds)) if ds.size else 0.0))
+        step = float(max(np.abs(du).max(), np.abs(ds).max() if ds.size else 0.0))
         if not np.isfinite(step):
             history.append(dict(stage=stage, iteration=it, residual=res, step=step, damping=0.0))
             break
-        scale = 1.0 + max(np.max(np.abs(u)), np.max(np.abs(sc)) if sc.size else 0.0)
+        scale = 1.0 + max(np.abs(u).max(), np.abs(sc).max() if sc.size else 0.0)
         if res <= 1e3 * tol and step <= 1e-9 * scale:
             # at the round-off floor (large tensions, many elements: the 1/h-scaled rows carry
             # cancellation errors ~ 1e-16 |terms| N): one full step, accepted if it does not
@@ -1191,29 +1306,34 @@ def _arc_and_height(disc: Discretization, kind: str, fields, a0, a1):
     """
     ud = disc.udofs
     nu = ud.shape[0]
-    loc = fields[:, ud]                                     # (3, nu, N)
-    targets, basis, points, weights = _segment_quadrature(disc.order, disc.elements)
-    vals = np.einsum("fie,ig->feg", loc[:2], basis)         # (2, N, n_seg * 8)
+    basis_t, weights, xi, nonzero, right = _arc_plan(disc.order, disc.elements)
+    vals = fields[:2, ud].transpose(0, 2, 1) @ basis_t     # (2, N, n_seg * 8): r, theta
     r, th = vals[0], vals[1]
-    xi = disc.nodes[ud[0]][:, None] + disc.h * points[None, :]
-    _, ax, _, _ = material_map(kind, xi, a0, a1)
-    sx = ax / (TWO_PI * r)
+    _, ax, _, _ = material_map(kind, xi, a0, a1, cache=True)
     n_seg = weights.shape[0]
-    ds_seg = np.einsum("esg,sg->se", (sx).reshape(disc.elements, n_seg, -1), weights)
-    dz_seg = np.einsum("esg,sg->se", (sx * np.sin(th)).reshape(disc.elements, n_seg, -1), weights)
-    ds_local = np.zeros((nu, disc.elements))
-    dz_local = np.zeros((nu, disc.elements))
-    nonzero = targets > 0.0
-    ds_local[nonzero], dz_local[nonzero] = ds_seg, dz_seg
+    integrand = np.empty((2,) + r.shape)
+    np.divide(ax / TWO_PI, r, out=integrand[0])             # s_xi
+    np.multiply(integrand[0], np.sin(th), out=integrand[1])  # s_xi sin(theta)
+    seg = (integrand.reshape(2, disc.elements, n_seg, -1) * weights).sum(axis=3)   # (2, N, n_seg)
+    local = np.zeros((2, nu, disc.elements))
+    local[:, nonzero] = seg.transpose(0, 2, 1)
     # cumulative along elements: value at each element's left vertex
-    right = int(np.flatnonzero(targets == 1.0)[0])
-    s_left = np.concatenate([[0.0], np.cumsum(ds_local[right])[:-1]])
-    z_left = np.concatenate([[0.0], np.cumsum(dz_local[right])[:-1]])
-    s_nodes = np.zeros(disc.ndof)
-    z_nodes = np.zeros(disc.ndof)
-    s_nodes[ud] = s_left + ds_local
-    z_nodes[ud] = z_left + dz_local
-    return s_nodes, z_nodes
+    left_values = np.zeros((2, disc.elements))
+    np.cumsum(local[:, right, :-1], axis=1, out=left_values[:, 1:])
+    nodes = np.zeros((2, disc.ndof))
+    nodes[:, ud] = left_values[:, None, :] + local
+    return nodes[0], nodes[1]
+
+
+@functools.lru_cache(maxsize=32)
+def _arc_plan(order: int, elements: int):
+    """(basis^T-ready (nu, G) trial basis, (n_seg, 8) weights, (N, G) xi of the points, mask of the
+    nodes with a segment, local index of the right vertex) for :func:`_arc_and_height` (cached)."""
+    disc = discretization(order, elements)
+    targets, basis, points, weights = _segment_quadrature(order, elements)
+    xi = disc.nodes[disc.udofs[0]][:, None] + disc.h * points[None, :]
+    xi.setflags(write=False)
+    return basis, weights, xi, targets > 0.0, int(np.flatnonzero(targets == 1.0)[0])
 
 
 @functools.lru_cache(maxsize=32)
@@ -1244,8 +1364,18 @@ def _stretch(reference, a, r):
 def _region_profile(problem, mu, code, a, s, z, r, theta, tau):
     lam = _stretch(problem.reference, a, r)
     d, _ = shear_difference_sq(lam * lam, mu)
+    region = code if isinstance(code, np.ndarray) else np.full(a.shape, code)    # code: one or per point
     return Profile(a=a, s=s, r=r, z=z, theta=theta, tau_m=tau, tau_phi=tau - d, lambda_m=1.0 / lam,
-                   lambda_phi=lam, region=np.full(a.shape, code))
+                   lambda_phi=lam, region=region)
+
+
+def _profile_of_parts(problem, mu, parts) -> Profile:
+    """One Profile of the regions ``parts`` = [(code, a, s, z, r, theta, tau_m), ...] in order
+    (what Profile.concatenate of the :func:`_region_profile` of each gives, computed in one pass)."""
+    parts = [p for p in parts if len(p[1])]
+    a, s, z, r, theta, tau = (np.concatenate([p[k] for p in parts]) for k in range(1, 7))
+    region = np.concatenate([np.full(p[1].shape, p[0]) for p in parts])
+    return _region_profile(problem, mu, region, a, s, z, r, theta, tau)
 
 
 def build_equilibrium(system: System, state: State, ev, info: dict, cylinder_points: int = 9) -> Equilibrium:
@@ -1258,16 +1388,16 @@ def build_equilibrium(system: System, state: State, ev, info: dict, cylinder_poi
         f = state.fields["cap"]
         s_c, z_c = _arc_and_height(disc, CAP_MAP, f, 0.0, state.a_cap)
         a_c = material_map(CAP_MAP, disc.nodes, 0.0, state.a_cap)[0]
-        parts.append(_region_profile(prob, mu, CAP, a_c[order], s_c[order], z_c[order], f[0][order],
+        parts.append((CAP, a_c[order], s_c[order], z_c[order], f[0][order],
                                      f[1][order], f[2][order]))
-        cap_volume = ev["terms"]["cap"].volume
+        cap_volume = ev["volumes"]["cap"]
         cap_length, cap_arc = float(z_c[disc.last]), float(s_c[disc.last])
         a_cap = state.a_cap
     else:
         n_cap = 2 * disc.order * disc.elements + 1
         phi = np.linspace(0.0, HALF_PI, n_cap)
         a_c = TWO_PI * (1.0 - np.cos(phi))
-        parts.append(_region_profile(prob, mu, CAP, a_c, phi, 1.0 - np.cos(phi), np.sin(phi), phi,
+        parts.append((CAP, a_c, phi, 1.0 - np.cos(phi), np.sin(phi), phi,
                                      np.full_like(phi, pc + 1.0)))
         cap_volume, cap_length, cap_arc, a_cap = HEMISPHERE_VOLUME, 1.0, HALF_PI, HEMISPHERE_AREA
     lcyl = (state.a_t - a_cap) / TWO_PI
@@ -1275,20 +1405,21 @@ def build_equilibrium(system: System, state: State, ev, info: dict, cylinder_poi
         a_y = np.linspace(a_cap, state.a_t, max(2, cylinder_points))
         dz = (a_y - a_cap) / TWO_PI
         ones = np.ones_like(a_y)
-        parts.append(_region_profile(prob, mu, CYLINDER, a_y, cap_arc + dz, cap_length + dz, ones,
+        parts.append((CYLINDER, a_y, cap_arc + dz, cap_length + dz, ones,
                                      np.full_like(a_y, HALF_PI), np.full_like(a_y, pc + 1.0)))
     f = state.fields["free"]
     s_f, z_f = _arc_and_height(disc, system.free_map, f, state.a_t, prob.rim_area)
     a_f = material_map(system.free_map, disc.nodes, state.a_t, prob.rim_area)[0]
     z0, s0 = cap_length + max(lcyl, 0.0), cap_arc + max(lcyl, 0.0)
-    parts.append(_region_profile(prob, mu, FREE, a_f[order], s0 + s_f[order], z0 + z_f[order], f[0][order],
+    parts.append((FREE, a_f[order], s0 + s_f[order], z0 + z_f[order], f[0][order],
                                  f[1][order], f[2][order]))
+    profile = _profile_of_parts(prob, mu, parts)
     return Equilibrium(
         problem=prob, method="fe", internal_pressure_ratio=float(pc), cap_area=float(a_cap),
         cap_volume=float(cap_volume), cap_length=cap_length, free_area=float(prob.rim_area - state.a_t),
-        free_volume=float(ev["terms"]["free"].volume), free_length=float(z_f[disc.last]),
+        free_volume=float(ev["volumes"]["free"]), free_length=float(z_f[disc.last]),
         free_reach=float(np.max(z_f)), rim_angle=float(f[1, disc.last]), rim_tension=float(f[2, disc.last]),
-        profile=Profile.concatenate(parts), info=info,
+        profile=profile, info=info,
     )
 
 

@@ -278,7 +278,8 @@ def bench_fe_accuracy(table: Table, repeats: int):
         check = shooting.solve(problem, tol=1e-12)[0]
         note_ref += f" (shooting tol 1e-12 agrees to {relative_error(check, reference):.1e})"
     elements = (4, 6, 8, 10, 12, 16, 20, 24, 32, 48, 64, 96, 128)
-    n_fe, eq_fe, err_fe = _cheapest(lambda n: fe.solve(problem, order=2, elements=n)[0], elements, reference)
+    n_fe, eq_fe, err_fe = _cheapest(lambda n: fe.solve(problem, order=2, elements=n, accuracy=None)[0], elements,
+                                   reference)  # fixed meshes for the search; timed with the error estimate on
     if n_fe is None:
         table.add("c", "FE P2 at <= 1e-6", None, "< 50 ms", note=f"no element count reached 1e-6 ({err_fe})")
         return
@@ -288,7 +289,7 @@ def bench_fe_accuracy(table: Table, repeats: int):
     contenders.append(("FE P2, Newton tol 1e-8", lambda: fe.solve(problem, order=2, elements=n_fe, tol=1e-8),
                        f"{n_fe} elements, error {relative_error(loose, reference):.1e}, "
                        f"{loose.info.get('iterations')} Newton iterations"))
-    n_p1, _, err_p1 = _cheapest(lambda n: fe.solve(problem, order=1, elements=n)[0],
+    n_p1, _, err_p1 = _cheapest(lambda n: fe.solve(problem, order=1, elements=n, accuracy=None)[0],
                                 (64, 128, 256, 384, 512, 768, 1024, 1536, 2048), reference)
     if n_p1:
         contenders.append(("FE P1", lambda: fe.solve(problem, order=1, elements=n_p1),
@@ -327,9 +328,9 @@ def bench_fe_cost(table: Table, repeats: int, plot: Path):
     counts = (16, 32, 64, 128, 256, 512, 1024, 2048, 4096)
     series = {}
     for order in (1, 2):
-        fns = [lambda n=n: fe.solve(problem, order=order, elements=n) for n in counts]
+        fns = [lambda n=n: fe.solve(problem, order=order, elements=n, accuracy=None) for n in counts]
         series[order] = median_times(fns, repeats=max(3, repeats // 2))
-    dofs = {order: [fe.solve(problem, order=order, elements=n)[0].info.get("dofs") for n in counts]
+    dofs = {order: [fe.solve(problem, order=order, elements=n, accuracy=None)[0].info.get("dofs") for n in counts]
             for order in (1, 2)}
     for order in (1, 2):
         t = np.array(series[order])

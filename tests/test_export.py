@@ -20,7 +20,7 @@ from femcapsule.errors import SceneError
 from femcapsule.geometry import Problem
 from femcapsule.result import CAP, CONTACT, CYLINDER, FREE
 
-meshio = pytest.importorskip("meshio")  # a declared dependency of the export extra: never skipped in CI
+import meshio  # noqa: E402  (the export extra, part of the test extras: a hard requirement)
 
 RP = 2.5  # pipette radius of the example problem, um
 

@@ -188,7 +188,7 @@ def check_rows_against_direct_solve(spec: SweepSpec, rows):
 
 
 def test_serial_processes_and_dask_give_identical_tables_equal_to_direct_solves(tmp_path):
-    distributed = pytest.importorskip("distributed")
+    import distributed  # the parallel extra, part of the test extras: a hard requirement
     spec = load_sweep(write_sweep(tmp_path))
     serial = read_table(run_sweep(spec, workers=1, progress=False, output=tmp_path / "serial.csv"))
     check_rows_against_direct_solve(spec, serial)

@@ -335,6 +335,10 @@ def summary_table(result: Result) -> str:
         cells = [f.format(i) if k is None else f.format(d[k]) for _, k, f in SUMMARY_COLUMNS]
         lines.append("  ".join(cells))
         warnings += [f"  solution {i}: {w}" for w in d["warnings"]]
+    estimates = [s.info.get("error_estimate") for s in result.solutions]
+    if any(e is not None for e in estimates):
+        lines.append("estimated relative discretisation error (Richardson, max of Pc, L, theta_c, tau_c): "
+                     + ", ".join("-" if e is None else f"{e:.1e}" for e in estimates))
     if warnings:
         lines.append("warnings:")
         lines += warnings

@@ -1764,7 +1764,7 @@ def _reach_mu(system: System, start: State, start_mu: float, target_mu: float, *
 # step in mu (absolute) and its Newton tolerance (the coarse state only has to start the fine
 # Newton in the right basin: its own discretisation error is ~1e-4)
 COARSE_ELEMENTS = 8
-COARSE_MAX_DMU = 0.25
+COARSE_MAX_DMU = 0.5  # a step needing more than COARSE_CORRECTOR_ITERATIONS is halved
 COARSE_TOL = 1e-4
 COARSE_CORRECTOR_ITERATIONS = 4
 # relative agreement of a fine solution with the coarse continuation's end (the coarse P2/8 error

@@ -192,19 +192,7 @@ import json
 print(json.dumps({"seconds": dt, "heavy": [m for m in %r if m in sys.modules]}))
 """ % (HEAVY_MODULES,)
 
-FLUID_SCENE = """
-[capsule]
-area = "135 um^2"
-volume = "130 um^3"
-shear_modulus = "0 mN/m"
-[pipette]
-radius = "2.5 um"
-suction = "100 dyn/cm^2"
-[sphere]
-diameter = "6.0 um"
-[contact]
-diameter = "3.0 um"
-"""
+FLUID_SCENE = (HERE.parent / "examples" / "fluid_red_cell.toml").read_text(encoding="utf-8")
 
 
 def _process_time(cmd, repeats, env=None):

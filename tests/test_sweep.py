@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,19 +33,7 @@ from femcapsule.sweep import (
 VOLUMES = ["115 um^3", 120, "130 um^3"]  # a number is in the canonical unit um^3
 CONTACTS = (2.5, 4.0, 4)  # start, stop, num (um): 2.5, 3.0, 3.5, 4.0
 
-BASE_SCENE = """
-[capsule]
-area = "135 um^2"
-volume = "130 um^3"
-shear_modulus = "0 mN/m"
-[pipette]
-radius = "2.5 um"
-suction = "100 dyn/cm^2"
-[sphere]
-diameter = "6.0 um"
-[contact]
-diameter = "3.0 um"
-"""
+BASE_SCENE = (Path(__file__).resolve().parent.parent / "examples" / "fluid_red_cell.toml").read_text(encoding="utf-8")
 
 
 def write_sweep(tmp_path, name="sweep.toml", output="results.csv", extra=""):

@@ -110,7 +110,7 @@ from scipy.interpolate import CubicSpline
 from scipy.sparse.linalg import splu
 from skfem import CellBasis, ElementDG, ElementLineP0, ElementLineP1, ElementLineP2, MeshLine
 
-from . import cmc
+from . import cmc, fe_kernels
 from .errors import InfeasibleGeometry, NotConverged
 from .geometry import Problem, SphereReference
 from .membrane import shear_difference_sq
@@ -122,6 +122,9 @@ HEMISPHERE_AREA = TWO_PI
 HEMISPHERE_VOLUME = TWO_PI / 3.0
 CAP_MODELS = ("free", "hemisphere")
 TRIAL_ELEMENTS = {1: ElementLineP1, 2: ElementLineP2}
+# the element loops of the assembly: "compiled" (numba, femcapsule.fe_kernels) when available, else
+# "numpy" (vectorised; the reference the compiled loops are tested against)
+ASSEMBLY = "compiled" if fe_kernels.AVAILABLE else "numpy"
 
 __all__ = ["solve", "Discretization", "discretization", "CAP_MODELS", "GradedMap", "graded_map_for", "richardson_estimate"]
 
@@ -450,6 +453,7 @@ class Kernels:
     cap_map, uniform_map : ((N, nq), (N, nq))   g and g_xi of the cap map (xi^2) and the uniform map.
     kinematic_block : (nv nu,)   sum_q w_q phi_i' v_j: the (K, r) block of the constant coefficient 1.
     map_cache : dict   (g, g_xi) of region-map tuples (:func:`_maps_at_quadrature`).
+    psi_left, psi_right : (nv,)   the test functions at the element's left / right end.
     """
 
     values: np.ndarray
@@ -468,6 +472,8 @@ class Kernels:
     uniform_map: tuple
     kinematic_block: np.ndarray
     map_cache: dict
+    psi_left: np.ndarray
+    psi_right: np.ndarray
 
 
 @functools.lru_cache(maxsize=32)
@@ -490,7 +496,7 @@ def kernels(order: int, elements: int) -> Kernels:
         trial_index=disc.udofs.T.ravel().copy(), xi=xi,
         cap_map=(xi * xi, 2.0 * xi), uniform_map=(xi, np.ones_like(xi)),
         kinematic_block=grad_value.sum(axis=0),   # (K, r): the constant coefficient 1 of r_xi
-        map_cache={},
+        map_cache={}, psi_left=disc.psi_ends[:, 0].copy(), psi_right=disc.psi_ends[:, 1].copy(),
     )
 
 
@@ -568,6 +574,8 @@ def _regions_residual(disc: Discretization, kinds: tuple, fields: np.ndarray, a0
     ker = kernels(disc.order, disc.elements)
     n_el, nq = ker.xi.shape
     n_reg = len(kinds)
+    if ASSEMBLY == "compiled":
+        return _compiled_residual(disc, ker, kinds, fields, a0, a1, p, mu, reference)
     col = (n_reg, 1, 1)
     a0 = np.asarray(a0, dtype=float).reshape(col)
     span = np.asarray(a1, dtype=float).reshape(col) - a0
@@ -628,9 +636,48 @@ def _regions_residual(disc: Discretization, kinds: tuple, fields: np.ndarray, a0
                 sx=sx, c=c, s=s, s_r=s_r, gn=gn, res=res, half_s_ax=half_s_ax, volume=volume, min_radius=min_radius)
 
 
+def _compiled_residual(disc: Discretization, ker: Kernels, kinds: tuple, fields, a0, a1, p, mu: float, reference):
+    """:func:`_regions_residual` by the compiled loop (:func:`femcapsule.fe_kernels.residual`)."""
+    n_reg = len(kinds)
+    fields = np.ascontiguousarray(fields, dtype=float)
+    a0 = np.asarray(a0, dtype=float).reshape(n_reg)
+    span = np.asarray(a1, dtype=float).reshape(n_reg) - a0
+    p = np.asarray(p, dtype=float).reshape(n_reg)
+    g, gx = _maps_at_quadrature(ker, tuple(kinds))
+    a = a0[:, None, None] + span[:, None, None] * g
+    r0sq = np.ascontiguousarray(reference.radius_squared(a))
+    res = np.empty((n_reg, 3, disc.ntest))
+    volume, min_radius = np.empty(n_reg), np.empty(n_reg)
+    fe_kernels.residual(fields, ker.trial_index, ker.values, g, gx, a0, span, p, r0sq, float(mu), ker.project_value,
+                        ker.project_grad, ker.psi_left, ker.psi_right, 1.0 / disc.h, ker.dx, res, volume, min_radius)
+    return dict(compiled=True, disc=disc, ker=ker, fields=fields, g=g, gx=gx, a=a, span=span, p=p, r0sq=r0sq, mu=mu,
+                reference=reference, res=res, volume=volume, min_radius=min_radius)
+
+
+def _compiled_jacobian(q: dict) -> dict:
+    """:func:`_regions_jacobian` by the compiled loop (:func:`femcapsule.fe_kernels.jacobian`)."""
+    disc, ker, fields = q["disc"], q["ker"], q["fields"]
+    n_reg, n_el = fields.shape[0], disc.elements
+    dr0sq = np.ascontiguousarray(q["reference"].d_radius_squared(q["a"]))
+    blocks = np.empty((n_reg, len(JACOBIAN_BLOCKS), n_el, ker.pair_value_value.shape[1]))
+    f_ends = np.empty((n_reg, 2, 3, n_el))
+    derivs = np.empty((n_reg, 3, 3, disc.ntest))
+    d_mu = np.empty((n_reg, disc.ntest))
+    d_volume = np.empty((n_reg, 3, disc.ndof))
+    dv_dax = np.empty(n_reg)
+    fe_kernels.jacobian(fields, ker.trial_index, ker.values, q["g"], q["gx"], q["span"], q["p"], q["r0sq"], dr0sq,
+                        float(q["mu"]), ker.pair_value_value, ker.pair_grad_value, ker.pair_value_grad,
+                        ker.kinematic_block, ker.project_value, ker.project_grad, ker.volume_value, ker.psi_left,
+                        ker.psi_right, 1.0 / disc.h, ker.dx, blocks, f_ends, derivs, d_mu, d_volume, dv_dax)
+    return dict(res=q["res"], blocks=blocks, f_ends=f_ends, derivs=derivs, d_mu=d_mu, volume=q["volume"],
+                d_volume=d_volume, dv_dax=dv_dax, min_radius=q["min_radius"])
+
+
 def _regions_jacobian(q: dict) -> dict:
     """Second half of :func:`regions_terms`: the exact derivatives, from :func:`_regions_residual`'s
     values; returns the arrays of the R RegionTerms stacked over regions (:func:`_region_terms_list`)."""
+    if q.get("compiled"):
+        return _compiled_jacobian(q)
     disc, ker, n_reg, n_el, nq, p = q["disc"], q["ker"], q["n_reg"], q["n_el"], q["nq"], q["p"]
     r, tau, thx = q["r"], q["tau"], q["thx"]
     g, gx, a, ax, r_safe = q["g"], q["gx"], q["a"], q["ax"], q["r_safe"]
@@ -1578,7 +1625,7 @@ def _solve_from(problem: Problem, system: System, start: State, start_mu: float,
         state, ev, _ = newton(system, start, tol=tol, max_iterations=max_iterations, history=history,
                               stage=f"mu={target_mu:.6g}, pc=0")
         if _cylinder_length(state) >= 0:
-            return state, ev
+            return state, ev, None
         # an unsealed equilibrium (another family): follow the start's family instead
     except NotConverged:
         pass
@@ -1588,9 +1635,10 @@ def _solve_from(problem: Problem, system: System, start: State, start_mu: float,
     try:
         system.pc_fixed = None
         system.volume_target = _total_volume(system, start)
-        state, ev = _reach_mu(system, start, start_mu, target_mu, tol=tol, max_iterations=max_iterations,
-                              stage_iterations=stage_iterations, history=history, direct=direct)
-        return _pressureless_along_volume(system, state, tol=tol, max_iterations=stage_iterations, history=history)
+        state, ev, _ = _reach_mu(system, start, start_mu, target_mu, tol=tol, max_iterations=max_iterations,
+                                 stage_iterations=stage_iterations, history=history, direct=direct)
+        return _pressureless_along_volume(system, state, tol=tol, max_iterations=stage_iterations,
+                                          history=history) + (None,)
     except (NotConverged, InfeasibleGeometry) as exc:
         errors.append(exc)
     # path 3: the start at its own P_c with the volume free, then (mu, P_c) together
@@ -1603,7 +1651,8 @@ def _solve_from(problem: Problem, system: System, start: State, start_mu: float,
             sys_.mu, sys_.pc_fixed = start_mu + t * (target_mu - start_mu), (1.0 - t) * pc0
 
         return _continue(system, state, set_point, tol=tol, max_iterations=stage_iterations, history=history,
-                         describe=lambda t: f"mu={start_mu + t * (target_mu - start_mu):.6g}, pc={(1 - t) * pc0:.6g}")
+                         describe=lambda t: f"mu={start_mu + t * (target_mu - start_mu):.6g}, "
+                                            f"pc={(1 - t) * pc0:.6g}") + (None,)
     except (NotConverged, InfeasibleGeometry) as exc:
         errors.append(exc)
     infeasible = [e for e in errors if isinstance(e, InfeasibleGeometry)]
@@ -1721,13 +1770,18 @@ def _reach_mu(system: System, start: State, start_mu: float, target_mu: float, *
     end state, interpolated, starts the Newton solve on ``system``'s mesh; the result is accepted if
     it agrees with the coarse end within the coarse mesh's error (:func:`_same_family`). Otherwise
     (or when the coarse path fails) the path is followed on ``system``'s mesh itself.
+
+    Returns (state, ev, half) with ``half`` = (system, state, residual) of the coarse path's end
+    when that mesh has half of ``system``'s elements (same order: :func:`_coarse_mesh`), else None.
+    It is the comparison solution of the error estimate (:func:`_estimate_and_refine`), which then
+    costs no solve of its own.
     """
     pc_fixed = system.pc_fixed
     system.mu = target_mu
     if target_mu == start_mu:
         try:
             return newton(system, start, tol=tol, max_iterations=max_iterations, history=history,
-                          stage=f"mu={target_mu:.6g}")[:2]
+                          stage=f"mu={target_mu:.6g}")[:2] + (None,)
         except NotConverged:
             pass
     elif direct and system.disc.elements > COARSE_ELEMENTS:
@@ -1735,13 +1789,15 @@ def _reach_mu(system: System, start: State, start_mu: float, target_mu: float, *
                                       stage_iterations=stage_iterations, history=history)
         system.mu, system.pc_fixed = target_mu, pc_fixed
         if coarse is not None:
-            coarse_system, coarse_state = coarse
+            coarse_system, coarse_state, coarse_res = coarse
             guess = _transfer(coarse_system, coarse_state, system)
             try:
                 state, ev, _ = newton(system, guess, tol=tol, max_iterations=max_iterations, history=history,
                                       stage=f"mu={target_mu:.6g}")
                 if _same_family(state, coarse_state, system.problem):
-                    return state, ev
+                    half = coarse if (coarse_system.disc.order == system.disc.order
+                                      and 2 * coarse_system.disc.elements == system.disc.elements) else None
+                    return state, ev, half
                 history[-1]["note"] = "left the coarse continuation's family: continuing on this mesh"
             except NotConverged:
                 pass
@@ -1757,7 +1813,8 @@ def _reach_mu(system: System, start: State, start_mu: float, target_mu: float, *
     # is followed to its end with fine steps
     min_step = min(1.0 / 256, 0.02 / max(abs(target_mu - start_mu), 1e-300))
     return _continue(system, state, set_mu, tol=tol, max_iterations=stage_iterations, history=history,
-                     describe=lambda t: f"mu={start_mu + t * (target_mu - start_mu):.6g}", min_step=min_step)
+                     describe=lambda t: f"mu={start_mu + t * (target_mu - start_mu):.6g}",
+                     min_step=min_step) + (None,)
 
 
 # the coarse mesh of the family-following continuation (P2, elements per region), its largest
@@ -1765,6 +1822,11 @@ def _reach_mu(system: System, start: State, start_mu: float, target_mu: float, *
 # Newton in the right basin: its own discretisation error is ~1e-4)
 COARSE_ELEMENTS = 8
 COARSE_MAX_DMU = 0.5  # a step needing more than COARSE_CORRECTOR_ITERATIONS is halved
+# a short path (at most this many steps of COARSE_MAX_DMU) on a P2 mesh of up to 2 FUSED_MAX_ELEMENTS
+# elements is followed on half that mesh instead: its end is then also the error estimate's
+# comparison solution (one solve less than P2/8 path + half-mesh re-solve)
+FUSED_MAX_STEPS = 2
+FUSED_MAX_ELEMENTS = 32
 COARSE_TOL = 1e-4
 COARSE_CORRECTOR_ITERATIONS = 4
 # relative agreement of a fine solution with the coarse continuation's end (the coarse P2/8 error
@@ -1785,16 +1847,21 @@ def _coarse_continuation(system: System, start: State, start_mu: float, target_m
     iterations to the wrong family near Dc = 2 Rp, 1-2 on the path). A rejected step is halved
     (down to 1/64 of the first), an easy one (<= 1 iteration) lets the next one double.
 
-    Returns (coarse_system, coarse_state) or None when the coarse path fails (on so coarse a mesh a
-    failure is no verdict: the caller continues on its own mesh). Costs ~1-3 ms on smooth paths."""
-    coarse = _clone_system(system, discretization(2, COARSE_ELEMENTS))
+    The mesh is :func:`_coarse_mesh`'s: P2/COARSE_ELEMENTS, or half of ``system``'s mesh on short
+    paths (the end then doubles as the error estimate's comparison solution).
+
+    Returns (coarse_system, coarse_state, residual) or None when the coarse path fails (on so coarse
+    a mesh a failure is no verdict: the caller continues on its own mesh). Costs ~1-3 ms on smooth paths."""
+    span = target_mu - start_mu
+    steps_needed = max(1, math.ceil(abs(span) / COARSE_MAX_DMU))
+    order, elements = _coarse_mesh(system.disc, steps_needed)
+    coarse = _clone_system(system, discretization(order, elements))
     coarse.pc_fixed = system.pc_fixed
     loose = max(tol, COARSE_TOL)
-    span = target_mu - start_mu
-    max_step = span / max(1, math.ceil(abs(span) / COARSE_MAX_DMU))
+    max_step = span / steps_needed
     step = max_step
     min_step = abs(max_step) / 64.0
-    label = f"coarse P2/{COARSE_ELEMENTS}"
+    label = f"coarse P{order}/{elements}"
     try:
         coarse.mu = start_mu
         # the start is not corrected on its own: its Newton correction and the tangent share one
@@ -1837,9 +1904,21 @@ def _coarse_continuation(system: System, start: State, start_mu: float, target_m
                 return None
             if len(steps) <= 1:
                 step = max_step if abs(2.0 * step) >= abs(max_step) else 2.0 * step
+        res = history[-1]["residual"] if len(history) else math.inf
     except (NotConverged, RuntimeError, np.linalg.LinAlgError, ValueError):
         return None
-    return coarse, state
+    return coarse, state, res
+
+
+def _coarse_mesh(disc: Discretization, steps: int) -> tuple:
+    """(order, elements) of the coarse continuation for the fine mesh ``disc`` and a path of
+    ``steps`` steps: half of ``disc`` (same order) when the path is short and that mesh small, else
+    P2/COARSE_ELEMENTS."""
+    half = disc.elements // 2
+    if (steps <= FUSED_MAX_STEPS and disc.order == 2 and disc.elements % 2 == 0
+            and COARSE_ELEMENTS <= half <= FUSED_MAX_ELEMENTS):
+        return disc.order, half
+    return 2, COARSE_ELEMENTS
 
 
 def _same_family(state: State, coarse_state: State, problem: Problem) -> bool:
@@ -1999,9 +2078,13 @@ def _resolve(system: System, state: State, disc: Discretization, *, tol, history
     return new, new_state, ev
 
 
-def _estimate_and_refine(system: System, state: State, ev, *, tol, accuracy, max_elements, history):
+def _estimate_and_refine(system: System, state: State, ev, *, tol, accuracy, max_elements, history, half=None):
     """A posteriori error estimate of the solution (Richardson from the mesh with half the elements,
     or from the previous mesh when refining) and automatic refinement until it is <= ``accuracy``.
+
+    ``half``: (system, state, residual) already solved on the half mesh (the coarse continuation's
+    end, :func:`_reach_mu`), used as the comparison solution (polished by Newton first if its
+    residual is above the estimate's tolerance) instead of re-solving from ``state``.
 
     Returns (system, state, ev, report, equilibrium) with report = {"error_estimate", "error_estimates",
     "refinements", "warnings"}. ``accuracy`` None: estimate only, no refinement.
@@ -2018,8 +2101,15 @@ def _estimate_and_refine(system: System, state: State, ev, *, tol, accuracy, max
     n = system.disc.elements
     if n >= 2 and n % 2 == 0:
         try:
-            half_system, half_state, _ = _resolve(system, state, discretization(order, n // 2), tol=estimate_tol,
-                                                        history=history, label=f"error estimate, {n // 2} elements")
+            label = f"error estimate, {n // 2} elements"
+            if half is not None and half[0].disc.elements * 2 == n and half[0].disc.order == order:
+                half_system, half_state, half_res = half
+                if half_res > estimate_tol:
+                    half_state = newton(half_system, half_state, tol=estimate_tol, max_iterations=15,
+                                        history=history, stage=label)[0]
+            else:
+                half_system, half_state, _ = _resolve(system, state, discretization(order, n // 2), tol=estimate_tol,
+                                                      history=history, label=label)
             coarse_q = _solution_quantities(half_system, half_state)
             estimates = richardson_estimate(fine_q, coarse_q, 2.0, order)
         except NotConverged:
@@ -2155,12 +2245,13 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
                     start = _fluid_start_state(problem, mesh, index, map_index, order, elements).copy()
                 if cap == "hemisphere":
                     start.a_cap = HEMISPHERE_AREA
-                state, ev = _solve_from(problem, system, start, mu0, tol=tol, max_iterations=max_iterations,
-                                        history=history, direct=len(starts) == 1)
+                state, ev, half = _solve_from(problem, system, start, mu0, tol=tol, max_iterations=max_iterations,
+                                              history=history, direct=len(starts) == 1)
                 _check_feasible(problem, state, ev)
                 solve_stage = history[-1]["stage"]
-                system, state, ev, report, final_eq = _estimate_and_refine(system, state, ev, tol=tol, accuracy=accuracy,
-                                                                 max_elements=max_elements, history=history)
+                system, state, ev, report, final_eq = _estimate_and_refine(
+                    system, state, ev, tol=tol, accuracy=accuracy, max_elements=max_elements, history=history,
+                    half=half)
                 _check_feasible(problem, state, ev)
                 break
             except (NotConverged, InfeasibleGeometry) as exc:

@@ -228,21 +228,26 @@ def test_hemisphere_cap_equals_free_cap_without_shear_and_differs_with_shear():
 # Newton, Jacobian, forms
 # ---------------------------------------------------------------------------------------------
 def test_newton_converges_quadratically():
-    """Newton at mu = 0.48 on the requested mesh, from the end state of the coarse continuation
-    of the fluid solution: undamped steps with r_{k+1} / r_k^2 <= 5 once r_k < 0.5 (above the
-    round-off floor 1e-13), within 8 iterations."""
+    """Newton at mu = 0.48 (the corrector of the coarse continuation from the fluid solution on
+    half the mesh, then the requested mesh from its interpolated end): undamped steps with
+    r_{k+1} / r_k^2 <= 5 once r_k < 0.5 (above the round-off floor 1e-13), within 8 iterations
+    per stage, the requested mesh's Newton reaching 1e-11 without continuation."""
     e = fe.solve(RED_CELL, order=2, elements=32)[0]
-    hist = [h for h in e.info["history"] if h["stage"].startswith("mu=")]  # the solve, not the error estimate
-    assert len({h["stage"] for h in hist}) == 1  # no continuation needed
-    res = [h["residual"] for h in hist]
-    assert res[-1] <= 1e-11 and len(res) <= 9
+    history = e.info["history"]
+    stages = list(dict.fromkeys(h["stage"] for h in history))
+    assert [s for s in stages if s.startswith("mu=")] == ["mu=0.48"]   # no continuation on the mesh itself
     checked = 0
-    for k in range(len(res) - 1):
-        if res[k] < 0.5 and res[k + 1] > 1e-13:
-            assert hist[k]["damping"] == 1.0
-            assert res[k + 1] / res[k] ** 2 <= 5.0, res
-            checked += 1
-    assert checked >= 2, res
+    for stage in stages:
+        hist = [h for h in history if h["stage"] == stage]
+        res = [h["residual"] for h in hist]
+        assert len(res) <= 9, (stage, res)
+        for k in range(len(res) - 1):
+            if res[k] < 0.5 and res[k + 1] > 1e-13:
+                assert hist[k]["damping"] == 1.0
+                assert res[k + 1] / res[k] ** 2 <= 5.0, (stage, res)
+                checked += 1
+    assert [h["residual"] for h in history if h["stage"] == "mu=0.48"][-1] <= 1e-11
+    assert checked >= 3, history
 
 
 @pytest.mark.parametrize("order,cap,variant", [(1, "free", {}), (2, "free", {}), (2, "hemisphere", {}),
@@ -277,10 +282,15 @@ def test_jacobian_matches_finite_differences(order, cap, variant):
     assert np.max(np.abs(jac - fd)) <= 1e-6 * np.max(np.abs(jac))
 
 
+@pytest.mark.parametrize("assembly", ["numpy", "compiled"])
 @pytest.mark.parametrize("order", [1, 2])
-def test_vectorised_assembly_equals_skfem_forms(order):
+def test_vectorised_assembly_equals_skfem_forms(order, assembly, monkeypatch):
     """Rows (K), (N), the interior part of (F) and the volume, assembled by scikit-fem's asm from
-    the LinearForm/Functional statement, equal the vectorised assembly to round-off (1e-12)."""
+    the LinearForm/Functional statement, equal the vectorised (numpy) and the compiled (numba)
+    assembly to round-off (1e-12)."""
+    if assembly == "compiled" and not fe.fe_kernels.AVAILABLE:
+        pytest.skip("numba not installed")
+    monkeypatch.setattr(fe, "ASSEMBLY", assembly)
     disc = fe.discretization(order, 7)
     state = fe.state_from_equilibrium(cmc.solve(FLUID)[0], disc, RED_CELL)
     state.fields["free"][2] += 0.1 * np.sin(5 * disc.nodes)  # any non-equilibrium fields
@@ -299,6 +309,89 @@ def test_vectorised_assembly_equals_skfem_forms(order):
         axial[disc.vdofs] += ends
         assert np.max(np.abs(axial / disc.h - terms.res[2])) <= 1e-12
         assert abs(asm(volume, disc.trial, **w) - terms.volume) <= 1e-12
+
+def _perturbed_terms(order, kinds, variant, seed, negative_radius=False):
+    """RegionTerms of both regions at a perturbed (non-equilibrium) state, for each assembly."""
+    p = replace(RED_CELL, reference=None, **variant)
+    disc = fe.discretization(order, 9)
+    state = fe.state_from_equilibrium(cmc.solve(replace(FLUID, reference=None))[0], disc, p)
+    rng = np.random.default_rng(seed)
+    for name in state.fields:
+        state.fields[name] += 0.02 * rng.standard_normal(state.fields[name].shape)
+    if negative_radius:
+        state.fields["free"][0, disc.udofs[2 if order == 2 else 1, 4]] = -0.3   # a failed iterate
+    fields = np.array([state.fields["cap"], state.fields["free"]])
+    reference = fe.fast_reference(p.reference)
+    args = (disc, kinds, fields, (0.0, state.a_t), (state.a_cap, p.rim_area), (2 * (state.pc + 1), 2 * state.pc),
+            p.mu, reference)
+    out = {}
+    for assembly in ("numpy", "compiled"):
+        fe.ASSEMBLY = assembly
+        try:
+            out[assembly] = fe.regions_terms(*args)
+        finally:
+            fe.ASSEMBLY = "compiled" if fe.fe_kernels.AVAILABLE else "numpy"
+    return out
+
+
+@pytest.mark.skipif(not fe.fe_kernels.AVAILABLE, reason="numba not installed")
+@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("variant,graded", [({}, False), ({}, True), ({"reference_kind": "biconcave"}, False),
+                                            ({"mu": 7.5}, True)])
+def test_compiled_assembly_equals_numpy(order, variant, graded):
+    """The compiled element loops (femcapsule.fe_kernels) give every residual row, volume, local
+    Jacobian block and parameter derivative of the vectorised numpy assembly, to round-off
+    (1e-13 relative to each array's largest entry): P1 and P2, uniform and graded free-region maps,
+    sphere and biconcave (Chebyshev proxy) references, weak and strong shear."""
+    kinds = (fe.CAP_MAP, None)
+    if graded:
+        kinds = (fe.CAP_MAP, fe.graded_map_for(cmc.solve(FLUID)[0], threshold=1.0))
+        assert isinstance(kinds[1], fe.GradedMap)
+    terms = _perturbed_terms(order, kinds, variant, seed=3)
+    checked = 0
+    for ref, got in zip(terms["numpy"], terms["compiled"]):
+        for name in ref.__dataclass_fields__:
+            want, have = np.asarray(getattr(ref, name), dtype=float), np.asarray(getattr(got, name), dtype=float)
+            assert want.shape == have.shape, name
+            scale = max(np.max(np.abs(want)), 1e-300)
+            assert np.all(np.isfinite(have)), name
+            assert np.max(np.abs(have - want)) <= 1e-13 * scale, (name, np.max(np.abs(have - want)) / scale)
+            checked += 1
+    assert checked == 2 * len(fe.RegionTerms.__dataclass_fields__)
+
+
+@pytest.mark.skipif(not fe.fe_kernels.AVAILABLE, reason="numba not installed")
+def test_compiled_assembly_flags_a_negative_radius_like_numpy():
+    """A non-positive radius at a quadrature point (a failed Newton iterate) makes the (K) and (N)
+    rows non-finite in both assemblies, at the same entries, and min_radius reports it."""
+    terms = _perturbed_terms(2, (fe.CAP_MAP, None), {}, seed=4, negative_radius=True)
+    ref, got = terms["numpy"][1], terms["compiled"][1]
+    assert ref.min_radius < 0 and got.min_radius == pytest.approx(ref.min_radius, rel=1e-13)
+    bad_ref, bad_got = ~np.isfinite(ref.res), ~np.isfinite(got.res)
+    assert bad_ref.any() and np.array_equal(bad_ref, bad_got)
+    ok = ~bad_ref
+    assert np.max(np.abs(got.res[ok] - ref.res[ok])) <= 1e-13 * np.max(np.abs(ref.res[ok]))
+
+
+def test_numba_can_be_switched_off():
+    """FEMCAPSULE_NUMBA=0 selects the numpy assembly (e.g. to compare, or where numba is missing)
+    and the solve gives the same equilibrium to round-off."""
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json; from femcapsule import fe; from femcapsule.scene import Scene; "
+            "e = fe.solve(Scene.default().problem(), elements=32)[0]; "
+            "print(json.dumps([fe.ASSEMBLY, e.internal_pressure_ratio, e.length, e.rim_tension]))")
+    runs = {}
+    for flag in ("0", "1"):
+        env = {**__import__("os").environ, "FEMCAPSULE_NUMBA": flag}
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+        runs[flag] = json.loads(out.stdout.strip().splitlines()[-1])
+    assert runs["0"][0] == "numpy"
+    assert runs["1"][0] == ("compiled" if fe.fe_kernels.AVAILABLE else "numpy")
+    assert np.allclose(runs["0"][1:], runs["1"][1:], rtol=1e-12, atol=0)
+
 
 
 # ---------------------------------------------------------------------------------------------

@@ -11,7 +11,8 @@ Sections (``--only a,b,...``):
 a  fluid solve of the default scene, all equilibria (femcapsule.cmc) vs direct ODE shooting
    (solve_ivp + brentq, ``fluid_shooting_baseline.py``); target < 20 ms.
 b  ``import femcapsule`` in a fresh interpreter (< 0.3 s) and the heavy modules it must not
-   import; ``femcapsule solve scene.toml --json`` of a fluid scene as a process (< 1.5 s).
+   import; ``femcapsule solve scene.toml --json`` of a fluid scene as a process (< 1.5 s); the
+   default (FE) scene as a process, compiled assembly vs ``FEMCAPSULE_NUMBA=0``.
 c  FE single solve with shear (default red cell, mu_dim = 6e-3 mN/m) at <= 1e-6 relative error
    vs scipy.integrate.solve_bvp (femcapsule.bvp) and the shooting solver at the same accuracy
    (target >= 5x faster than solve_bvp; goal < 50 ms).
@@ -35,6 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import traceback
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -235,6 +237,14 @@ def bench_startup(table: Table, repeats: int):
               note=f"{n_sol} equilibrium; {' '.join(Path(c).name for c in cli[:1])}")
     table.add("b", "same scene written in canonical numbers (no unit strings, no pint)", t_plain, "< 1.5 s",
               t_cli, "ratio = saving from skipping pint")
+    # the default scene (shear, FE) as a process: with the compiled assembly (numba import and its
+    # on-disk cache, warmed by the first run) against the numpy assembly (FEMCAPSULE_NUMBA=0)
+    default = str(Path(importlib.util.find_spec("femcapsule").origin).with_name("data") / "default.toml")
+    _process_time(cli + ["solve", default, "--json"], 1)   # compiles once if the cache is cold
+    t_fe, _ = _process_time(cli + ["solve", default, "--json"], n)
+    t_fe_numpy, _ = _process_time(cli + ["solve", default, "--json"], n, env={**os.environ, "FEMCAPSULE_NUMBA": "0"})
+    table.add("b", "femcapsule solve default.toml --json (FE with shear, process, end to end)", t_fe, None,
+              t_fe_numpy, "baseline: the same with FEMCAPSULE_NUMBA=0 (numpy assembly, no numba import)")
 
 
 # ---- (c) FE vs solve_bvp at equal accuracy ----------------------------------------------------
@@ -277,12 +287,22 @@ def bench_fe_accuracy(table: Table, repeats: int):
     contenders.append(("FE P2, Newton tol 1e-8", lambda: fe.solve(problem, order=2, elements=n_fe, tol=1e-8),
                        f"{n_fe} elements, error {relative_error(loose, reference):.1e}, "
                        f"{loose.info.get('iterations')} Newton iterations"))
+    if fe.ASSEMBLY == "compiled":
+        # the same solve with the vectorised numpy assembly (the fallback without numba)
+        def numpy_assembly():
+            fe.ASSEMBLY = "numpy"
+            try:
+                return fe.solve(problem, order=2, elements=n_fe)
+            finally:
+                fe.ASSEMBLY = "compiled"
+        contenders.append(("FE P2, numpy assembly (no numba)", numpy_assembly, f"{n_fe} elements"))
     n_p1, _, err_p1 = _cheapest(lambda n: fe.solve(problem, order=1, elements=n, accuracy=None)[0],
                                 (64, 128, 256, 384, 512, 768, 1024, 1536, 2048), reference)
     if n_p1:
         contenders.append(("FE P1", lambda: fe.solve(problem, order=1, elements=n_p1),
                            f"{n_p1} elements, error {err_p1:.1e}"))
-    tolerances = (1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 1e-8, 1e-9, 1e-10)
+    # cheapest first: the baseline gets its loosest tolerance that reaches the accuracy
+    tolerances = (1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 1e-8, 1e-9, 1e-10)
     baselines = []
     for name, module in (("solve_bvp (femcapsule.bvp)", "femcapsule.bvp"),
                          ("shooting (solve_ivp)", "femcapsule.shooting")):
@@ -304,6 +324,8 @@ def bench_fe_accuracy(table: Table, repeats: int):
     for (name, _, note), t in zip(baselines, times[len(contenders):]):
         table.add("c", f"FE P2 vs {name} at the same accuracy", t_fe, ">= 5x", t, note)
         table.add("c", f"FE P2 (Newton tol 1e-8) vs {name}", times[1], ">= 5x", t, note)
+        if fe.ASSEMBLY == "compiled":
+            table.add("c", f"FE P2, numpy assembly vs {name}", times[2], ">= 5x", t, note)
 
 
 # ---- (d) FE cost against element count --------------------------------------------------------
@@ -432,6 +454,7 @@ def main(argv=None):
         try:
             run()
         except Exception as exc:  # noqa: BLE001 - report and go on with the other sections
+            traceback.print_exc()
             table.add(key, "section failed", None, note=f"{type(exc).__name__}: {exc}")
     text = (f"# femcapsule benchmarks\n\n"
             f"Run {started:%Y-%m-%d %H:%M %Z} by `python benchmarks/bench_all.py --repeats {args.repeats}"

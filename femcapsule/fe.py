@@ -58,20 +58,24 @@ The discrete unknowns are the nodal values of (r, theta, tau) on each region plu
 nodal unknowns, where N is the number of elements *per region*; the scalar equations are theta_cap(1)
 = pi/2, r_free(1) = rc and the volume. Newton's method with the exact Jacobian solves the system;
 each step is a bordered solve: the sparse field block A (block-diagonal, factorised once with
-``scipy.sparse.linalg.splu``) and a Schur complement for the scalars. The assembly is vectorised
-over regions, elements and quadrature points with element-independent kernels (:class:`Kernels`)
-and a cached sparsity pattern; the Jacobian half of the assembly is evaluated lazily (only when a
+``scipy.sparse.linalg.splu``) and a Schur complement for the scalars. The element loops of the
+assembly are compiled with numba (:mod:`femcapsule.fe_kernels`) when it is installed; the numpy
+assembly, vectorised over regions, elements and quadrature points with element-independent kernels
+(:class:`Kernels`), is the fallback and the reference they are tested against (``ASSEMBLY``). The
+sparsity pattern is cached; the Jacobian half of the assembly is evaluated lazily (only when a
 Newton step or a tangent needs it: a converged iterate pays for its residual only).
 
 The reported equilibrium is the family continued in mu from the fluid solution (physics.md): a
 Newton jump from the fluid shape straight to the target mu can land on another family (contact
 diameter ~ 2 Rp at mu = 0.48: P_c 1.51 instead of the continued 0.78). So the fluid solution
 (:mod:`femcapsule.cmc`, interpolated onto the nodes; cached per problem) is first continued in mu
-on a coarse P2 mesh of 8 elements (Euler-Newton: exact tangent predictor, steps <= 0.25 in mu,
-accepted only when the corrector converges in a few undamped iterations; ~1-3 ms), and the
-interpolated end state starts Newton on the requested mesh; the result is accepted if it agrees
-with the coarse end to 1e-2 (far above the coarse mesh's error, far below the distance between
-families), else -- or when the coarse path fails -- the path is followed on the requested mesh
+on a coarse mesh (Euler-Newton: exact tangent predictor, steps <= 0.5 in mu, accepted only when
+the corrector converges in a few undamped iterations): half the requested P2 mesh on short paths
+(<= 1 in mu, up to 64 requested elements; its end is then also the comparison solution of the error
+estimate), else P2 with 8 elements. The interpolated end state starts Newton on the requested
+mesh; the result is accepted if it agrees with the coarse end to 1e-2 (far above the coarse mesh's
+error, far below the distance between families), else -- or when the coarse path fails -- the path
+is followed on the requested mesh
 (adaptive steps, secant predictor). With several fluid equilibria each is continued in mu on the
 requested mesh; coinciding results are merged. Pressure-less variant: direct (mu, P_c = 0), else the path
 (t mu, (1 - t) P_c0) with the volume free, else mu at fixed volume followed by P_c -> 0.

@@ -99,15 +99,20 @@ class Timing(float):
 
 
 def median_times(functions, repeats: int, warmup: int = 1):
-    """Median wall time (a Timing) of each function, measured interleaved (a, b, a, b, ...)."""
+    """Median wall time (a Timing) of each function, measured interleaved (a, b, a, b, ...).
+
+    Each round starts at the next function (a b c, b c a, c a b, ...): a function timed right after
+    a heavier one runs with colder caches (observed: +0.5 ms on a 1.5 ms FE solve after solve_bvp),
+    and rotating spreads that over all of them."""
     for fn in functions:
         for _ in range(warmup):
             fn()
     samples = [[] for _ in functions]
-    for _ in range(repeats):
-        for i, fn in enumerate(functions):
+    n = len(functions)
+    for k in range(repeats):
+        for i in ((k + j) % n for j in range(n)):
             t = time.perf_counter()
-            fn()
+            functions[i]()
             samples[i].append(time.perf_counter() - t)
     return [Timing(s) for s in samples]
 
@@ -282,11 +287,6 @@ def bench_fe_accuracy(table: Table, repeats: int):
         table.add("c", "FE P2 at <= 1e-6", None, "< 50 ms", note=f"no element count reached 1e-6 ({err_fe})")
         return
     contenders = [("FE P2", lambda: fe.solve(problem, order=2, elements=n_fe), f"{n_fe} elements, error {err_fe:.1e}")]
-    # Newton to 1e-8 instead of the default 1e-11: enough when the discretisation error is 1e-6
-    loose = fe.solve(problem, order=2, elements=n_fe, tol=1e-8)[0]
-    contenders.append(("FE P2, Newton tol 1e-8", lambda: fe.solve(problem, order=2, elements=n_fe, tol=1e-8),
-                       f"{n_fe} elements, error {relative_error(loose, reference):.1e}, "
-                       f"{loose.info.get('iterations')} Newton iterations"))
     if fe.ASSEMBLY == "compiled":
         # the same solve with the vectorised numpy assembly (the fallback without numba)
         def numpy_assembly():
@@ -323,9 +323,8 @@ def bench_fe_accuracy(table: Table, repeats: int):
                   note=note + f"; {note_ref}")
     for (name, _, note), t in zip(baselines, times[len(contenders):]):
         table.add("c", f"FE P2 vs {name} at the same accuracy", t_fe, ">= 5x", t, note)
-        table.add("c", f"FE P2 (Newton tol 1e-8) vs {name}", times[1], ">= 5x", t, note)
         if fe.ASSEMBLY == "compiled":
-            table.add("c", f"FE P2, numpy assembly vs {name}", times[2], ">= 5x", t, note)
+            table.add("c", f"FE P2, numpy assembly vs {name}", times[1], ">= 5x", t, note)
 
 
 # ---- (d) FE cost against element count --------------------------------------------------------

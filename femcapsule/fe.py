@@ -2202,10 +2202,11 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
     list of Equilibrium
         Every start that converged, ordered by free area (primary first), each with
         info = {iterations, residual, elements, order, dofs, cap_model, history, branch, mesh,
-        grading_ratio, error_estimate, error_estimates, accuracy, refinements, warnings};
+        grading_ratio, error_estimate, error_estimates, accuracy, refinements, warnings, assembly};
         ``history`` is a list of dicts (stage, iteration, residual, step, damping);
         ``error_estimate`` is the max relative estimate (None if it could not be formed);
-        ``warnings`` is a list of strings (accuracy not reached), empty when all is well.
+        ``warnings`` is a list of strings (accuracy not reached), empty when all is well;
+        ``assembly`` is "compiled" (numba) or "numpy" (:data:`ASSEMBLY`).
 
     Raises
     ------
@@ -2278,6 +2279,7 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
             "grading_ratio": system.free_map.ratio if isinstance(system.free_map, GradedMap) else 1.0,
             "free_map": system.free_map if isinstance(system.free_map, GradedMap) else None,
             "accuracy": accuracy,
+            "assembly": ASSEMBLY,
             **report,
         }
         if branch is not None:

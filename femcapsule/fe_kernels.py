@@ -38,7 +38,11 @@ INV_TWO_PI = 1.0 / (2.0 * math.pi)
 def _jit(fn):
     if numba is None:
         return fn
-    return numba.njit(cache=True, error_model="numpy", fastmath=False)(fn)
+    try:
+        return numba.njit(cache=True, error_model="numpy", fastmath=False)(fn)
+    except RuntimeError:
+        # no writable cache location (read-only install, no writable home): compile per process
+        return numba.njit(cache=False, error_model="numpy", fastmath=False)(fn)
 
 
 @_jit

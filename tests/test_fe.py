@@ -374,23 +374,24 @@ def test_compiled_assembly_flags_a_negative_radius_like_numpy():
 
 
 def test_numba_can_be_switched_off():
-    """FEMCAPSULE_NUMBA=0 selects the numpy assembly (e.g. to compare, or where numba is missing)
-    and the solve gives the same equilibrium to round-off."""
+    """FEMCAPSULE_NUMBA=0 selects the numpy assembly (e.g. to compare, or where numba is missing),
+    the result's info says which assembly ran, and the solve gives the same equilibrium to
+    round-off (1e-12)."""
     import json
     import subprocess
     import sys
 
     code = ("import json; from femcapsule import fe; from femcapsule.scene import Scene; "
             "e = fe.solve(Scene.default().problem(), elements=32)[0]; "
-            "print(json.dumps([fe.ASSEMBLY, e.internal_pressure_ratio, e.length, e.rim_tension]))")
+            "print(json.dumps([fe.ASSEMBLY, e.info['assembly'], e.internal_pressure_ratio, e.length, e.rim_tension]))")
     runs = {}
     for flag in ("0", "1"):
         env = {**__import__("os").environ, "FEMCAPSULE_NUMBA": flag}
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
         runs[flag] = json.loads(out.stdout.strip().splitlines()[-1])
-    assert runs["0"][0] == "numpy"
-    assert runs["1"][0] == ("compiled" if fe.fe_kernels.AVAILABLE else "numpy")
-    assert np.allclose(runs["0"][1:], runs["1"][1:], rtol=1e-12, atol=0)
+    assert runs["0"][:2] == ["numpy", "numpy"]
+    assert runs["1"][:2] == ["compiled", "compiled"] if fe.fe_kernels.AVAILABLE else ["numpy", "numpy"]
+    assert np.allclose(runs["0"][2:], runs["1"][2:], rtol=1e-12, atol=0)
 
 
 

@@ -19,12 +19,13 @@ c  FE single solve with shear (default red cell, mu_dim = 6e-3 mN/m) at <= 1e-6 
 d  FE cost against element count (assembly + solve), log-log plot with the fitted exponent.
 e  40-step detachment sequence with continuation (< 2 s), fit of A and V to 10 steps with the
    fluid model (< 5 s) -- when femcapsule.analysis exists.
-f  sweep throughput: 96 fluid points serially and on 2 local processes.
+f  sweep throughput: 96 fluid points serially and on 2 local processes; 400 FE points (CLI) on 1 and 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import datetime
 import importlib
 import importlib.util
@@ -423,12 +424,32 @@ def bench_sweep(table: Table, repeats: int):
         n = 96
         t_serial, t_pool = median_times(
             [lambda: run_sweep(path, workers=1, resume=False, progress=False),
-             lambda: run_sweep(path, workers=2, resume=False, progress=False)], repeats=max(2, repeats // 4),
-            warmup=0)
+             lambda: run_sweep(path, workers=2, resume=False, progress=False)], repeats=max(3, repeats // 3),
+            warmup=1)
     table.add("f", f"sweep of {n} fluid points, 1 process (in-process)", t_serial, None,
               note=f"{n / t_serial:.0f} points/s incl. fsync per batch")
     table.add("f", f"sweep of {n} fluid points, 2 local processes (spawn)", t_pool, None, t_serial,
               note=f"{n / t_pool:.0f} points/s incl. process start-up (~1 s: spawn + scipy import)")
+    # a heavier sweep: the red cell with shear (FE), 20 x 20 (V, Dc), a quarter of it infeasible
+    # (those points follow the family until the seal is lost: most of the cost)
+    exe = Path(sys.executable).with_name("femcapsule")
+    cli = [str(exe)] if exe.exists() else [sys.executable, "-m", "femcapsule"]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "sweep_fe.toml"
+        path.write_text(FLUID_SCENE.replace('"0 mN/m"', '"6e-3 mN/m"') + '[sweep]\noutput = "out.csv"\n'
+                        'grid = {volume = {start = 122, stop = 134, num = 20}, '
+                        '"contact.diameter" = {start = 2.0, stop = 3.5, num = 20}}\n')
+        runs = {}
+        for workers in (1, 2):
+            runs[workers], _ = _process_time(cli + ["sweep", str(path), "--workers", str(workers), "--restart",
+                                                    "--no-progress"], max(2, repeats // 4))
+        with open(Path(tmp) / "out.csv") as fh:
+            rows = list(csv.DictReader(fh))
+    ok = sum(r["status"] == "ok" for r in rows)
+    table.add("f", f"sweep of {len(rows)} FE points (shear), 1 process (CLI, end to end)", runs[1], None,
+              note=f"{ok} ok, {len(rows) - ok} infeasible")
+    table.add("f", f"sweep of {len(rows)} FE points (shear), 2 local processes (CLI, end to end)", runs[2], None,
+              runs[1], note="workers run single-threaded BLAS")
 
 
 # ---- main -----------------------------------------------------------------------------------

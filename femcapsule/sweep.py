@@ -722,7 +722,32 @@ def _progress(total, initial, enabled):
                 dynamic_ncols=True)
 
 
+# thread pools of the numerical libraries, one thread each in a sweep's worker processes (unless
+# the user set them): the workers already fill the cores, and BLAS threads waiting for work beside
+# them cost a third of the throughput on 2 cores (observed: 400 FE points 6.5 s -> 4.6 s)
+WORKER_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def _single_threaded_children():
+    """Set WORKER_THREAD_VARIABLES to 1 for the processes spawned inside (the parent's libraries
+    read them at load time, so the parent is unaffected); restored afterwards."""
+    added = [name for name in WORKER_THREAD_VARIABLES if name not in os.environ]
+    for name in added:
+        os.environ[name] = "1"
+    try:
+        yield
+    finally:
+        for name in added:
+            os.environ.pop(name, None)
+
+
 def _run_processes(workers: int, tasks, write):
+    with _single_threaded_children():
+        _run_pool(workers, tasks, write)
+
+
+def _run_pool(workers: int, tasks, write):
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 

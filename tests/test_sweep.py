@@ -315,3 +315,20 @@ def test_command_line_entry_prints_a_summary(tmp_path, capsys):
     n_ok = len({r["point_id"] for r in rows if r["status"] == "ok"})
     n_eq = sum(r["status"] == "ok" for r in rows)
     assert line.startswith(f"12 points: {n_ok} ok ({n_eq} equilibria), {12 - n_ok} infeasible; table ")
+
+
+def test_worker_processes_get_single_threaded_blas(monkeypatch):
+    """Local sweep workers are spawned with one BLAS/OpenMP thread each (the workers fill the
+    cores), a value the user set is kept, and the parent's environment is restored."""
+    import subprocess
+    import sys
+
+    from femcapsule import sweep
+
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    probe = [sys.executable, "-c", "import os; print(os.environ.get('OPENBLAS_NUM_THREADS'), os.environ['OMP_NUM_THREADS'])"]
+    with sweep._single_threaded_children():
+        seen = subprocess.run(probe, capture_output=True, text=True, check=True).stdout.split()
+    assert seen == ["1", "3"]
+    assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["OMP_NUM_THREADS"] == "3"

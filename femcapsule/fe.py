@@ -1477,6 +1477,12 @@ def build_equilibrium(system: System, state: State, ev, info: dict, cylinder_poi
 # ---------------------------------------------------------------------------------------------
 # driver: direct Newton, continuation in mu and in P_c
 # ---------------------------------------------------------------------------------------------
+# step halvings of Newton's line search within a continuation step: a predictor that needs more
+# damping is too far from the path, and a shorter continuation step (a better predictor) is
+# cheaper than searching along a poor direction (failed steps cost ~50 evaluations with 8)
+CONTINUATION_BACKTRACKING = 2
+
+
 def _continue(system: System, state: State, set_parameter, *, tol, max_iterations, history, describe,
               first_step=0.25, min_step=1.0 / 256, max_step=1.0):
     """Follow the solution along a path t in [0, 1] (state valid at t = 0) with adaptive steps.
@@ -1507,7 +1513,7 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
                 guess = system.unpack(u1 + factor * (u1 - prev[1]), s1 + factor * (s1 - prev[2]), state)
         try:
             new_state, ev, _ = newton(system, guess, tol=tol, max_iterations=max_iterations, history=history,
-                                      stage=describe(t_next))
+                                      stage=describe(t_next), backtracking=CONTINUATION_BACKTRACKING)
         except NotConverged as exc:
             dt *= 0.5
             if dt < min_step:
@@ -1519,6 +1525,7 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
             continue
         prev = (t, *system.pack(state))
         prev_lcyl = _cylinder_length(state)
+        _raise_if_seal_crossed(system, prev_lcyl, _cylinder_length(new_state), t, t_next, describe)
         state, t = new_state, t_next
         path_mu.append(system.mu)
         path_pc.append(state.pc)
@@ -1563,6 +1570,22 @@ def _raise_if_tension_vanishes(system: System, path_mu, path_pc, where: str, fin
 
 def _cylinder_length(state: State) -> float:
     return (state.a_t - state.a_cap) / TWO_PI
+
+
+def _raise_if_seal_crossed(system: System, lcyl, lcyl_next, t, t_next, describe) -> None:
+    """The family ends where the cylinder length crosses zero (physics.md: a solution exists only
+    with Lcyl >= 0): a continuation step from Lcyl >= 0 to Lcyl < 0 has left the sealed family, so
+    the path stops there (following it through unsealed shapes costs most of an infeasible solve
+    and reports nothing physical). The crossing is interpolated linearly, as the ODE solvers do."""
+    if not lcyl >= 0.0 > lcyl_next:
+        return
+    t_star = t + (t_next - t) * lcyl / (lcyl - lcyl_next)
+    rp = system.problem.pipette_radius_um
+    raise InfeasibleGeometry(
+        f"no equilibrium: the capsule cannot seal in the pipette: following the equilibrium from the fluid "
+        f"solution, the cylinder on the pipette wall shrinks to zero length near {describe(t_star)} (Lcyl = "
+        f"{lcyl_next * rp:.3g} um at {describe(t_next)}) before the target is reached (contact diameter "
+        f"{2 * system.problem.contact_radius * rp:.4g} um)")
 
 
 def _raise_if_seal_lost(system: System, state: State, t, t_next, prev, prev_lcyl, describe) -> None:

@@ -468,6 +468,28 @@ def test_family_that_loses_its_seal_is_reported_as_infeasible():
         fe.solve(problem)
 
 
+def test_lost_seal_is_located_where_the_cylinder_length_crosses_zero():
+    """Volume 0.1 % above the fluid minimum of the red cell: along the continuation in mu the
+    cylinder length crosses zero before the target mu = 0.48; the FE solver stops there and names
+    the crossing, which agrees with the independent shooting solver's (mu ~ 0.401, linear
+    interpolation between its coarser path points) to 0.01."""
+    import re
+
+    from femcapsule import InfeasibleGeometry, shooting
+
+    _, lo, hi = cmc.feasible_volume_ranges(FLUID)[0]
+    problem = replace(RED_CELL, volume=lo + 0.001 * (hi - lo))
+    with pytest.raises(InfeasibleGeometry, match="cannot seal") as info:
+        fe.solve(problem)
+    end = float(re.search(r"shrinks to zero length near mu=([0-9.]+)", str(info.value)).group(1))
+    with pytest.raises(InfeasibleGeometry, match="cannot seal") as reference:
+        shooting.solve(problem)
+    expected = float(re.search(r"beyond mu ~ ([0-9.]+)", str(reference.value)).group(1))
+    assert end == pytest.approx(expected, abs=0.01)
+    # independent of the verdict: just before the crossing the FE family is still sealed
+    assert fe.solve(replace(problem, mu=end - 0.02))[0].cylinder_length > 0
+
+
 def test_mu_derivative_matches_finite_differences():
     """d(residual)/d(mu) used by the tangent predictor of the coarse continuation equals the
     difference quotient (the residual is affine in mu, so exact up to round-off: 1e-9), and the

@@ -97,6 +97,44 @@ def test_error_estimate_bounds_the_true_error(case):
         assert set(e.info["error_estimates"]) == {"internal_pressure_ratio", "length", "contact_angle", "rim_tension"}
 
 
+@pytest.mark.parametrize("elements,accuracy", [(16, None), (32, None), (64, None), (32, 1e-6)])
+def test_fused_estimate_equals_a_separate_half_mesh_solve(elements, accuracy):
+    """On short paths the coarse continuation runs on half the mesh and its end is the error
+    estimate's comparison solution. The estimate equals the one from an independent re-solve on
+    that half mesh (the solution interpolated down, Newton to 1e-12) within the algebraic error
+    the comparison solve is allowed: 1e-9 absolute on a fixed mesh (comparison Newton to 1e-9),
+    accuracy / 15 with an accuracy target (comparison Newton to the accuracy: its error enters
+    the estimate divided by 2^4 - 1). The fine solution equals the one guarded by the P2/8 coarse
+    continuation (used otherwise) to 1e-10."""
+    e = fe.solve(DEFAULT, elements=elements, accuracy=accuracy)[0]
+    assert e.info["elements"] == elements       # no refinement: the estimate is of this mesh
+    stages = {h["stage"] for h in e.info["history"]}
+    assert f"coarse P2/{elements // 2}, mu={DEFAULT.mu:.6g}" in stages
+    # no separate estimate solve: at most one polishing Newton step of the coarse end (when the
+    # estimate asks for a tighter residual than the continuation's corrector reached)
+    assert len([h for h in e.info["history"] if h["stage"].startswith("error estimate")]) <= 2
+    system = fe.System(DEFAULT, fe.discretization(2, elements), "free", DEFAULT.mu, free_map=e.info["free_map"])
+    state = fe.state_from_equilibrium(e, system.disc, DEFAULT)
+    state, _, _ = fe.newton(system, state, tol=1e-12, max_iterations=10, history=[], stage="fine")
+    half, half_state, _ = fe._resolve(system, state, fe.discretization(2, elements // 2), tol=1e-12, history=[],
+                                      label="half")
+    estimates = fe.richardson_estimate(fe._solution_quantities(system, state), fe._solution_quantities(half, half_state),
+                                       2.0, 2)
+    allowed = 1e-9 if accuracy is None else accuracy / 15
+    for name, value in estimates.items():
+        assert abs(e.info["error_estimates"][name] - value) <= allowed, (name, value, e.info["error_estimates"][name])
+    # the guard on the P2/8 mesh leads to the same fine solution
+    fused_max = fe.FUSED_MAX_ELEMENTS
+    try:
+        fe.FUSED_MAX_ELEMENTS = 0
+        plain = fe.solve(DEFAULT, elements=elements, accuracy=accuracy)[0]
+    finally:
+        fe.FUSED_MAX_ELEMENTS = fused_max
+    assert any(s.startswith("coarse P2/8,") for s in {h["stage"] for h in plain.info["history"]}) or elements == 16
+    for name in ("internal_pressure_ratio", "length", "contact_angle", "rim_tension"):
+        assert getattr(plain, name) == pytest.approx(getattr(e, name), rel=1e-10), name
+
+
 def test_refinement_reaches_the_accuracy_or_warns():
     """From 8 elements the default target 1e-6 is reached by refinement (true error <= 1e-6 against
     shooting); with a cap below what is needed, the result carries an honest warning."""

@@ -57,8 +57,9 @@ The discrete unknowns are the nodal values of (r, theta, tau) on each region plu
 (a_cap, a_t, P_c). Equation count per region: 3 k N weak rows + 3 boundary rows = 3 (k N + 1)
 nodal unknowns, where N is the number of elements *per region*; the scalar equations are theta_cap(1)
 = pi/2, r_free(1) = rc and the volume. Newton's method with the exact Jacobian solves the system;
-each step is a bordered solve: the sparse field block A (block-diagonal, factorised once with
-``scipy.sparse.linalg.splu``) and a Schur complement for the scalars. The element loops of the
+each step is a bordered solve: the sparse field block A (block-diagonal, factorised once: LAPACK
+``dgbsv`` on its cached band layout, ``scipy.sparse.linalg.splu`` otherwise) and a Schur complement
+for the scalars. The element loops of the
 assembly are compiled with numba (:mod:`femcapsule.fe_kernels`) when it is installed; the numpy
 assembly, vectorised over regions, elements and quadrature points with element-independent kernels
 (:class:`Kernels`), is the fallback and the reference they are tested against (``ASSEMBLY``). The
@@ -1580,12 +1581,18 @@ def _raise_if_seal_crossed(system: System, lcyl, lcyl_next, t, t_next, describe)
     if not lcyl >= 0.0 > lcyl_next:
         return
     t_star = t + (t_next - t) * lcyl / (lcyl - lcyl_next)
+    raise _seal_lost(system, lcyl_next, describe(t_next), near=describe(t_star))
+
+
+def _seal_lost(system: System, lcyl, where: str, near: str | None = None) -> InfeasibleGeometry:
+    """The "cannot seal" error of a continuation: Lcyl = ``lcyl`` at ``where``; ``near``: the
+    located zero of Lcyl."""
     rp = system.problem.pipette_radius_um
-    raise InfeasibleGeometry(
+    located = f" near {near}" if near is not None else ""
+    return InfeasibleGeometry(
         f"no equilibrium: the capsule cannot seal in the pipette: following the equilibrium from the fluid "
-        f"solution, the cylinder on the pipette wall shrinks to zero length near {describe(t_star)} (Lcyl = "
-        f"{lcyl_next * rp:.3g} um at {describe(t_next)}) before the target is reached (contact diameter "
-        f"{2 * system.problem.contact_radius * rp:.4g} um)")
+        f"solution, the cylinder on the pipette wall shrinks to zero length{located} (Lcyl = {lcyl * rp:.3g} um "
+        f"at {where}) before the target is reached (contact diameter {2 * system.problem.contact_radius * rp:.4g} um)")
 
 
 def _raise_if_seal_lost(system: System, state: State, t, t_next, prev, prev_lcyl, describe) -> None:
@@ -1597,12 +1604,7 @@ def _raise_if_seal_lost(system: System, state: State, t, t_next, prev, prev_lcyl
     if prev is not None and prev_lcyl is not None and t > prev[0]:
         predicted = lcyl + (lcyl - prev_lcyl) * (t_next - t) / (t - prev[0])
     if predicted < 0 or lcyl < 1e-2:
-        rp = system.problem.pipette_radius_um
-        raise InfeasibleGeometry(
-            f"no equilibrium: the capsule cannot seal in the pipette: following the equilibrium from the fluid "
-            f"solution, the cylinder on the pipette wall shrinks to zero length (Lcyl = {lcyl * rp:.3g} um at "
-            f"{describe(t)}) before the target is reached (contact diameter "
-            f"{2 * system.problem.contact_radius * rp:.4g} um)")
+        raise _seal_lost(system, lcyl, describe(t))
 
 
 # a result whose error estimate exceeds both this multiple of the requested accuracy and
@@ -1931,7 +1933,7 @@ def _coarse_continuation(system: System, start: State, start_mu: float, target_m
                 return None
             if len(steps) <= 1:
                 step = max_step if abs(2.0 * step) >= abs(max_step) else 2.0 * step
-        res = history[-1]["residual"] if len(history) else math.inf
+        res = history[-1]["residual"]     # the last corrector's final residual
     except (NotConverged, RuntimeError, np.linalg.LinAlgError, ValueError):
         return None
     return coarse, state, res

@@ -4,7 +4,8 @@ over regions, elements and quadrature points.
 
 Why: on the meshes that reach 1e-6 (P2, 16-64 elements per region) the numpy assembly spends its
 time in the per-call overhead of ~100 small array operations, not in arithmetic; one compiled loop
-per evaluation is ~10x faster, which is most of an FE solve. The numpy path stays the reference
+per evaluation takes a fraction of that (at P2/32: residual ~80 -> ~30 us, Jacobian ~115 -> ~45 us
+per call including the Python around it): an FE solve at 1e-6 takes ~40 % less time. The numpy path stays the reference
 (``tests/test_fe.py`` checks the two agree to round-off, and scikit-fem's forms check both).
 
 ``AVAILABLE`` is False when numba is not installed or the environment sets ``FEMCAPSULE_NUMBA=0``;
@@ -118,6 +119,8 @@ def jacobian(fields, trial_index, values, g, gx, span, p, r0sq, dr0sq, mu, pair_
     n_el, nq = g.shape[1], g.shape[2]
     nu, nv = values.shape[0], project_value.shape[1]
     npair = nv * nu
+    # the quadrature-point values (r, theta, tau, ...) are recomputed here rather than kept from
+    # :func:`residual`: in compiled code that is cheaper than storing and passing them
     for i in range(n_reg):
         pi = p[i]
         for a_ in range(3):

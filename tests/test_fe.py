@@ -21,6 +21,10 @@ from femcapsule.result import CAP, CYLINDER, FREE
 RED_CELL = Problem(area=135 / 6.25, volume=130 / 15.625, contact_radius=0.6, sphere_radius=1.2,
                    mu=2 * 6e-3 / (10 * 2.5 * 1e-3), pipette_radius_um=2.5, suction_Pa=10)
 FLUID = replace(RED_CELL, mu=0.0)
+# numba is a core dependency, so CI always runs the compiled-assembly tests; they skip only where
+# the compiled path is off (FEMCAPSULE_NUMBA=0, or a platform without numba), and the numpy
+# assembly -- then the one in use -- is still tested by everything else here
+NEEDS_NUMBA = pytest.mark.skipif(not fe.fe_kernels.AVAILABLE, reason="compiled assembly off (numba missing or FEMCAPSULE_NUMBA=0)")
 # observed orders of the scalars must lie in these bands around cG(k)'s 2k
 ORDER_BANDS = {1: (1.85, 2.2), 2: (3.7, 4.3)}
 
@@ -289,7 +293,7 @@ def test_vectorised_assembly_equals_skfem_forms(order, assembly, monkeypatch):
     the LinearForm/Functional statement, equal the vectorised (numpy) and the compiled (numba)
     assembly to round-off (1e-12)."""
     if assembly == "compiled" and not fe.fe_kernels.AVAILABLE:
-        pytest.skip("numba not installed")
+        pytest.skip("compiled assembly off (numba missing or FEMCAPSULE_NUMBA=0): see NEEDS_NUMBA")
     monkeypatch.setattr(fe, "ASSEMBLY", assembly)
     disc = fe.discretization(order, 7)
     state = fe.state_from_equilibrium(cmc.solve(FLUID)[0], disc, RED_CELL)
@@ -324,17 +328,17 @@ def _perturbed_terms(order, kinds, variant, seed, negative_radius=False):
     reference = fe.fast_reference(p.reference)
     args = (disc, kinds, fields, (0.0, state.a_t), (state.a_cap, p.rim_area), (2 * (state.pc + 1), 2 * state.pc),
             p.mu, reference)
-    out = {}
+    out, in_use = {}, fe.ASSEMBLY
     for assembly in ("numpy", "compiled"):
         fe.ASSEMBLY = assembly
         try:
             out[assembly] = fe.regions_terms(*args)
         finally:
-            fe.ASSEMBLY = "compiled" if fe.fe_kernels.AVAILABLE else "numpy"
+            fe.ASSEMBLY = in_use
     return out
 
 
-@pytest.mark.skipif(not fe.fe_kernels.AVAILABLE, reason="numba not installed")
+@NEEDS_NUMBA
 @pytest.mark.parametrize("order", [1, 2])
 @pytest.mark.parametrize("variant,graded", [({}, False), ({}, True), ({"reference_kind": "biconcave"}, False),
                                             ({"mu": 7.5}, True)])
@@ -360,7 +364,7 @@ def test_compiled_assembly_equals_numpy(order, variant, graded):
     assert checked == 2 * len(fe.RegionTerms.__dataclass_fields__)
 
 
-@pytest.mark.skipif(not fe.fe_kernels.AVAILABLE, reason="numba not installed")
+@NEEDS_NUMBA
 def test_compiled_assembly_flags_a_negative_radius_like_numpy():
     """A non-positive radius at a quadrature point (a failed Newton iterate) makes the (K) and (N)
     rows non-finite in both assemblies, at the same entries, and min_radius reports it."""
@@ -378,6 +382,7 @@ def test_numba_can_be_switched_off():
     the result's info says which assembly ran, and the solve gives the same equilibrium to
     round-off (1e-12)."""
     import json
+    import os
     import subprocess
     import sys
 
@@ -386,7 +391,7 @@ def test_numba_can_be_switched_off():
             "print(json.dumps([fe.ASSEMBLY, e.info['assembly'], e.internal_pressure_ratio, e.length, e.rim_tension]))")
     runs = {}
     for flag in ("0", "1"):
-        env = {**__import__("os").environ, "FEMCAPSULE_NUMBA": flag}
+        env = {**os.environ, "FEMCAPSULE_NUMBA": flag}
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
         runs[flag] = json.loads(out.stdout.strip().splitlines()[-1])
     assert runs["0"][:2] == ["numpy", "numpy"]

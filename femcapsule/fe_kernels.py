@@ -5,8 +5,9 @@ over regions, elements and quadrature points.
 Why: on the meshes that reach 1e-6 (P2, 16-64 elements per region) the numpy assembly spends its
 time in the per-call overhead of ~100 small array operations, not in arithmetic; one compiled loop
 per evaluation takes a fraction of that (at P2/32: residual ~80 -> ~30 us, Jacobian ~115 -> ~45 us
-per call including the Python around it): an FE solve at 1e-6 takes ~40 % less time. The numpy path stays the reference
-(``tests/test_fe.py`` checks the two agree to round-off, and scikit-fem's forms check both).
+per call including the Python around it): an FE solve at 1e-6 takes ~40 % less time. The numpy
+path stays the reference (``tests/test_fe.py`` checks the two agree to round-off, and scikit-fem's
+forms check both).
 
 ``AVAILABLE`` is False when numba is not installed or the environment sets ``FEMCAPSULE_NUMBA=0``;
 :mod:`femcapsule.fe` then uses numpy. The kernels are compiled on first use and cached on disk by

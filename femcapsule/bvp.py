@@ -41,13 +41,11 @@ from scipy.integrate import solve_bvp
 
 from . import cmc, shooting
 from .errors import InfeasibleGeometry, NotConverged
-from .geometry import Problem
+from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem
+from .membrane import shear_difference_x, stretch
 from .result import CAP, CYLINDER, FREE, Equilibrium, Profile
 
 METHOD = "bvp"
-HALF_PI = 0.5 * math.pi
-HEMISPHERE_AREA = 2.0 * math.pi
-HEMISPHERE_VOLUME = 2.0 * math.pi / 3.0
 INITIAL_NODES = 41
 MAX_CONTINUATION_STEPS = 30  # solve_bvp calls per continuation (accepted and rejected steps)
 MIN_CONTINUATION_STEP = 1e-4  # a step below this fraction of the path: the continuation has stalled
@@ -67,7 +65,7 @@ def _region_rhs(x, y, pressure_jump, mu, ref, use_u):
     a = x * x if use_u else x
     lam2 = r * r / ref.radius_squared_array(a)
     tau_m = big_t / r
-    tau_phi = tau_m - mu * (1.0 / lam2 - lam2)
+    tau_phi = tau_m - shear_difference_x(lam2, mu)
     sn, cs = np.sin(theta), np.cos(theta)
     k_m = (2.0 * pressure_jump - tau_phi * sn / r) / tau_m
     g = x / (math.pi * r) if use_u else 1.0 / (2.0 * math.pi * r)  # ds/dx
@@ -349,10 +347,8 @@ def _as_fixed_pressure(system, sol):
 
 
 def _region_profile(system, a, r, z, theta, s, tau_m, code):
-    r0sq = system.ref.radius_squared_array(a)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam_phi = np.where(r0sq > 0, r / np.sqrt(np.where(r0sq > 0, r0sq, 1.0)), 1.0)
-    tau_phi = tau_m - system.mu * (lam_phi**-2 - lam_phi**2)
+    lam_phi = stretch(r, system.ref.radius_squared_array(a))
+    tau_phi = tau_m - shear_difference_x(lam_phi * lam_phi, system.mu)
     return Profile(a=a, s=s, r=r, z=z, theta=theta, tau_m=tau_m, tau_phi=tau_phi, lambda_m=1.0 / lam_phi,
                    lambda_phi=lam_phi, region=np.full(np.shape(a), code))
 

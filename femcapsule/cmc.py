@@ -30,11 +30,10 @@ from scipy.optimize import brentq
 from scipy.special import elliprd, elliprf
 
 from .errors import InfeasibleGeometry
-from .geometry import Problem
+from .geometry import HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem
+from .membrane import stretch
 from .result import CAP, CYLINDER, FREE, Equilibrium, Profile
 
-HEMISPHERE_AREA = 2.0 * math.pi
-HEMISPHERE_VOLUME = 2.0 * math.pi / 3.0
 MAX_BRANCHES = 400  # more necks than this would need a free area > 400 pi Rp^2: never physical
 
 
@@ -300,17 +299,8 @@ def _equilibrium(problem: Problem, q: float, branch: int, points: int) -> Equili
     for code, part in ((CAP, cap), (CYLINDER, cyl), (FREE, free)):
         if len(part["a"]) == 0:
             continue
-        lam_phi = _stretch(problem, part["a"], part["r"])
+        lam_phi = stretch(part["r"], problem.reference.radius_squared(part["a"]))
         parts.append(Profile(**part, tau_m=np.full_like(part["r"], tension), tau_phi=np.full_like(part["r"], tension),
                              lambda_m=1.0 / lam_phi, lambda_phi=lam_phi, region=np.full(part["r"].shape, code)))
     return Equilibrium(problem=problem, method="cmc", profile=Profile.concatenate(parts),
                        info={"branch": branch}, **equilibrium_scalars)
-
-
-def _stretch(problem: Problem, a, r):
-    """lambda_phi = r / r0(a); the limit 1 at a pole (both shapes have r^2 ~ a / pi there)."""
-    r0 = problem.reference.radius(a)
-    out = np.ones_like(r)
-    ok = (r0 > 1e-12) & (r > 0)
-    out[ok] = r[ok] / r0[ok]
-    return out

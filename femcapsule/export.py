@@ -33,14 +33,13 @@ meshio is imported only inside the functions that build meshio objects or write 
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .errors import FemcapsuleError, SceneError
+from .outputs import atomic_write_all
 from .result import Equilibrium
 
 # names of the point-data arrays of the capsule mesh (the file format's contract)
@@ -435,58 +434,6 @@ def _write_meshio(mesh, path: Path, fmt: str) -> None:
         meshio.write(path, mesh, file_format="xdmf", data_format="XML")
 
 
-def _fsync_path(path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _umask_mode() -> int:
-    # mkstemp makes 0600 files; give the result the mode a plain open() would
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def atomic_write_all(jobs) -> list[Path]:
-    """Write several files all-or-nothing, each atomically.
-
-    Parameters
-    ----------
-    jobs : iterable of (path, write) pairs
-        ``write(tmp_path)`` must create the file's full content at ``tmp_path``, a fresh
-        temporary file in the destination's directory (hidden name ``.<name>.<random>.tmp``).
-
-    Every temporary is written and flushed to disk first; only when all succeeded are they moved
-    into place with ``os.replace`` (atomic on POSIX and Windows). On any exception every
-    temporary is removed and the destination files are left exactly as they were.
-    """
-    temps: list[tuple[str, Path]] = []
-    mode = _umask_mode()
-    try:
-        for path, write in jobs:
-            path = Path(path)
-            directory = path.parent if str(path.parent) else Path(".")
-            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-            os.close(fd)
-            temps.append((tmp, path))
-            write(Path(tmp))
-            _fsync_path(tmp)
-            os.chmod(tmp, mode)
-        for tmp, path in temps:
-            os.replace(tmp, path)
-    except BaseException:
-        for tmp, _ in temps:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
-        raise
-    return [path for _, path in temps]
-
-
 def scene_paths(path, fmt: str | None = None) -> dict[str, Path]:
     """Where :func:`write_scene` puts its files: the capsule at ``path`` and siblings
     ``<stem>_sphere.<ext>``, ``<stem>_pipette.<ext>``."""
@@ -548,7 +495,7 @@ def write_scene(equilibrium: Equilibrium, path, *, fmt: str | None = None, divis
 
 
 __all__ = [
-    "POINT_DATA_NAMES", "ExportError", "Surface", "atomic_write_all", "capsule_mesh", "capsule_surface",
+    "POINT_DATA_NAMES", "ExportError", "Surface", "capsule_mesh", "capsule_surface",
     "enclosed_volume", "format_from_path", "pipette_mesh", "pipette_surface", "revolve_loop", "revolve_meridian",
     "rim_height", "scene_paths", "sphere_centre_height", "sphere_mesh", "sphere_surface", "surface_area",
     "wall_exit_height", "write_scene",

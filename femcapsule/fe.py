@@ -117,14 +117,10 @@ from skfem import CellBasis, ElementDG, ElementLineP0, ElementLineP1, ElementLin
 
 from . import cmc, fe_kernels
 from .errors import InfeasibleGeometry, NotConverged
-from .geometry import Problem, SphereReference
-from .membrane import shear_difference_sq
+from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, TWO_PI, Problem, SphereReference
+from .membrane import shear_difference_sq, shear_difference_x, stretch
 from .result import CAP, CYLINDER, FREE, Equilibrium, Profile
 
-TWO_PI = 2.0 * math.pi
-HALF_PI = 0.5 * math.pi
-HEMISPHERE_AREA = TWO_PI
-HEMISPHERE_VOLUME = TWO_PI / 3.0
 CAP_MODELS = ("free", "hemisphere")
 TRIAL_ELEMENTS = {1: ElementLineP1, 2: ElementLineP2}
 # the element loops of the assembly: "compiled" (numba, femcapsule.fe_kernels) when available, else
@@ -1404,18 +1400,9 @@ def _segment_quadrature(order: int, elements: int):
     return targets, basis, points, weights
 
 
-def _stretch(reference, a, r):
-    """lambda_phi = r / r0(a), with the limit 1 at a pole (r ~ r0 ~ sqrt(a / pi))."""
-    r0 = reference.radius(a)
-    out = np.ones_like(r)
-    ok = r0 > 1e-12
-    out[ok] = r[ok] / r0[ok]
-    return out
-
-
 def _region_profile(problem, mu, code, a, s, z, r, theta, tau):
-    lam = _stretch(problem.reference, a, r)
-    d, _ = shear_difference_sq(lam * lam, mu)
+    lam = stretch(r, problem.reference.radius_squared(a))
+    d = shear_difference_x(lam * lam, mu)
     region = code if isinstance(code, np.ndarray) else np.full(a.shape, code)    # code: one or per point
     return Profile(a=a, s=s, r=r, z=z, theta=theta, tau_m=tau, tau_phi=tau - d, lambda_m=1.0 / lam,
                    lambda_phi=lam, region=region)

@@ -23,6 +23,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.polynomial import chebyshev as cheb
 
+TWO_PI = 2.0 * math.pi
+HALF_PI = 0.5 * math.pi
+# the cap in the pipette in the seed's simplification and in the fluid solution: a hemisphere of
+# radius Rp (dimensionless area and volume)
+HEMISPHERE_AREA = TWO_PI
+HEMISPHERE_VOLUME = TWO_PI / 3.0
+
 # Evans-Fung biconcave disc (physics.md): z = +-(R0/2) sqrt(1 - x^2) (C0 + C1 x^2 + C2 x^4)
 EVANS_FUNG_R0_UM = 3.91
 EVANS_FUNG_C = (0.207161, 2.002558, -1.122762)

@@ -38,7 +38,6 @@ from .errors import FemcapsuleError
 from .export import (
     PIPETTE_BEHIND_POLE,
     PIPETTE_WALL,
-    atomic_write_all,
     capsule_surface,
     pipette_surface,
     rim_height,
@@ -46,6 +45,7 @@ from .export import (
     sphere_surface,
     wall_exit_height,
 )
+from .outputs import atomic_write_bytes
 from .result import CAP, CONTACT, CYLINDER, FREE, REGION_NAMES, Equilibrium
 
 INSTALL_HINT = (
@@ -222,12 +222,6 @@ def _png_bytes_of_array(image: np.ndarray) -> bytes:
     return buffer.getvalue()
 
 
-def _write_bytes_atomically(path, data: bytes) -> Path:
-    path = Path(path)
-    atomic_write_all([(path, lambda tmp: tmp.write_bytes(data))])
-    return path
-
-
 def render_png(equilibrium: Equilibrium, path, *, window_size=(1200, 900), divisions: int = 96) -> Path:
     """Render the scene off-screen to a PNG file, atomically.
 
@@ -251,7 +245,7 @@ def render_png(equilibrium: Equilibrium, path, *, window_size=(1200, 900), divis
         install) or the renderer returned a blank image.
     """
     image = render_image(equilibrium, window_size=window_size, divisions=divisions)
-    return _write_bytes_atomically(path, _png_bytes_of_array(image))
+    return atomic_write_bytes(path, _png_bytes_of_array(image))
 
 
 def profile_figure(equilibrium: Equilibrium):
@@ -313,7 +307,7 @@ def profile_png(equilibrium: Equilibrium, path, *, dpi: int = 120) -> Path:
     fig = profile_figure(equilibrium)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=dpi)
-    return _write_bytes_atomically(path, buffer.getvalue())
+    return atomic_write_bytes(path, buffer.getvalue())
 
 
 __all__ = ["INSTALL_HINT", "RenderError", "profile_figure", "profile_png", "render_image", "render_png",

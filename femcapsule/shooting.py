@@ -76,13 +76,11 @@ from scipy.integrate import solve_ivp
 
 from . import cmc
 from .errors import InfeasibleGeometry, NotConverged
-from .geometry import Problem, SphereReference
+from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem, SphereReference
+from .membrane import shear_difference_x, stretch
 from .result import CAP, CYLINDER, FREE, Equilibrium, Profile
 
 METHOD = "shooting"
-HALF_PI = 0.5 * math.pi
-HEMISPHERE_AREA = 2.0 * math.pi
-HEMISPHERE_VOLUME = 2.0 * math.pi / 3.0
 POLE_START = 1e-3  # u0 = sqrt(a0): the cap integration starts at a0 = 1e-6 (series error ~ 5e-17)
 MIN_RADIUS = 1e-3  # a free meridian pinching below this radius is a failed trial, not a solution
 CAP_MODELS = ("free", "hemisphere")
@@ -202,7 +200,7 @@ def pole_series(u: float, pressure_jump: float, pole_tension: float, mu: float, 
 def _tensions(a, r, theta, big_t, mu, ref):
     lam2 = r * r / ref.radius_squared(a)  # lambda_phi**2
     tau_m = big_t / r
-    tau_phi = tau_m - mu * (1.0 / lam2 - lam2)
+    tau_phi = tau_m - shear_difference_x(lam2, mu)
     return tau_m, tau_phi
 
 
@@ -897,10 +895,8 @@ def _from_fluid_starts(problem: Problem, shooter: Shooter, tol, max_iterations):
 # the returned equilibrium
 # --------------------------------------------------------------------------------------------
 def _region_profile(problem, ref, mu, a, r, z, theta, s, tau_m, code):
-    r0sq = ref.radius_squared_array(a)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam_phi = np.where(r0sq > 0, r / np.sqrt(np.where(r0sq > 0, r0sq, 1.0)), 1.0)
-    tau_phi = tau_m - mu * (lam_phi**-2 - lam_phi**2)
+    lam_phi = stretch(r, ref.radius_squared_array(a))
+    tau_phi = tau_m - shear_difference_x(lam_phi * lam_phi, mu)
     return Profile(a=a, s=s, r=r, z=z, theta=theta, tau_m=tau_m, tau_phi=tau_phi, lambda_m=1.0 / lam_phi,
                    lambda_phi=lam_phi, region=np.full(a.shape, code))
 

@@ -241,7 +241,7 @@ class TestKnownBugs:
         _ends_documented(_scene(capsule__shear_modulus=1e-320, solver__method=method))
 
     def test_biconcave_reference_pole_stretch_is_finite(self):
-        # BiconcaveReference.radius(0) = 1.2e-8 (not 0) for this area, so cmc._stretch divides
+        # BiconcaveReference.radius(0) = 1.2e-8 (not 0) for this area, so a plain r / r0 divides
         # r = 0 by it: lambda_phi = 0, lambda_m = inf at the pole of the cap
         # (the exact strings matter: the unit conversion fixes the last bits of A / Rp^2)
         data = {"capsule": {"area": "298439713.9424466 nm^2", "volume": "3.481198836432236e-07 mm^3",

@@ -50,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import families
 from .errors import InfeasibleGeometry, NotConverged, SceneError
 from .geometry import sphere_volume_for_area
 from .result import Equilibrium
@@ -208,11 +209,29 @@ class _Path:
         dc, pp = self.values(t)
         return self.base.replace(contact_diameter=dc, suction=pp)
 
+    def varies_contact(self) -> bool:
+        return any(abs(d - self.dc[0]) > 1e-15 * max(1.0, abs(self.dc[0])) for d in self.dc)
+
+    def value(self, t: float) -> float:
+        """The quantity that varies along the path at t: Dc (um), else Pp (Pa)."""
+        dc, pp = self.values(t)
+        return dc if self.varies_contact() else pp
+
+    def parameter(self) -> families.Parameter:
+        if self.varies_contact():
+            return families.Parameter("Dc", "contact diameter", " um")
+        return families.Parameter("Pp", "suction", " Pa")
+
     def where(self, t_from: float, t_to: float) -> str:
         (d0, p0), (d1, p1) = self.values(t_from), self.values(t_to)
         if abs(d1 - d0) > 1e-15 * max(1.0, abs(d0)):
             return f"Dc = {d0:.6g} and {d1:.6g} um"
         return f"Pp = {p0:.6g} and {p1:.6g} Pa"
+
+
+# how far beyond the failed sub-step a physical end may lie (the slopes of Lcyl and P_c come from
+# the longer steps before it)
+ENDS_REACH = 4.0
 
 
 class _Follower:
@@ -320,30 +339,27 @@ class _Follower:
         return True, None
 
     def _end_event(self, points, t_fail, candidates, failure, step_index) -> dict:
+        """The end of the family between the last accepted point and ``t_fail`` (the smallest
+        sub-step that found nothing), read by :func:`femcapsule.families.classify_end` along the
+        path's varying quantity; a fold when no physical end is found and the solver answered,
+        ``solver_failed`` when it raised NotConverged and nothing else was found."""
         t_last, eq = points[-1]
-        slope_lcyl = slope_tau = 0.0
-        if len(points) >= 2 and points[-2][0] != t_last:
-            t0, e0 = points[-2]
-            dt = abs(t_last - t0)
-            slope_lcyl = (eq.cylinder_length - e0.cylinder_length) / dt
-            slope_tau = (eq.pipette_tension - e0.pipette_tension) / dt
-        h = abs(t_fail - t_last)
+        parameter, value = self.path.parameter(), self.path.value
         where = self.path.where(t_last, t_fail)
-        lcyl_um = eq.cylinder_length * eq.problem.pipette_radius_um
-        if eq.cylinder_length <= max(1e-9, 4.0 * abs(slope_lcyl) * h):
-            kind = "cannot_seal"
-            message = f"cannot seal: the cylinder length reaches 0 (Lcyl = {lcyl_um:.3g} um) between {where}"
-        elif eq.pipette_tension <= max(1e-9, 4.0 * abs(slope_tau) * h):
-            kind = "pipette_tension_vanishes"
-            message = f"the tension in the pipette vanishes (Pc -> -Pp) between {where}"
+        # the end may lie a few sub-steps beyond the failed point: the slopes come from longer steps
+        reach = value(t_last) + ENDS_REACH * (value(t_fail) - value(t_last))
+        track = [(value(t), e.internal_pressure_ratio, e.cylinder_length) for t, e in points]
+        end = families.classify_end(track, reach, parameter, stalled_at=reach, rp_um=eq.problem.pipette_radius_um,
+                                    say_target=False)
+        if end is not None:
+            message = f"{end.message} (followed to {where})"
         elif not candidates and isinstance(failure, NotConverged):
-            kind = "solver_failed"
+            end = families.FamilyEnd(families.SOLVER_FAILED, value(t_last), "")
             message = f"the solver did not converge between {where}: {failure}"
         else:
-            kind = "fold"
-            message = (f"fold: the family turns back (it merges with another equilibrium) between {where}; "
-                       "no continuous equilibrium beyond")
-        event = {"type": "end", "kind": kind, "step": step_index, **self._event_point(t_last),
+            end = families.fold(value(t_last), parameter, " (it merges with another equilibrium)")
+            message = f"{end.message} (between {where})"
+        event = {"type": "end", "kind": end.kind, "step": step_index, **self._event_point(t_last),
                  "bracket": [self._event_point(t_last), self._event_point(t_fail)], "message": message}
         self.end_equilibria.append((event, eq))
         return event

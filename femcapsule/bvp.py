@@ -39,7 +39,7 @@ from dataclasses import replace
 import numpy as np
 from scipy.integrate import solve_bvp
 
-from . import cmc, shooting
+from . import cmc, families, shooting
 from .errors import InfeasibleGeometry, NotConverged
 from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem
 from .membrane import shear_difference_x, stretch
@@ -180,7 +180,7 @@ def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, hist
     and doubled on success; at most ``MAX_CONTINUATION_STEPS`` solve_bvp calls, and a step below
     ``MIN_CONTINUATION_STEP`` means the continuation has stalled (NotConverged). Every solution
     found is appended to ``trace`` as ``(s, P_c, Lcyl)`` (the start included); ``stop(trace)``,
-    called after each accepted step, may return the message of an InfeasibleGeometry that ends
+    called after each accepted step, may return the FamilyEnd (femcapsule.families) that ends
     the path there (the family has visibly reached the end of the model).
     """
     s_done, step, sol = 0.0, first_step, sol_start
@@ -204,9 +204,9 @@ def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, hist
             s_done, sol = s_new, trial
             if trace is not None:
                 trace.append((s_done, *_pressure_and_cylinder(system, sol.p)))
-                message = stop(trace) if stop is not None and s_done < 1.0 else None
-                if message is not None:
-                    raise InfeasibleGeometry(message)
+                end = stop(trace) if stop is not None and s_done < 1.0 else None
+                if end is not None:
+                    raise end.error()
             if s_done >= 1.0:
                 return sol
             step *= 2.0
@@ -263,6 +263,7 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
     fluid = replace(problem, mu=0.0, pressureless=False, reference=problem.reference)
     starts = cmc.solve(fluid)  # InfeasibleGeometry propagates: no fluid start
     equilibria, failures, infeasible = [], [], []
+    mu_parameter = families.shear_modulus(problem)
     for branch, fluid_eq in enumerate(starts):
         history: list[float] = []
         trace: list = []  # (s, P_c, Lcyl) along the shear continuation, s = mu / problem.mu
@@ -284,8 +285,9 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
 
                 def physical_end(path):
                     # stop where the family visibly ends: the seal lost, or P_c + 1 < 0.1 and falling to -1
-                    return shooting.path_verdict([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in path],
-                                                 problem.mu, "mu", tension_end=EARLY_TENSION_END)
+                    return families.classify_end([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in path],
+                                                 problem.mu, mu_parameter, tension_end=EARLY_TENSION_END,
+                                                 rp_um=problem.pipette_radius_um)
 
                 stage = "shear"
                 sol = _continue(system, set_mu, sol, tol, max_nodes, deadline, history,
@@ -303,25 +305,27 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
                 sol = _continue(system, set_pressure, sol, tol, max_nodes, deadline, history)
             calls += len(history)
         except InfeasibleGeometry as exc:
-            infeasible.append(f"{exc} [family from fluid branch {branch}]")
+            end = getattr(exc, "family_end", None) or families.FamilyEnd(families.FOLD, None, str(exc))
+            infeasible.append(families.labelled(end, f"family from fluid branch {branch}"))
             continue
         except (NotConverged, _Timeout) as exc:
             # the physics of the path followed so far (the same verdict as the shooting solver's)
-            physics = shooting.path_verdict([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in trace], problem.mu, "mu") \
-                if stage == "shear" else None
+            physics = families.classify_end([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in trace], problem.mu,
+                                            mu_parameter, rp_um=problem.pipette_radius_um) if stage == "shear" else None
             if physics is not None:
-                infeasible.append(f"{physics} [family from fluid branch {branch}]")
+                infeasible.append(families.labelled(physics, f"family from fluid branch {branch}"))
             elif isinstance(exc, _Timeout):
                 failures.append(NotConverged(
                     f"bvp: time limit of {time_limit:g} s reached ({stage} stage, family from fluid branch {branch}"
-                    + (f", followed to mu = {trace[-1][0] * problem.mu:.4g}" if trace else "") + ")", history))
+                    + (f", followed to {mu_parameter.show(trace[-1][0] * problem.mu, False)}" if trace else "")
+                    + ")", history))
             else:
                 failures.append(exc)
             if time.monotonic() > deadline:
                 break
             continue
         x = system.unpack(sol.p)
-        shooting._check_feasible(problem, x)
+        families.check_sealed(problem, x[0], (x[3] - x[2]) / (2.0 * math.pi))
         if any(np.allclose(x, e.info["unknowns"], rtol=1e-6, atol=1e-8) for e in equilibria):
             continue
         equilibria.append(_equilibrium(system, sol, dict(
@@ -329,7 +333,7 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
             history=history, cap_model=cap, branch=branch), profile_points))
     if not equilibria:
         if infeasible:
-            raise InfeasibleGeometry("; ".join(infeasible))
+            raise families.combined_error(infeasible)
         raise NotConverged(str(failures[0]), failures[0].history)
     equilibria.sort(key=lambda e: e.free_area)
     return equilibria

@@ -115,7 +115,7 @@ from scipy.interpolate import CubicSpline
 from scipy.sparse.linalg import splu
 from skfem import CellBasis, ElementDG, ElementLineP0, ElementLineP1, ElementLineP2, MeshLine
 
-from . import cmc, fe_kernels
+from . import cmc, families, fe_kernels
 from .errors import InfeasibleGeometry, NotConverged
 from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, TWO_PI, Problem, SphereReference
 from .membrane import shear_difference_sq, shear_difference_x, stretch
@@ -1478,13 +1478,19 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
     ``set_parameter(system, t)`` puts the path point into the system, ``describe(t)`` names it in
     the history. Each step starts Newton from a secant predictor (linear extrapolation of the last
     two converged points); a failed step is halved, a converged one lets the next step double (up
-    to ``max_step``). Raises NotConverged when the step falls below ``min_step``.
+    to ``max_step``). The path is a path in mu (the system's ``mu`` at t); where it ends for a
+    physical reason (:func:`femcapsule.families.classify_end`: the seal lost, the tension in the
+    pipette vanishing) that end is raised as InfeasibleGeometry; NotConverged when the step falls
+    below ``min_step`` for no physical reason.
     """
     t, dt = 0.0, first_step
     prev = None  # (t, u, sc) of the previous converged point
-    prev_lcyl = None
+    set_parameter(system, 1.0)
+    target = system.mu
     set_parameter(system, 0.0)
-    path_mu, path_pc = [system.mu], [state.pc]     # the path so far (for the P_c -> -1 end)
+    points = [_path_point(system, state)]     # (mu, P_c or None, Lcyl) of the path so far
+    parameter = families.shear_modulus(system.problem)
+    rp = system.problem.pipette_radius_um
     ev = None
     while t < 1.0:
         t_next = min(1.0, t + dt)
@@ -1505,115 +1511,43 @@ def _continue(system: System, state: State, set_parameter, *, tol, max_iteration
         except NotConverged as exc:
             dt *= 0.5
             if dt < min_step:
-                _raise_if_seal_lost(system, state, t, t_next, prev, prev_lcyl, describe)
-                _raise_if_tension_vanishes(system, path_mu, path_pc, describe(t), final=False, next_mu=system.mu)
+                end = families.classify_end(points, target, parameter, stalled_at=system.mu, rp_um=rp)
+                if end is not None:
+                    raise end.error() from None
                 raise NotConverged(
                     f"FE continuation stalled at {describe(t)} (P_c = {state.pc:.6g}; next step to "
                     f"{describe(t_next)} failed: {exc})", history=exc.history) from None
             continue
         prev = (t, *system.pack(state))
-        prev_lcyl = _cylinder_length(state)
-        _raise_if_seal_crossed(system, prev_lcyl, _cylinder_length(new_state), t, t_next, describe)
         state, t = new_state, t_next
-        path_mu.append(system.mu)
-        path_pc.append(state.pc)
-        if system.pc_fixed is None and state.pc <= -1.0:
-            _raise_if_tension_vanishes(system, path_mu, path_pc, describe(t), final=True)
+        points.append(_path_point(system, state))
+        # the family ends where the cylinder length crosses zero (a solution exists only with
+        # Lcyl >= 0: following it through unsealed shapes costs most of an infeasible solve and
+        # reports nothing physical) or where P_c reaches -1
+        end = families.classify_end(points[-2:], target, parameter, rp_um=rp) \
+            if points[-1][2] < 0.0 or (points[-1][1] is not None and points[-1][1] <= -1.0) else None
+        if end is not None:
+            raise end.error()
         dt = min(2.0 * dt, max_step)
     return state, ev
 
 
-def _raise_if_tension_vanishes(system: System, path_mu, path_pc, where: str, final: bool, next_mu=None) -> None:
-    """The hard end of the model (physics.md): along a volume-constrained continuation in mu, P_c
-    decreasing to -1 means the meridional tension in the pipette, (P_c + 1) Pp Rp / 2, vanishes;
-    no equilibrium exists beyond. Raised when a step reaches P_c <= -1 (``final``), or when the
-    continuation stalls with P_c decreasing and either 1 + P_c < 0.05 or the extrapolation reaching
-    -1 before the failed step's ``next_mu``.
-
-    The end mu* is extrapolated from the last two points assuming 1 + P_c ~ c (mu* - mu)^2 (the
-    approach observed on the red cell: sqrt(1 + P_c) is linear in mu there, and mu* agrees to ~1e-2
-    between continuations that stop at different distances from it)."""
-    if system.pc_fixed is not None or not path_pc:
-        return
-    pc = path_pc[-1]
-    decreasing = len(path_pc) >= 2 and path_pc[-1] < path_pc[-2]
-    mu_star = path_mu[-1]
-    if decreasing:
-        q0, q1 = math.sqrt(max(1.0 + path_pc[-2], 0.0)), math.sqrt(max(1.0 + pc, 0.0))
-        mu_star = path_mu[-1] + q1 * (path_mu[-1] - path_mu[-2]) / (q0 - q1)
-    if not final:
-        if not decreasing:
-            return
-        ahead = next_mu is not None and (next_mu - mu_star) * (next_mu - path_mu[-1]) >= 0
-        if not (1.0 + pc < 0.05 or ahead):
-            return
-    prob = system.problem
-    scale = getattr(prob, "tension_scale_mN_per_m", None)
-    dim = f" (shear modulus ~ {mu_star * scale:.3g} mN/m)" if scale else ""
-    raise InfeasibleGeometry(
-        f"no equilibrium: the tension in the pipette vanishes (Pc/Pp -> -1, reached {pc:.4g} at {where}) at "
-        f"mu ~ {mu_star:.4g}{dim}, before the target mu = {prob.mu:.4g}: following the equilibrium from the "
-        f"fluid solution, the family ends there")
+def _path_point(system: System, state: State) -> tuple:
+    """(mu, P_c, Lcyl) of a state on a continuation path; P_c is None where it is prescribed
+    (the pressure-less paths), so that no rule of the tension in the pipette applies."""
+    return (system.mu, state.pc if system.pc_fixed is None else None, _cylinder_length(state))
 
 
 def _cylinder_length(state: State) -> float:
     return (state.a_t - state.a_cap) / TWO_PI
 
 
-def _raise_if_seal_crossed(system: System, lcyl, lcyl_next, t, t_next, describe) -> None:
-    """The family ends where the cylinder length crosses zero (physics.md: a solution exists only
-    with Lcyl >= 0): a continuation step from Lcyl >= 0 to Lcyl < 0 has left the sealed family, so
-    the path stops there (following it through unsealed shapes costs most of an infeasible solve
-    and reports nothing physical). The crossing is interpolated linearly, as the ODE solvers do."""
-    if not lcyl >= 0.0 > lcyl_next:
-        return
-    t_star = t + (t_next - t) * lcyl / (lcyl - lcyl_next)
-    raise _seal_lost(system, lcyl_next, describe(t_next), near=describe(t_star))
-
-
-def _seal_lost(system: System, lcyl, where: str, near: str | None = None) -> InfeasibleGeometry:
-    """The "cannot seal" error of a continuation: Lcyl = ``lcyl`` at ``where``; ``near``: the
-    located zero of Lcyl."""
-    rp = system.problem.pipette_radius_um
-    located = f" near {near}" if near is not None else ""
-    return InfeasibleGeometry(
-        f"no equilibrium: the capsule cannot seal in the pipette: following the equilibrium from the fluid "
-        f"solution, the cylinder on the pipette wall shrinks to zero length{located} (Lcyl = {lcyl * rp:.3g} um "
-        f"at {where}) before the target is reached (contact diameter {2 * system.problem.contact_radius * rp:.4g} um)")
-
-
-def _raise_if_seal_lost(system: System, state: State, t, t_next, prev, prev_lcyl, describe) -> None:
-    """A continuation that stalls while the cylinder shrinks to nothing has met the end of the
-    sealed family (Lcyl = 0): beyond it the capsule cannot seal in the pipette. Say so, as
-    InfeasibleGeometry, instead of a bare convergence failure."""
-    lcyl = _cylinder_length(state)
-    predicted = lcyl
-    if prev is not None and prev_lcyl is not None and t > prev[0]:
-        predicted = lcyl + (lcyl - prev_lcyl) * (t_next - t) / (t - prev[0])
-    if predicted < 0 or lcyl < 1e-2:
-        raise _seal_lost(system, lcyl, describe(t))
-
-
 # a result whose error estimate exceeds both this multiple of the requested accuracy and
 # UNUSABLE_ESTIMATE (relative) after refinement is not returned: it is not an answer
 UNUSABLE_ACCURACY_FACTOR = 100.0
 UNUSABLE_ESTIMATE = 1e-4
-# P_c + 1 below this: the tension in the pipette (P_c + 1 in units of Pp Rp / 2) has vanished for
-# all practical purposes; the model's hard end (physics.md), not an equilibrium to report
-PIPETTE_TENSION_FLOOR = 1e-3
-
-
 def _check_feasible(problem: Problem, state: State, ev) -> None:
-    lcyl = (state.a_t - state.a_cap) / TWO_PI
-    if lcyl < 0:
-        rp = problem.pipette_radius_um
-        raise InfeasibleGeometry(
-            f"no equilibrium: the capsule cannot seal in the pipette (cylinder length Lcyl = {lcyl * rp:.4g} um < 0 "
-            f"at contact diameter {2 * problem.contact_radius * rp:.4g} um)")
-    if state.pc + 1.0 <= PIPETTE_TENSION_FLOOR:
-        raise InfeasibleGeometry(
-            f"no equilibrium: the tension in the pipette vanishes (Pc/Pp = {state.pc:.6g}, within "
-            f"{PIPETTE_TENSION_FLOOR:g} of -1: the hard end of the model)")
+    families.check_sealed(problem, state.pc, _cylinder_length(state))
 
 
 def _solve_from(problem: Problem, system: System, start: State, start_mu: float, *, tol, max_iterations,

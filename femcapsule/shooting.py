@@ -74,7 +74,7 @@ import numpy as np
 from numpy.polynomial import chebyshev as cheb
 from scipy.integrate import solve_ivp
 
-from . import cmc
+from . import cmc, families
 from .errors import InfeasibleGeometry, NotConverged
 from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem, SphereReference
 from .membrane import shear_difference_x, stretch
@@ -609,76 +609,6 @@ def _continue(shooter: Shooter, x_start, path, tol, max_iterations, history, max
         f"(step {h:.1e}): {last_error}", history)
 
 
-# --------------------------------------------------------------------------------------------
-# what a continuation path that ends before its target says about the physics
-# --------------------------------------------------------------------------------------------
-TENSION_END = 0.25  # P_c + 1 below this (Pc/Pp < -0.75) on a failing path: the tension is vanishing
-
-
-def path_verdict(points, target: float, name: str = "mu", unit: str = "", scale: float = 1.0,
-                 tension_end: float = TENSION_END) -> str | None:
-    """Why a family followed by continuation ends before ``target``, if the physics says so.
-
-    Shared by the shooting and collocation solvers, which both follow a family of solutions from
-    the fluid start and call this when the continuation cannot go on.
-
-    Parameters
-    ----------
-    points : sequence of (value, P_c, Lcyl)
-        The solutions found along the path, in path order: ``value`` of the continued parameter
-        (dimensionless), the pressure ratio ``P_c`` and the cylinder length ``Lcyl`` (/ Rp).
-    target : float
-        The value the path was meant to reach.
-    name, unit, scale : str, str, float
-        How to print the parameter: ``value * scale`` followed by ``unit``.
-    tension_end : float
-        ``P_c + 1`` below which a falling pressure is read as the vanishing tension.
-
-    Returns
-    -------
-    str or None
-        The message of an :class:`InfeasibleGeometry`, or None when the path gives no physical
-        reason (then the failure is numerical: the caller raises NotConverged). In order:
-
-        * the seal is lost: ``Lcyl`` changes sign from >= 0 to < 0 on the path (at the value
-          interpolated linearly to ``Lcyl = 0``) -- the sealed family ends there ("cannot seal");
-        * the tension in the pipette vanishes: the last solution has ``P_c + 1 < tension_end``
-          with ``P_c`` falling along the path, and the secant through the last two solutions
-          reaches ``P_c = -1`` before the target (physics.md: ``Pc <= -Pp`` is the hard end of
-          the model). ``P_c + 1`` falls to 0 tangentially (like ``(mu_end - mu)**2``), so the
-          secant of ``sqrt(P_c + 1)`` is extrapolated; the result is an estimate ("~"). On the
-          default red cell the shooting path stops at mu = 2.34 (P_c = -0.83: the cap problem
-          gets ill-conditioned, cond ~ 1e6, as its tension vanishes) and estimates mu ~ 2.9;
-          the finite-element solution has P_c = -0.982 at mu = 2.8, -0.998 at 3.0, -0.99989 at
-          3.1 and P_c + 1 < 1e-5 beyond 3.15 (a model with no tension left in the pipette).
-    """
-    pts = [(float(v), float(p), float(l)) for v, p, l in points]
-    if not pts:
-        return None
-    sign = 1.0 if target >= pts[0][0] else -1.0
-
-    def show(value):
-        return f"{name} ~ {value * scale:.4g}{unit}"
-
-    for (v0, _, l0), (v1, _, l1) in zip(pts[:-1], pts[1:]):
-        if l0 >= 0.0 > l1:
-            v = v0 + (v1 - v0) * l0 / (l0 - l1)
-            return (f"no equilibrium: the capsule cannot seal in the pipette beyond {show(v)} (the cylinder "
-                    f"length Lcyl shrinks to 0 along the family) before the target {name} = {target * scale:.4g}{unit}")
-    if len(pts) >= 2:
-        (v0, p0, _), (v1, p1, _) = pts[-2], pts[-1]
-        falling = p1 < p0 and sign * (v1 - v0) > 0.0
-        if p1 + 1.0 < tension_end and falling:
-            # P_c + 1 falls to 0 tangentially, like (mu_end - mu)**2: extrapolate sqrt(P_c + 1) linearly
-            w0, w1 = math.sqrt(max(p0 + 1.0, 0.0)), math.sqrt(max(p1 + 1.0, 0.0))
-            v_end = v1 + w1 * (v1 - v0) / (w0 - w1)
-            if sign * (target - v_end) > 0.0:
-                return (f"no equilibrium: the tension in the pipette vanishes (Pc/Pp -> -1) at {show(v_end)} before "
-                        f"the target {name} = {target * scale:.4g}{unit} (the family was followed to "
-                        f"{name} = {v1 * scale:.4g}{unit}, where Pc/Pp = {p1:.4g})")
-    return None
-
-
 def _trace_points(trace, value_of):
     """(value, P_c, Lcyl) of the solutions of a shooting continuation trace."""
     return [(value_of(t), x[0], (x[3] - x[2]) / (2.0 * math.pi)) for t, x in trace]
@@ -750,7 +680,7 @@ def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterat
         raise NotConverged(f"shooting: time limit of {time_limit:.0f} s reached") from None
     equilibria = []
     for x, norm, its, steps, history, branch in found:
-        _check_feasible(problem, x)
+        families.check_sealed(problem, x[0], (x[3] - x[2]) / (2.0 * math.pi))
         if any(np.allclose(x, e.info["unknowns"], rtol=1e-7, atol=1e-9) for e in equilibria):
             continue
         shooter.params = _Parameters(problem.mu, problem.volume, 0.0 if problem.pressureless else None)
@@ -765,20 +695,6 @@ def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterat
 def _budget_message(max_iterations, history):
     last = f"{history[-1]:.3e}" if history else "n/a"
     return f"shooting: not converged within max_iterations = {max_iterations} Newton iterations (last residual {last})"
-
-
-def _check_feasible(problem: Problem, x):
-    p_c, _, a_cap, a_t = x
-    if p_c <= -1.0:
-        raise InfeasibleGeometry(
-            f"no equilibrium: internal pressure Pc/Pp = {p_c:.6g} <= -1, the membrane in the pipette is slack")
-    lcyl = (a_t - a_cap) / (2.0 * math.pi)
-    if lcyl < -1e-12:
-        rp = problem.pipette_radius_um
-        raise InfeasibleGeometry(
-            f"no equilibrium: the capsule cannot seal in the pipette at contact diameter "
-            f"{2 * problem.contact_radius * rp:.4g} um (the sheared solution needs a cylinder length "
-            f"Lcyl = {lcyl * rp:.4g} um < 0)")
 
 
 def _fluid_problem(problem: Problem) -> tuple[Problem, float]:
@@ -821,6 +737,7 @@ def _from_fluid_starts(problem: Problem, shooter: Shooter, tol, max_iterations):
         raise InfeasibleGeometry("no equilibrium: the pressure-less state (Pc = 0) needs a shear modulus mu > 0")
     mu, volume = problem.mu, problem.volume
     rp3 = problem.pipette_radius_um**3
+    mu_parameter = families.shear_modulus(problem)
     results, failures, infeasible = [], [], []
     for branch, eq in enumerate(cmc.solve(fluid)):
         history: list[float] = []
@@ -832,10 +749,12 @@ def _from_fluid_starts(problem: Problem, shooter: Shooter, tol, max_iterations):
         def verdict():
             # the physics of a path that could not be followed to its end (None: numerical failure)
             if name == "shear" and shooter.params.fixed_pressure is None:
-                return path_verdict(_trace_points(shooter.trace, lambda t: t * mu), mu, "mu")
+                return families.classify_end(_trace_points(shooter.trace, lambda t: t * mu), mu, mu_parameter,
+                                             rp_um=problem.pipette_radius_um)
             if name == "volume" and shooter.params.fixed_pressure is None:
-                return path_verdict(_trace_points(shooter.trace, lambda t: fluid_volume + t * (volume - fluid_volume)),
-                                    volume, "V", " um^3", rp3)
+                return families.classify_end(
+                    _trace_points(shooter.trace, lambda t: fluid_volume + t * (volume - fluid_volume)), volume,
+                    families.Parameter("V", "volume", " um^3", rp3), rp_um=problem.pipette_radius_um)
             return None
 
         try:
@@ -854,38 +773,38 @@ def _from_fluid_starts(problem: Problem, shooter: Shooter, tol, max_iterations):
         except _Unreachable as exc:
             params = shooter.params
             physics = verdict()
+            origin = f"family from fluid branch {branch}"
             if physics is not None:
-                infeasible.append(f"{physics} [family from fluid branch {branch}]")
+                infeasible.append(families.labelled(physics, origin))
             elif name == "shear" and not problem.pressureless and not exc.asymptote:
                 # a genuine fold in mu with the capsule sealed: the family has no solution beyond it
-                infeasible.append(
-                    f"no equilibrium on this family beyond mu ~ {exc.fold_t * mu:.4g} (the family from fluid "
-                    f"branch {branch} turns back there, before the target mu = {mu:.4g})")
+                infeasible.append(families.labelled(families.fold(
+                    exc.fold_t * mu, mu_parameter, f", before the target {mu_parameter.show(mu, False)}"), origin))
             elif name == "shear" and not problem.pressureless:
                 failures.append(NotConverged(
-                    f"shooting: the family from fluid branch {branch} runs off near mu = {exc.fold_t * mu:.6g} "
-                    f"before reaching mu = {mu:.6g}", history))
+                    f"shooting: the family from fluid branch {branch} runs off near "
+                    f"{mu_parameter.show(exc.fold_t * mu)} before reaching {mu_parameter.show(mu, False)}", history))
             elif problem.pressureless and (name != "shear" or params.fixed_pressure is not None):
-                infeasible.append(
+                infeasible.append(families.FamilyEnd(families.FOLD, None, (
                     f"no pressure-less equilibrium on the family from fluid branch {branch}: Pc/Pp cannot be "
-                    f"lowered below about {exc.fold_x[0]:.4g} ({exc.kind} of the continued family)")
+                    f"lowered below about {exc.fold_x[0]:.4g} ({exc.kind} of the continued family)")))
             else:
-                infeasible.append(
+                at = fluid_volume + exc.fold_t * (volume - fluid_volume)
+                infeasible.append(families.FamilyEnd(families.FOLD, at, (
                     f"no equilibrium: the capsule cannot take the volume {volume * rp3:.4f} um^3 (the family "
                     f"from fluid branch {branch} {'approaches' if exc.asymptote else 'turns back at'} "
-                    f"{(fluid_volume + exc.fold_t * (volume - fluid_volume)) * rp3:.4f} um^3"
-                    f"{', Pc/Pp -> infinity' if exc.asymptote else ''})")
+                    f"{at * rp3:.4f} um^3{', Pc/Pp -> infinity' if exc.asymptote else ''})")))
         except (NotConverged, _BudgetExhausted) as exc:
             physics = verdict()
             if physics is not None:
-                infeasible.append(f"{physics} [family from fluid branch {branch}]")
+                infeasible.append(families.labelled(physics, f"family from fluid branch {branch}"))
             elif isinstance(exc, NotConverged):
                 failures.append(exc)
             else:
                 failures.append(NotConverged(_budget_message(max_iterations, history), history))
     if not results:
         if infeasible:
-            raise InfeasibleGeometry("; ".join(infeasible))
+            raise families.combined_error(infeasible)
         exc = failures[0]
         raise NotConverged(str(exc), exc.history)
     return results

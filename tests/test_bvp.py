@@ -95,8 +95,8 @@ def test_tension_vanishes_before_strong_shear():
     and FE (P_c = -0.982 at mu = 2.8, P_c + 1 < 1e-5 beyond 3.15); achieved 2.94 from mu = 2.5."""
     with pytest.raises(InfeasibleGeometry, match=r"tension in the pipette vanishes") as info:
         bvp.solve(Problem(mu=40.0, **RED_CELL), tol=1e-6)
-    end = float(re.search(r"at mu ~ ([0-9.]+)", str(info.value)).group(1))
-    assert 2.6 < end < 3.3
+    end = info.value.family_end
+    assert end.kind == "pipette_tension_vanishes" and 2.6 < end.at < 3.3
 
 
 def test_lost_seal_is_cannot_seal():
@@ -105,7 +105,7 @@ def test_lost_seal_is_cannot_seal():
     problem = Problem(mu=RED_CELL_MU, **dict(RED_CELL, volume=lo + 0.001 * (hi - lo)))
     with pytest.raises(InfeasibleGeometry, match="cannot seal") as info:
         bvp.solve(problem, tol=1e-6)
-    end = float(re.search(r"beyond mu ~ ([0-9.]+)", str(info.value)).group(1))
+    end = info.value.family_end.at
     with pytest.raises(InfeasibleGeometry, match="cannot seal") as reference:
         shooting.solve(problem)
-    assert end == pytest.approx(float(re.search(r"beyond mu ~ ([0-9.]+)", str(reference.value)).group(1)), abs=0.02)
+    assert end == pytest.approx(reference.value.family_end.at, abs=0.02)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from skfem import CellBasis, asm
 
-from femcapsule import cmc, fe
+from femcapsule import cmc, families, fe
 from femcapsule.errors import InfeasibleGeometry, NotConverged
 from femcapsule.geometry import Problem
 from femcapsule.result import CAP, CYLINDER, FREE
@@ -191,7 +191,7 @@ def test_infeasible_geometry_is_reported():
     with pytest.raises(InfeasibleGeometry, match="cannot seal"):
         fe._check_feasible(RED_CELL, unsealed, None)
     slack = state.copy()
-    slack.pc = -1.0 + 0.5 * fe.PIPETTE_TENSION_FLOOR
+    slack.pc = -1.0 + 0.5 * families.TENSION_FLOOR
     with pytest.raises(InfeasibleGeometry, match="tension in the pipette vanishes"):
         fe._check_feasible(RED_CELL, slack, None)
     with pytest.raises(InfeasibleGeometry, match="mu > 0"):
@@ -486,10 +486,10 @@ def test_lost_seal_is_located_where_the_cylinder_length_crosses_zero():
     problem = replace(RED_CELL, volume=lo + 0.001 * (hi - lo))
     with pytest.raises(InfeasibleGeometry, match="cannot seal") as info:
         fe.solve(problem)
-    end = float(re.search(r"shrinks to zero length near mu=([0-9.]+)", str(info.value)).group(1))
+    end = info.value.family_end.at
     with pytest.raises(InfeasibleGeometry, match="cannot seal") as reference:
         shooting.solve(problem)
-    expected = float(re.search(r"beyond mu ~ ([0-9.]+)", str(reference.value)).group(1))
+    expected = reference.value.family_end.at
     assert end == pytest.approx(expected, abs=0.01)
     # independent of the verdict: just before the crossing the FE family is still sealed
     assert fe.solve(replace(problem, mu=end - 0.02))[0].cylinder_length > 0

@@ -158,7 +158,7 @@ def test_pipette_tension_vanishes_is_infeasible():
     converged FE equilibrium (P_c > -1) and the target; at mu = 2.0 (P_c ~ -0.56) FE agrees with shooting."""
     with pytest.raises(InfeasibleGeometry, match=r"tension in the pipette vanishes \(Pc/Pp -> -1") as info:
         fe.solve(dataclasses.replace(DEFAULT, mu=40.0))
-    mu_star = float(re.search(r"at mu ~ ([0-9.]+)", str(info.value)).group(1))
+    mu_star = info.value.family_end.at
     near = fe.solve(dataclasses.replace(DEFAULT, mu=3.0))[0]
     assert -1.0 < near.internal_pressure_ratio < -0.99
     assert 3.0 < mu_star < 3.5

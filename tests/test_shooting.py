@@ -233,8 +233,8 @@ def test_tension_vanishes_before_strong_shear():
     mu = 2.8 and P_c + 1 < 1e-5 beyond mu = 3.15; the estimate must lie in [2.6, 3.3]."""
     with pytest.raises(InfeasibleGeometry, match=r"tension in the pipette vanishes \(Pc/Pp -> -1\)") as info:
         shooting.solve(Problem(mu=40.0, **RED_CELL))
-    end = float(re.search(r"at mu ~ ([0-9.]+)", str(info.value)).group(1))
-    assert 2.6 < end < 3.3
+    end = info.value.family_end
+    assert end.kind == "pipette_tension_vanishes" and 2.6 < end.at < 3.3
 
 
 def test_lost_seal_is_cannot_seal():
@@ -244,8 +244,8 @@ def test_lost_seal_is_cannot_seal():
     volume = lowest_branch_volume(0.001)
     with pytest.raises(InfeasibleGeometry, match="cannot seal") as info:
         shooting.solve(Problem(mu=RED_CELL_MU, **dict(RED_CELL, volume=volume)))
-    end = float(re.search(r"beyond mu ~ ([0-9.]+)", str(info.value)).group(1))
-    assert 0.3 < end < 0.42
+    end = info.value.family_end.at
+    assert info.value.family_end.kind == "cannot_seal" and 0.3 < end < 0.42
     assert shooting.solve(Problem(mu=0.3, **dict(RED_CELL, volume=volume)))[0].cylinder_length > 0
     with pytest.raises(InfeasibleGeometry, match="cannot seal"):
         shooting.solve(Problem(mu=0.42, **dict(RED_CELL, volume=volume)))
@@ -260,15 +260,3 @@ def test_thin_neck_fluid_matches_cmc(rc, where):
     assert len(found) == len(exact)
     for eq, ref in zip(found, exact):
         np.testing.assert_allclose(scalars(eq), scalars(ref), rtol=1e-9)
-
-
-def test_path_verdict():
-    """The reading of a failed path, on synthetic paths with known ends."""
-    # Lcyl from 0.2 to -0.1 between mu = 0.2 and 0.4: the seal is lost at mu = 0.2 + 0.2 * 2/3
-    msg = shooting.path_verdict([(0.0, 1.6, 0.3), (0.2, 1.4, 0.2), (0.4, 1.0, -0.1)], 0.48)
-    assert "cannot seal" in msg and "mu ~ 0.3333" in msg
-    # P_c + 1 = (3 - mu)**2 / 4: sqrt(P_c + 1) is linear and vanishes at mu = 3 exactly
-    pts = [(mu, (3 - mu) ** 2 / 4 - 1, 1.0) for mu in (2.0, 2.2)]
-    assert "vanishes (Pc/Pp -> -1) at mu ~ 3 " in shooting.path_verdict(pts, 40.0)
-    assert shooting.path_verdict(pts, 2.9) is None  # the target lies before the end: no verdict
-    assert shooting.path_verdict([(0.0, 2.0, 1.0), (0.1, 1.9, 1.0)], 1.0) is None  # far from the end

@@ -40,9 +40,6 @@ outside the model's geometric range). ``Step.reason`` is the text after the colo
 from __future__ import annotations
 
 import csv
-import importlib
-import importlib.util
-import inspect
 import math
 import re
 from dataclasses import dataclass, field
@@ -55,7 +52,8 @@ from .errors import InfeasibleGeometry, NotConverged, SceneError
 from .geometry import sphere_volume_for_area
 from .result import Equilibrium
 from .scene import Scene, SolverSettings, parse_quantity
-from .solve import solve
+from .solve import feasible_volumes, resolve, solve
+from .solve import method as method_entry
 
 __all__ = [
     "Experiment",
@@ -161,31 +159,9 @@ def _distance(state, predicted) -> float:
     return max(dp, abs(state[1] - predicted[1]))
 
 
-def _accepts_initial(method: str) -> bool:
-    try:
-        module = importlib.import_module(f"femcapsule.{method}")
-    except ImportError:
-        return False
-    try:
-        return "initial" in inspect.signature(module.solve).parameters
-    except (TypeError, ValueError):
-        return False
-
-
-def _initial_argument(method: str, eq: Equilibrium):
-    """What ``initial=`` means for each method: shooting takes its unknowns, fe the Equilibrium."""
-    if eq.method != method:
-        return None
-    if method == "shooting":
-        return eq.info.get("unknowns")
-    return eq
-
-
 def method_available(method: str) -> bool:
-    """True when ``femcapsule.<method>`` can be imported (the methods are written separately)."""
-    if method == "auto":
-        return True
-    return importlib.util.find_spec(f"femcapsule.{method}") is not None
+    """True when the method's module can be imported in this installation ("auto" always)."""
+    return method == "auto" or method_entry(method).available()
 
 
 class _Path:
@@ -249,7 +225,6 @@ class _Follower:
         self.max_jump = max_jump
         self.resolution = resolution
         self.after_end = after_end
-        self.with_initial = _accepts_initial(method)
         self.events: list[dict] = []
         self.end_equilibria: list = []  # (end event, last accepted Equilibrium), in order
         self.solves = 0
@@ -257,13 +232,8 @@ class _Follower:
     # -- one solver call --
     def _candidates(self, t: float, previous: Equilibrium | None):
         scene = self.path.scene(t)
-        options = dict(self.options)
-        if previous is not None and self.with_initial:
-            initial = _initial_argument(self.method, previous)
-            if initial is not None:
-                options["initial"] = initial
         self.solves += 1
-        return solve(scene, method=self.method, **options).solutions
+        return solve(scene, method=self.method, start=previous, **self.options).solutions
 
     def _select(self, candidates, predicted):
         if not candidates:
@@ -518,13 +488,6 @@ class SequenceResult:
         return _table(dicts, SEQUENCE_COLUMNS, title, self.events)
 
 
-def _resolve_method(scene: Scene, method: str | None) -> str:
-    chosen = method or scene.solver.method
-    if chosen == "auto":
-        chosen = "cmc" if scene.shear_modulus == 0 else "fe"
-    return chosen
-
-
 def _check_contacts(scene: Scene, diameters, key: str):
     values = [float(v) for v in diameters]
     if not values:
@@ -579,7 +542,7 @@ def sequence(scene: Scene, contact_diameters, method: str | None = None, *, suct
     suctions = [float(v) for v in suctions]
     if len(suctions) != len(diameters) or any(not (math.isfinite(v) and v > 0) for v in suctions):
         raise SceneError("suctions: one positive, finite suction (Pa) per contact diameter is needed", "suctions")
-    chosen = _resolve_method(scene, method)
+    chosen = resolve(scene, method)
     follower = _Follower(_Path(scene, diameters, suctions), chosen, options, max_jump=max_jump,
                          resolution=resolution, after_end=after_end)
     steps = follower.run()
@@ -1199,15 +1162,12 @@ def _start_grid(fluid_base: Scene, rows_dc, a_lo, a_hi, v_lo, v_hi, grid):
     """(A, V) samples for the global start of the fluid model.
 
     The fluid capsule has a sealed equilibrium at a contact only for volumes in the ranges
-    ``cmc.feasible_volume_ranges`` gives (one per branch), and these bands are narrow (a few um^3
+    :func:`femcapsule.solve.feasible_volumes` gives (one per branch), and these bands are narrow (a few um^3
     for a red cell), so a plain grid over V would miss them. For each of ``grid[0]`` areas the
     volumes feasible at both the largest and the smallest measured contact are intersected and
     ``grid[1]`` volumes are placed inside each resulting interval; areas with none are skipped. If
     no area has any, the plain grid over V / V_sphere(A) in [v_lo, v_hi] is used.
     """
-    from . import cmc
-
-    rp = fluid_base.pipette_radius
     samples = []
     for a in np.linspace(a_lo, a_hi, grid[0]):
         vmax = sphere_volume_for_area(a)
@@ -1215,8 +1175,8 @@ def _start_grid(fluid_base: Scene, rows_dc, a_lo, a_hi, v_lo, v_hi, grid):
         bands = None
         for dc in (float(np.max(rows_dc)), float(np.min(rows_dc))):
             try:
-                problem = fluid_base.replace(area=float(a), volume=0.5 * vmax, contact_diameter=dc).problem()
-                ranges = [(lo * rp**3, hi * rp**3) for _, lo, hi in cmc.feasible_volume_ranges(problem)]
+                scene = fluid_base.replace(area=float(a), volume=0.5 * vmax, contact_diameter=dc)
+                ranges = [(lo, hi) for _, lo, hi in feasible_volumes(scene)]
             except (SceneError, InfeasibleGeometry, ValueError):
                 ranges = []
             ranges = [(max(lo, window[0]), min(hi, window[1])) for lo, hi in ranges if hi > lo]

@@ -32,7 +32,7 @@ from scipy.special import elliprd, elliprf
 from .errors import InfeasibleGeometry
 from .geometry import HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem
 from .membrane import stretch
-from .result import CAP, CYLINDER, FREE, Equilibrium, Profile
+from .result import CAP, CYLINDER, FREE, Equilibrium, Profile, SolverInfo
 
 MAX_BRANCHES = 400  # more necks than this would need a free area > 400 pi Rp^2: never physical
 
@@ -303,4 +303,4 @@ def _equilibrium(problem: Problem, q: float, branch: int, points: int) -> Equili
         parts.append(Profile(**part, tau_m=np.full_like(part["r"], tension), tau_phi=np.full_like(part["r"], tension),
                              lambda_m=1.0 / lam_phi, lambda_phi=lam_phi, region=np.full(part["r"].shape, code)))
     return Equilibrium(problem=problem, method="cmc", profile=Profile.concatenate(parts),
-                       info={"branch": branch}, **equilibrium_scalars)
+                       info=SolverInfo(branch=branch, path="exact fluid solution"), **equilibrium_scalars)

@@ -14,10 +14,9 @@ a single ``error: ...`` line.
 ``NotConverged``
     an iterative method stopped without meeting its tolerance; ``history`` holds the residual
     norms of the iterations made.
-``UnphysicalSolution`` (a ``UserWarning``)
-    an equilibrium was found but violates a physical validity check (Pc < 0, negative wall
-    reaction, wall crossing, bending not negligible). Reported as a warning string on the
-    solution, never silently dropped.
+An equilibrium that is found but fails a physical validity check (Pc < 0, negative wall
+reaction, wall crossing, bending not negligible) is not an error: it is returned with the check
+in its ``warnings``, never silently dropped.
 """
 
 from __future__ import annotations
@@ -51,7 +50,3 @@ class NotConverged(FemcapsuleError):
     def __init__(self, message: str, history=None):
         super().__init__(message)
         self.history = list(history or [])
-
-
-class UnphysicalSolution(UserWarning):
-    """A computed equilibrium fails a physical validity check."""

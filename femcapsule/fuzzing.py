@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
-import importlib.util
 import json
 import math
 import random
@@ -361,7 +360,9 @@ def generate_cases(count: int, seed: int = 0, shear_methods=None) -> list[dict]:
 
 def available_shear_methods() -> tuple[str, ...]:
     """The numerical methods whose module exists in this installation."""
-    return tuple(m for m in SHEAR_METHODS if importlib.util.find_spec(f"femcapsule.{m}") is not None)
+    from .solve import REGISTRY
+
+    return tuple(m for m in SHEAR_METHODS if REGISTRY[m].available())
 
 
 # ----------------------------------------------------------------------------------------------

@@ -58,6 +58,107 @@ class Profile:
 
 
 @dataclass
+class SolverInfo:
+    """How a method reached an equilibrium: the same fields for every method.
+
+    Attributes
+    ----------
+    iterations : int or None
+        Newton iterations (FE, shooting) or solve_bvp calls (bvp) in all; None for the exact
+        fluid solution.
+    residual : float or None
+        Final residual norm (the method's own norm, see its docstring).
+    dofs : int or None
+        Unknowns of the final discrete system (FE).
+    elements, order, cap_model, mesh : FE discretisation (elements per region, Lagrange order,
+        "free" / "hemisphere", "uniform" / "graded"); cap_model for every ODE method too.
+    error_estimate : float or None
+        Relative discretisation error estimate (FE: Richardson; max over P_c, L, theta_c, tau_c).
+    refinements : list of int or None
+        FE meshes solved on the way (elements per region), the last the reported one.
+    assembly : str or None
+        FE element loops: "compiled" (numba) or "numpy".
+    branch : int or None
+        The unduloid branch of the fluid start (0: rim on the first descending part, 1: past the
+        first neck, ...) for cmc and fe; the index of the fluid start for shooting and bvp.
+    path : str or None
+        How the equilibrium was reached (e.g. "fluid start continued in mu").
+    warnings : list of str
+        The method's own warnings (e.g. accuracy not reached); reported with the validity checks.
+    history : list
+        Residual history (per iteration; FE: dicts with stage, iteration, residual, step, damping).
+    extra : dict
+        Method-specific diagnostics (shooting/bvp: ``unknowns`` (P_c, tau_0, a_cap, a_t),
+        ``pole_tension``; FE: ``error_estimates``, ``free_map``, ``grading_ratio`` ...).
+
+    Item access (``info["branch"]``, ``info.get("unknowns")``) reads the fields and ``extra``
+    alike, for scripts written against the former dict; ``items()`` lists the set fields.
+    """
+
+    iterations: int | None = None
+    residual: float | None = None
+    dofs: int | None = None
+    elements: int | None = None
+    order: int | None = None
+    cap_model: str | None = None
+    mesh: str | None = None
+    error_estimate: float | None = None
+    refinements: list | None = None
+    assembly: str | None = None
+    branch: int | None = None
+    path: str | None = None
+    warnings: list = field(default_factory=list)
+    history: list = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, info) -> "SolverInfo":
+        """A SolverInfo from another or from a dict (known keys to fields, the rest to ``extra``)."""
+        if isinstance(info, SolverInfo):
+            return info
+        info = dict(info or {})
+        names = {f for f in cls.__dataclass_fields__ if f != "extra"}
+        fields = {k: info.pop(k) for k in list(info) if k in names}
+        fields["warnings"] = list(fields.get("warnings") or [])
+        fields["history"] = list(fields.get("history") or [])
+        return cls(**fields, extra=info)
+
+    def _names(self):
+        return [f for f in self.__dataclass_fields__ if f != "extra"]
+
+    def items(self):
+        """(key, value) of the fields that are set (not None) and of ``extra``."""
+        out = [(k, getattr(self, k)) for k in self._names() if getattr(self, k) is not None]
+        return out + list(self.extra.items())
+
+    def get(self, key, default=None):
+        if key in self.__dataclass_fields__ and key != "extra":
+            value = getattr(self, key)
+            return default if value is None else value
+        return self.extra.get(key, default)
+
+    def __getitem__(self, key):
+        value = self.get(key, _MISSING)
+        if value is _MISSING:
+            raise KeyError(key)
+        return value
+
+    def __contains__(self, key):
+        return self.get(key, _MISSING) is not _MISSING
+
+    def replace(self, **changes) -> "SolverInfo":
+        """A copy with fields (or ``extra`` entries, for other names) changed."""
+        import dataclasses
+
+        known = {k: v for k, v in changes.items() if k in self.__dataclass_fields__}
+        extra = dict(self.extra, **{k: v for k, v in changes.items() if k not in self.__dataclass_fields__})
+        return dataclasses.replace(self, **known, extra=known.get("extra", extra))
+
+
+_MISSING = object()
+
+
+@dataclass
 class Equilibrium:
     """One equilibrium of a Problem, as computed by one method.
 
@@ -83,8 +184,8 @@ class Equilibrium:
         tau_m at the perimeter (units of Pp Rp / 2).
     profile : Profile
         cap, cylinder and free region samples (the contact region is added here).
-    info : dict
-        Method diagnostics: iterations, residual history, branch index, ...
+    info : SolverInfo
+        How the method reached it (a dict given here is converted, see :meth:`SolverInfo.of`).
     """
 
     problem: Problem
@@ -100,7 +201,10 @@ class Equilibrium:
     rim_angle: float
     rim_tension: float
     profile: Profile
-    info: dict = field(default_factory=dict)
+    info: SolverInfo = field(default_factory=SolverInfo)
+
+    def __post_init__(self):
+        self.info = SolverInfo.of(self.info)
 
     # ---- derived scalars (dimensionless) -------------------------------------------------
     @property

@@ -1,27 +1,117 @@
-"""``solve(scene)``: build the dimensionless Problem once and run one method on it."""
+"""``solve(scene)`` and the method registry: the one way every study reaches a solver.
+
+The registry (:data:`REGISTRY`) names each method, the module that holds it (imported on first
+use: scipy, scikit-fem and numba load only when a scene needs them), the ``[solver]`` settings it
+takes from a scene, whether it can start from a given equilibrium and whether it is limited to the
+fluid membrane. Sequences, fits, sweeps, studies and the fuzzer ask it instead of importing
+solver modules themselves.
+"""
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
+from dataclasses import dataclass
 
 from .errors import SceneError
-from .result import Result
+from .result import Equilibrium, Result
 from .scene import METHODS, Scene
 
 
-def _method_options(scene: Scene, method: str) -> dict:
-    s = scene.solver
-    options = {}
-    if method == "fe":
-        options = {"order": s.order, "elements": s.elements, "cap": s.cap}
-    elif method in ("shooting", "bvp"):
-        options = {"cap": s.cap}
-    if s.tolerance is not None and method != "cmc":
-        options["tol"] = s.tolerance
-    return options
+@dataclass(frozen=True)
+class Method:
+    """One method of the registry.
+
+    Attributes
+    ----------
+    name : str
+        As in ``[solver] method``.
+    module : str
+        ``femcapsule.<module>`` holds ``solve(problem, **options) -> list[Equilibrium]``.
+    summary : str
+        One line for help texts.
+    scene_options : tuple of str
+        ``[solver]`` settings passed from a scene (``tolerance`` is passed as ``tol``).
+    start : str or None
+        What ``initial=`` takes: "equilibrium" (an Equilibrium of this method), "unknowns" (its
+        ``info["unknowns"]``), or None (no start: the method finds every equilibrium itself).
+    fluid_only : bool
+        Only for a fluid membrane (shear modulus 0).
+    """
+
+    name: str
+    module: str
+    summary: str
+    scene_options: tuple = ()
+    start: str | None = None
+    fluid_only: bool = False
+
+    def solver(self):
+        """The method's ``solve(problem, **options)`` (imports its module)."""
+        return importlib.import_module(f"femcapsule.{self.module}").solve
+
+    def available(self) -> bool:
+        """Whether the method's module can be imported in this installation."""
+        return importlib.util.find_spec(f"femcapsule.{self.module}") is not None
+
+    @property
+    def takes_start(self) -> bool:
+        return self.start is not None
+
+    def start_from(self, eq: Equilibrium):
+        """The ``initial=`` argument that starts this method at ``eq`` (None if it cannot)."""
+        if self.start is None or eq.method != self.name:
+            return None
+        return eq if self.start == "equilibrium" else eq.info.get(self.start)
+
+    def options_from(self, scene: Scene) -> dict:
+        """The method's options set by the scene's ``[solver]`` table."""
+        s = scene.solver
+        options = {key: getattr(s, key) for key in self.scene_options if key != "tolerance"}
+        if "tolerance" in self.scene_options and s.tolerance is not None:
+            options["tol"] = s.tolerance
+        return options
 
 
-def solve(scene: Scene, method: str | None = None, **options) -> Result:
+REGISTRY = {m.name: m for m in (
+    Method("cmc", "cmc", "exact fluid solution (unduloids), every equilibrium", fluid_only=True),
+    Method("fe", "fe", "finite elements (scikit-fem), shear", ("order", "elements", "cap", "tolerance"),
+           start="equilibrium"),
+    Method("shooting", "shooting", "shooting (DOP853 + Newton), shear", ("cap", "tolerance"), start="unknowns"),
+    Method("bvp", "bvp", "collocation (scipy solve_bvp), shear", ("cap", "tolerance")),
+)}
+assert tuple(REGISTRY) == METHODS[1:], "the registry must list the methods scenes accept"
+
+
+def method(name: str) -> Method:
+    """The registry entry of ``name`` (not "auto"); SceneError naming ``solver.method`` if unknown."""
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise SceneError(f"method = {name!r}: allowed values are {', '.join(METHODS)}", "solver.method") from None
+
+
+def resolve(scene: Scene, name: str | None = None) -> str:
+    """The method that runs for ``scene``: ``name`` (default the scene's ``[solver] method``), with
+    "auto" resolved to the fluid solver for mu = 0 and finite elements otherwise."""
+    chosen = name or scene.solver.method
+    if chosen not in METHODS:
+        raise SceneError(f"method = {chosen!r}: allowed values are {', '.join(METHODS)}", "solver.method")
+    if chosen == "auto":
+        chosen = "cmc" if scene.shear_modulus == 0 else "fe"
+    if method(chosen).fluid_only and scene.shear_modulus > 0:
+        raise SceneError(f"method \"{chosen}\" needs capsule.shear_modulus = 0", "solver.method")
+    return chosen
+
+
+def solve_problem(problem, name: str, **options) -> list[Equilibrium]:
+    """The equilibria of a dimensionless Problem by the method ``name`` with its own options
+    (see each method's ``solve``), smallest free area first. For studies that set method options
+    a scene does not have (``accuracy``, ``time_limit``, ...)."""
+    return sorted(method(name).solver()(problem, **options), key=lambda e: e.free_area)
+
+
+def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None = None, **options) -> Result:
     """All equilibria of ``scene`` found by ``method``, smallest free area first.
 
     Parameters
@@ -31,6 +121,9 @@ def solve(scene: Scene, method: str | None = None, **options) -> Result:
     method : str, optional
         "auto" (fluid solver for mu = 0, finite elements otherwise), "cmc", "fe", "shooting"
         or "bvp"; default: the scene's ``[solver] method``.
+    start : Equilibrium, optional
+        Start the method at this equilibrium (of a neighbouring scene, same method) instead of
+        its own starts, for methods that can (``REGISTRY[name].takes_start``); ignored otherwise.
     **options
         Passed to the method (e.g. ``order``, ``elements`` for "fe"), overriding the scene's.
 
@@ -39,17 +132,24 @@ def solve(scene: Scene, method: str | None = None, **options) -> Result:
     SceneError, InfeasibleGeometry, NotConverged
         See :mod:`femcapsule.errors`.
     """
-    chosen = method or scene.solver.method
-    if chosen not in METHODS:
-        raise SceneError(f"method = {chosen!r}: allowed values are {', '.join(METHODS)}", "solver.method")
-    if chosen == "auto":
-        chosen = "cmc" if scene.shear_modulus == 0 else "fe"
-    if chosen == "cmc" and scene.shear_modulus > 0:
-        raise SceneError("method \"cmc\" needs capsule.shear_modulus = 0", "solver.method")
+    chosen = resolve(scene, method)
+    entry = REGISTRY[chosen]
     problem = scene.problem()
-    module = importlib.import_module(f"femcapsule.{chosen}")
-    kwargs = _method_options(scene, chosen)
+    kwargs = entry.options_from(scene)
+    if start is not None:
+        initial = entry.start_from(start)
+        if initial is not None:
+            kwargs["initial"] = initial
     kwargs.update(options)
-    solutions = module.solve(problem, **kwargs)
-    solutions = sorted(solutions, key=lambda e: e.free_area)
+    solutions = sorted(entry.solver()(problem, **kwargs), key=lambda e: e.free_area)
     return Result(problem=problem, method=chosen, solutions=solutions, scene=scene)
+
+
+def feasible_volumes(scene: Scene) -> list[tuple[int, float, float]]:
+    """(branch, V_min, V_max) in um^3: the volumes for which the *fluid* capsule of ``scene`` (its
+    shear modulus set to 0) seals at the scene's contact, one range per unduloid branch."""
+    from .cmc import feasible_volume_ranges
+
+    fluid = scene.replace(shear_modulus=0.0, solver={"method": "auto", "variant": "full"})
+    rp3 = scene.pipette_radius**3
+    return [(b, lo * rp3, hi * rp3) for b, lo, hi in feasible_volume_ranges(fluid.problem())]

@@ -27,6 +27,7 @@ import numpy as np
 
 from .errors import FemcapsuleError
 from .scene import Scene
+from .solve import feasible_volumes, solve_problem
 
 QUANTITIES = {
     "internal_pressure_ratio": lambda e: e.internal_pressure_ratio,
@@ -38,12 +39,6 @@ CONVERGENCE_COLUMNS = (
     "method", "order", "elements", "tolerance", "dofs", "seconds",
     "err_internal_pressure_ratio", "err_length", "err_contact_angle", "err_tension", "status",
 )
-
-
-def _solver(method: str):
-    import importlib
-
-    return importlib.import_module(f"femcapsule.{method}")
 
 
 def relative_errors(eq, ref) -> dict:
@@ -129,19 +124,17 @@ def converge(scene: Scene, runs=None, *, reference_elements: int = 1024, repeats
         One row per run with the columns of CONVERGENCE_COLUMNS; a run that raised is kept with
         ``status`` = the error's class name and message and no errors.
     """
-    from .cmc import solve as cmc_solve
-
     problem = scene.problem()
     runs = runs if runs is not None else default_settings()
     if problem.mu == 0 and not problem.pressureless:
-        reference = cmc_solve(problem)[0]
+        reference = solve_problem(problem, "cmc")[0]
         ref_method, note = "cmc", "exact fluid solution"
     else:
-        reference = _solver("fe").solve(problem, order=2, elements=reference_elements)[0]
+        reference = solve_problem(problem, "fe", order=2, elements=reference_elements)[0]
         ref_method = "fe"
         note = f"P2 finite elements, {reference_elements} elements per region"
         try:
-            shoot = _solver("shooting").solve(problem, tol=1e-12)[0]
+            shoot = solve_problem(problem, "shooting", tol=1e-12)[0]
             diff = max(relative_errors(shoot, reference).values())
             note += f" (differs from shooting at tol 1e-12 by {diff:.1e})"
         except FemcapsuleError as exc:
@@ -159,7 +152,7 @@ def converge(scene: Scene, runs=None, *, reference_elements: int = 1024, repeats
             # a fixed mesh: the study measures the error of each element count, so no refinement
             options = {"accuracy": None, **options}
         try:
-            sols, seconds = _timed(lambda: _solver(method).solve(problem, **options), repeats)
+            sols, seconds = _timed(lambda: solve_problem(problem, method, **options), repeats)
             eq = _closest(sols, reference)
             row.update(relative_errors(eq, reference), dofs=_dofs(eq), seconds=seconds)
         except FemcapsuleError as exc:
@@ -224,14 +217,11 @@ class StabilityCase:
 def _feasible_volume(scene: Scene, where: float) -> float:
     """A volume inside the fluid model's feasible range of the lowest branch for the scene's
     contact: ``where`` = 0 at its lower end, 1 at its upper end."""
-    from .cmc import feasible_volume_ranges
-
-    fluid = scene.replace(shear_modulus=0.0, solver={"method": "auto", "variant": "full"})
-    ranges = feasible_volume_ranges(fluid.problem())
+    ranges = feasible_volumes(scene)
     if not ranges:
         return scene.volume
     _, lo, hi = ranges[0]  # the lowest branch: the rim before or just past the first neck
-    return (lo + where * (hi - lo)) * scene.pipette_radius**3
+    return lo + where * (hi - lo)
 
 
 def stability_cases(base: Scene, quick: bool = False) -> list[StabilityCase]:
@@ -278,7 +268,7 @@ def _run_one(queue, method, scene_dict, options):
     try:
         scene = Scene(**scene_dict)
         t0 = time.perf_counter()
-        sols = _solver(method).solve(scene.problem(), **options)
+        sols = solve_problem(scene.problem(), method, **options)
         seconds = time.perf_counter() - t0
         eq = sols[0]
         queue.put({"status": "ok", "seconds": seconds, "n": len(sols),

@@ -50,3 +50,27 @@ class NotConverged(FemcapsuleError):
     def __init__(self, message: str, history=None):
         super().__init__(message)
         self.history = list(history or [])
+
+
+# ---- the one vocabulary of outcomes --------------------------------------------------------
+# How solving one scene ended, wherever a status is reported: sweep tables, sequence steps, the
+# stability matrix, the fuzz report. "ok": equilibria found (and, where checked, verified);
+# "invalid": SceneError; "infeasible": InfeasibleGeometry (no equilibrium, said why);
+# "not_converged": NotConverged; "time_limit": stopped by a time limit; "internal_error": any
+# other exception (a bug, recorded and reported as such).
+OK, INVALID, INFEASIBLE, NOT_CONVERGED, TIME_LIMIT, INTERNAL_ERROR = (
+    "ok", "invalid", "infeasible", "not_converged", "time_limit", "internal_error")
+OUTCOMES = (OK, INVALID, INFEASIBLE, NOT_CONVERGED, TIME_LIMIT, INTERNAL_ERROR)
+
+
+def outcome_of(exc: BaseException) -> str:
+    """The outcome (one of OUTCOMES) of a solve that raised ``exc``."""
+    if isinstance(exc, SceneError):
+        return INVALID
+    if isinstance(exc, InfeasibleGeometry):
+        return INFEASIBLE
+    if isinstance(exc, NotConverged):
+        return NOT_CONVERGED
+    if isinstance(exc, TimeoutError):
+        return TIME_LIMIT
+    return INTERNAL_ERROR

@@ -1,0 +1,151 @@
+"""The energy of an equilibrium, the energy release rate of its family and its stability.
+
+For any method's equilibrium (fluid, FE, shooting, bvp), from the independent Ritz discretisation
+of the energy functional in :mod:`femcapsule.ritz` (docs/model.md, "Energy, the work of separation
+and stability"). All in units of the problem (lengths / Rp, pressures / Pp):
+
+energy E (units Pp Rp^3)
+    W_el - Pp V_bore: the elastic energy of the whole membrane minus the work of the suction
+    (up to a constant: only differences between equilibria of one scene mean something). It is
+    the value of the Lagrangian L = E + lambda . c of the Ritz problem at the equilibrium
+    interpolated onto the Ritz unknowns, with the least-squares multipliers lambda: L is
+    stationary there, so the interpolation error enters only squared.
+energy release rate G = dE/dA_c (units Pp Rp)
+    along the family at fixed Pp, A, V, with A_c = 2 pi Rs h the contact area: the energy released
+    per unit of contact area lost. By the envelope theorem it is the partial derivative of the
+    Lagrangian in the contact radius at the fixed (stationary) Ritz state and multipliers, divided
+    by dA_c/drc: no neighbouring equilibrium is needed. Without bending it equals the Young-Dupre
+    value tau_c (1 - cos theta_c) / 2 in these units, exactly, for the fluid membrane and with
+    shear (tests/test_energy.py checks the identity and a finite difference of E along a family).
+stability
+    the inertia of the second variation of E under the constraints (:func:`stability`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from . import ritz
+from .result import FREE, Equilibrium
+
+# relative size of an eigenvalue of the reduced Hessian below which its sign is not established
+# (the Hessian is a central difference of the analytic gradient: ~1e-10 of the largest is noise)
+MARGINAL = 1e-7
+DEGREES = (24, 48, 96)         # Ritz polynomial degrees tried per region (more for thin necks)
+CONTACT_STEP = 1e-6            # relative step in rc of the envelope derivative
+
+
+@dataclass(frozen=True)
+class Stability:
+    """The inertia of the constrained second variation of an equilibrium's energy.
+
+    Attributes
+    ----------
+    stable : bool or None
+        True: E has a strict local minimum under the constraints (index 0); False: index >= 1;
+        None: the smallest eigenvalue is too close to 0 to tell (a fold is near).
+    index : int
+        Number of negative eigenvalues of the reduced Hessian (directions in which E decreases).
+    smallest : float
+        Smallest eigenvalue of the reduced Hessian divided by its largest (dimensionless).
+    pressure : float
+        P_c of the polished Ritz equilibrium (minus its volume multiplier): an energy identity,
+        it must equal the method's P_c.
+    pressure_error : float
+        |pressure - P_c| / (1 + |P_c|).
+    degree : int
+        Ritz polynomial degree per region used.
+    residual : float
+        Max-norm of the KKT residual of the polished Ritz equilibrium.
+    """
+
+    stable: bool | None
+    index: int
+    smallest: float
+    pressure: float
+    pressure_error: float
+    degree: int
+    residual: float
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """Energy, energy release rate and stability of one equilibrium (module docstring)."""
+
+    energy: float             # E, units Pp Rp^3
+    release_rate: float       # G = dE/dA_c, units Pp Rp
+    stability: Stability
+
+
+def _ritz(eq: Equilibrium, degree: int) -> ritz.RitzProblem:
+    free = eq.profile.select(FREE)
+    return ritz.RitzProblem(eq, degree, ritz.FreeMap(free.s - free.s[0], free.r))
+
+
+def _lagrangian(problem: ritz.RitzProblem, u, multipliers) -> float:
+    energy, cons, _, _ = problem.evaluate(u[None], gradient=False)
+    return float(energy[0] + cons[0] @ multipliers) + problem.contact_energy()
+
+
+def analyse(eq: Equilibrium) -> Analysis:
+    """E, G and the stability of ``eq`` from one polished Ritz equilibrium.
+
+    The equilibrium, interpolated onto the Ritz unknowns, is polished by Newton's method on the
+    Ritz problem's KKT conditions; the degree is raised (DEGREES) until they hold to
+    ritz.STATIONARITY_TOL (the last degree's answer otherwise, with its ``residual``). E is the
+    Lagrangian there; G its partial derivative in the contact radius (envelope theorem), divided
+    by dA_c/drc; the stability the inertia of the reduced Hessian: ``stable`` is None when the
+    smallest eigenvalue, relative to the largest, is below MARGINAL in magnitude. Axisymmetric
+    perturbations only (the model's).
+    """
+    best = None
+    for degree in DEGREES:
+        problem = _ritz(eq, degree)
+        u, lam, eigenvalues, residual = ritz.polish(problem, ritz.initial_state(eq, problem))
+        if best is None or residual < best[-1]:
+            best = (problem, u, lam, eigenvalues, residual)
+        if residual <= ritz.STATIONARITY_TOL:
+            break
+    problem, u, lam, eigenvalues, residual = best
+    p = eq.problem
+    # G: the envelope derivative of the Lagrangian in rc at the fixed Ritz state and multipliers
+    rc = p.contact_radius
+    step = CONTACT_STEP * rc
+    values, areas = [], []
+    for sign in (1.0, -1.0):
+        moved = replace(p, contact_radius=rc + sign * step)
+        values.append(_lagrangian(ritz.RitzProblem(eq, problem.basis.m, problem.free_map, moved), u, lam))
+        areas.append(moved.contact_area)
+    scale = max(float(np.max(np.abs(eigenvalues))), 1e-300)
+    smallest = float(eigenvalues[0] / scale)
+    index = int(np.sum(eigenvalues < -MARGINAL * scale))
+    pc = eq.internal_pressure_ratio
+    pressure = float(-lam[-1]) if problem.volume_constrained else 0.0
+    stability = Stability(stable=None if abs(smallest) < MARGINAL else index == 0, index=index, smallest=smallest,
+                          pressure=pressure, pressure_error=abs(pressure - pc) / (1.0 + abs(pc)),
+                          degree=problem.basis.m, residual=residual)
+    return Analysis(energy=_lagrangian(problem, u, lam), release_rate=(values[0] - values[1]) / (areas[0] - areas[1]),
+                    stability=stability)
+
+
+def energy(eq: Equilibrium) -> float:
+    """E of ``eq`` in units of Pp Rp^3 (:func:`analyse`)."""
+    return analyse(eq).energy
+
+
+def release_rate(eq: Equilibrium) -> float:
+    """G = dE/dA_c along the family of ``eq`` at fixed Pp, A, V, in units of Pp Rp (:func:`analyse`)."""
+    return analyse(eq).release_rate
+
+
+def stability(eq: Equilibrium) -> Stability:
+    """The stability of ``eq`` under the experiment's conditions (:func:`analyse`)."""
+    return analyse(eq).stability
+
+
+def young_dupre(eq: Equilibrium) -> float:
+    """tau_c (1 - cos theta_c) / 2: the Young-Dupre fracture energy in units of Pp Rp (as G)."""
+    return 0.5 * eq.rim_tension * (1.0 - math.cos(eq.contact_angle))

@@ -1,0 +1,356 @@
+"""A Ritz discretisation of the energy of an equilibrium: the independent energy functional behind
+femcapsule.energy (the energy E, the energy release rate G and the stability of any method's
+equilibrium).
+
+The potential energy at fixed suction Pp, area A (locally, through the material coordinate),
+volume V and bonded contact (docs/model.md), in units of Pp Rp^3 (lengths / Rp, mu in units of
+Pp Rp / 2 as everywhere in femcapsule):
+
+    E = mu/4 int (x + 1/x - 2) da  -  V_cap  -  pi (Lcyl + Z_free - h),     x = r^2 / r0(a)^2,
+
+over the whole membrane (cap, cylinder, free region, bonded contact), with Lcyl = (a_t - a_cap) /
+(2 pi), Z_free the axial length of the free region and h the depth of the contact cap: the elastic
+energy minus the work of the suction, Pp times the capsule's volume behind a fixed cross-section of
+the bore, up to a constant.
+
+Discretisation: on each region the meridian angle theta is a polynomial (values at m + 1
+Chebyshev points) of a coordinate xi in [0, 1] -- the cap a = a_cap xi^2 (smooth at the pole), the
+free region a = a_t + (a_rim - a_t) g(xi) with g a smooth monotone map built from the equilibrium
+that clusters points where r is small (necks) -- and the shape follows from the kinematics of the
+material coordinate, d(r^2)/da = cos(theta)/pi, dz/da = sin(theta)/(2 pi r), by spectral
+quadrature. The unknowns are the theta values and the wall positions a_cap, a_t; the constraints
+are the cap meeting the wall (r(a_cap) = 1), the rim (r(a_rim) = rc), the volume (unless the
+variant is pressure-less), and tangency at both wall junctions (theta = pi/2, the model's boundary
+condition there; without it the exchange of membrane between the fluid cap and the cylinder is a
+neutral mode of the second variation, a degeneracy of the model rather than physics: a flatter cap
+would meet the rigid wall at a kink). Gradients are analytic (checked against finite differences
+in tests/test_energy.py); the Hessian of the Lagrangian is the central difference of the gradient.
+The method shares nothing with the FE, shooting or collocation solvers.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import numpy as np
+from numpy.polynomial import chebyshev as cheb
+from numpy.polynomial import legendre as leg
+
+from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, TWO_PI
+from .result import CAP, FREE, Equilibrium
+
+STATIONARITY_TOL = 1e-10      # KKT residual accepted for the polished Ritz equilibrium
+FD_STEP = 1e-6                # central differences of the analytic gradient
+
+
+@functools.lru_cache(maxsize=8)
+def basis(m: int) -> "Basis":
+    """The cached :class:`Basis` of degree ``m``."""
+    return Basis(m)
+
+
+class Basis:
+    """Chebyshev-point values -> Gauss-Legendre quadrature on [0, 1], with a spectral cumulative
+    integral (exact for polynomials of degree < q) and the end values."""
+
+    def __init__(self, m: int):
+        q = 2 * m + 8
+        k = np.arange(m + 1)
+        self.nodes = 0.5 * (1.0 - np.cos(np.pi * (k + 0.5) / (m + 1)))
+        x, w = leg.leggauss(q)
+        self.xq, self.wq = 0.5 * (x + 1.0), 0.5 * w
+        vander_inv = np.linalg.inv(cheb.chebvander(2 * self.nodes - 1, m))
+        self.interp = cheb.chebvander(2 * self.xq - 1, m) @ vander_inv          # (q, m + 1)
+        self.start = (cheb.chebvander(np.array([-1.0]), m) @ vander_inv)[0]
+        self.end = (cheb.chebvander(np.array([1.0]), m) @ vander_inv)[0]
+        fit = np.linalg.inv(leg.legvander(2 * self.xq - 1, q - 1))             # values -> coefficients
+        antider = np.array([leg.legval(2 * self.xq - 1, leg.legint(np.eye(q)[j], lbnd=-1) * 0.5)
+                            for j in range(q)]).T                            # (q points, q coefficients)
+        self.cumulative = antider @ fit                                        # int_0^xq of a sampled f
+        self.m = m
+
+
+class FreeMap:
+    """The free region's coordinate map a = a_t + (a_rim - a_t) g(xi), g(0) = 0, g(1) = 1, g' > 0:
+    g' = exp(h) with h a low-degree Chebyshev series fitted to the equilibrium's profile so that xi
+    is proportional to int (beta + 1/r) ds (points cluster at necks, where theta turns on the scale
+    r); g is the exact antiderivative of a Chebyshev interpolant of g' (degree DEGREE)."""
+
+    DEGREE = 96
+
+    def __init__(self, s, r, beta: float = 1.0, degree: int = 32):
+        s, r = np.asarray(s, float), np.maximum(np.asarray(r, float), 1e-6)
+        keep = np.concatenate([[True], np.diff(s) > 1e-14 * max(s[-1] - s[0], 1e-300)])
+        s, r = s[keep], r[keep]
+        density = beta + 1.0 / r
+        xi = np.concatenate([[0.0], np.cumsum(0.5 * (density[1:] + density[:-1]) * np.diff(s))])
+        xi /= xi[-1]
+        # da/dxi = 2 pi r ds/dxi, proportional to r / (beta + 1/r)
+        h = cheb.chebfit(2 * xi - 1, np.log(r / density), min(degree, max(2, xi.size // 3)))
+        x = np.cos(np.pi * (np.arange(self.DEGREE + 1) + 0.5) / (self.DEGREE + 1))
+        gx = cheb.chebfit(x, np.exp(cheb.chebval(x, h)), self.DEGREE)
+        g = cheb.chebint(gx, lbnd=-1.0) * 0.5                  # d/dxi = 2 d/dx
+        total = cheb.chebval(1.0, g)
+        self._g, self._gx = g / total, gx / total
+        grid = np.linspace(0.0, 1.0, 513)
+        self._table = (self.value(grid), grid)
+
+    def derivative(self, xi):
+        return cheb.chebval(2 * np.asarray(xi, float) - 1, self._gx)
+
+    def value(self, xi):
+        return cheb.chebval(2 * np.asarray(xi, float) - 1, self._g)
+
+    def inverse(self, g):
+        xi = np.interp(g, *self._table)
+        for _ in range(3):
+            xi = np.clip(xi - (self.value(xi) - g) / self.derivative(xi), 0.0, 1.0)
+        return xi
+
+
+class RitzProblem:
+    """The Ritz problem of one equilibrium: unknowns u = (theta_cap, theta_free, a_cap, a_t)
+    (theta_cap and a_cap absent for the hemisphere cap model), energy, constraints, gradients."""
+
+    def __init__(self, eq: Equilibrium, m: int, free_map: FreeMap, problem=None):
+        p = eq.problem if problem is None else problem
+        self.problem, self.mu = p, float(p.mu)
+        self.basis = b = basis(m)
+        self.free_map = free_map
+        self.g, self.gx = free_map.value(b.xq), free_map.derivative(b.xq)
+        # the cap is a free membrane unless the method used the hemisphere simplification (the
+        # fluid solution's cap is a hemisphere because it is the equilibrium, not by assumption)
+        self.cap_free = eq.info.get("cap_model", "free") == "free"
+        self.n_theta = m + 1
+        self.volume_constrained = not p.pressureless
+        self.reference = p.reference
+
+    # -- layout --
+    @property
+    def size(self) -> int:
+        return (2 if self.cap_free else 1) * self.n_theta + (2 if self.cap_free else 1)
+
+    def split(self, u):
+        k = self.n_theta
+        if self.cap_free:
+            return u[..., :k], u[..., k:2 * k], u[..., 2 * k], u[..., 2 * k + 1]
+        return None, u[..., :k], np.full(u.shape[:-1], HEMISPHERE_AREA), u[..., k]
+
+    # -- one region: outputs and their adjoints --
+    def _region(self, theta_nodes, a_q, ax_q, r2_start):
+        """Quadrature values of one region: theta, r^2 (at the points and the end), r, and the
+        region integrals Z (axial length), V (volume), W (elastic energy / 1)."""
+        b = self.basis
+        th = theta_nodes @ b.interp.T
+        c, s = np.cos(th), np.sin(th)
+        f1 = c * ax_q
+        r2 = r2_start + f1 @ b.cumulative.T / math.pi
+        r2_end = r2_start + f1 @ b.wq / math.pi
+        r = np.sqrt(np.maximum(r2, 1e-300))
+        z = (s * ax_q / (TWO_PI * r)) @ b.wq
+        v = (0.5 * r * s * ax_q) @ b.wq
+        r0sq = self.reference.radius_squared(a_q)
+        x = r2 / r0sq
+        w = 0.25 * self.mu * ((x + 1.0 / x - 2.0) * ax_q) @ b.wq
+        return dict(th=th, c=c, s=s, r2=r2, r2_end=r2_end, r=r, z=z, v=v, w=w, x=x, r0sq=r0sq,
+                    a=a_q, ax=ax_q)
+
+    def _region_gradient(self, q, weights):
+        """d(sum_k weights[k] * output_k)/d(theta nodes, a, a_xi) for outputs z, v, w, r2_end.
+
+        ``weights``: dict of (B,) arrays for "z", "v", "w", "r2_end". Returns (grad theta nodes,
+        adjoint of a_q, adjoint of ax_q)."""
+        b = self.basis
+        wq = b.wq
+        wz, wv, ww, we = (weights[k][..., None] for k in ("z", "v", "w", "r2_end"))
+        c, s, r, ax, x = q["c"], q["s"], q["r"], q["ax"], q["x"]
+        # direct dependences on theta, r^2 and a_xi at the points
+        d_th = wz * wq * c * ax / (TWO_PI * r) + wv * wq * 0.5 * r * c * ax
+        d_r2 = (wz * wq * (-s * ax) / (TWO_PI * 2.0 * r**3) + wv * wq * s * ax / (4.0 * r)
+                + ww * wq * 0.25 * self.mu * ax * (1.0 - 1.0 / (x * x)) / q["r0sq"])
+        d_ax = wz * wq * s / (TWO_PI * r) + wv * wq * 0.5 * r * s + ww * wq * 0.25 * self.mu * (x + 1.0 / x - 2.0)
+        dr0 = self.reference.d_radius_squared(q["a"])
+        d_a = ww * wq * 0.25 * self.mu * ax * (1.0 - 1.0 / (x * x)) * (-x * dr0 / q["r0sq"])
+        # through r^2 = r2_start + C f1 / pi (and the end value), f1 = cos(theta) a_xi
+        adj_f1 = (d_r2 @ b.cumulative) / math.pi + we * wq / math.pi
+        d_th = d_th - adj_f1 * s * ax
+        d_ax = d_ax + adj_f1 * c
+        return d_th @ b.interp, d_a, d_ax
+
+    def evaluate(self, u, gradient: bool = True):
+        """Energy, constraints and (optionally) their gradients for a batch u (B, n)."""
+        p, b = self.problem, self.basis
+        th_c, th_f, a_cap, a_t = self.split(u)
+        a_rim = p.rim_area
+        span = a_rim - a_t
+        free_a = a_t[..., None] + span[..., None] * self.g
+        free_ax = span[..., None] * self.gx
+        fq = self._region(th_f, free_a, free_ax, 1.0)
+        lcyl = (a_t - a_cap) / TWO_PI
+        w_cyl, dwcyl_dcap, dwcyl_dt = self._cylinder(a_cap, a_t)
+        if self.cap_free:
+            cap_a = a_cap[..., None] * b.xq**2
+            cap_ax = 2.0 * a_cap[..., None] * b.xq
+            cq = self._region(th_c, cap_a, cap_ax, 0.0)
+            v_cap, w_cap = cq["v"], cq["w"]
+        else:
+            v_cap, w_cap = np.full(a_t.shape, HEMISPHERE_VOLUME), 0.0
+        energy = w_cap + w_cyl + fq["w"] - v_cap - math.pi * (lcyl + fq["z"] - p.contact_height)
+        volume = v_cap + math.pi * lcyl + fq["v"] - p.indent_volume
+        cons = [fq["r2_end"] - p.contact_radius**2, th_f @ b.start - HALF_PI]
+        if self.cap_free:
+            cons = [cq["r2_end"] - 1.0, th_c @ b.end - HALF_PI] + cons
+        if self.volume_constrained:
+            cons.append(volume - p.volume)
+        cons = np.stack(cons, axis=-1)
+        if not gradient:
+            return energy, cons, None, None
+        # gradients of the energy and of each constraint: (B, n) and (B, k, n)
+        outputs = ["energy"] + [f"c{i}" for i in range(cons.shape[-1])]
+        grads = []
+        names = (["cap_end", "cap_tangent"] if self.cap_free else []) + ["rim", "free_tangent"] + \
+            (["volume"] if self.volume_constrained else [])
+        for out in outputs:
+            grads.append(self._gradient(out if out == "energy" else names[int(out[1:])], u, fq,
+                                        cq if self.cap_free else None, span, dwcyl_dcap, dwcyl_dt))
+        g = np.stack(grads, axis=-2)       # (B, 1 + k, n)
+        return energy, cons, g[..., 0, :], g[..., 1:, :]
+
+    def contact_energy(self) -> float:
+        """Elastic energy of the bonded contact (fixed on the sphere: r = Rs sin(phi) for the polar
+        angle phi in [0, alpha], a = A - 2 pi Rs^2 (1 - cos phi)); constant at fixed contact."""
+        if self.mu == 0:
+            return 0.0
+        p = self.problem
+        rs, alpha = p.sphere_radius, p.contact_half_angle
+        x, w = leg.leggauss(64)
+        phi = 0.5 * alpha * (x + 1.0)
+        a = p.area - 2.0 * math.pi * rs * rs * 2.0 * np.sin(0.5 * phi) ** 2
+        ratio = (rs * np.sin(phi)) ** 2 / self.reference.radius_squared(a)
+        density = 0.25 * self.mu * (ratio + 1.0 / ratio - 2.0)
+        return float(0.5 * alpha * np.sum(w * density * 2.0 * math.pi * rs * rs * np.sin(phi)))
+
+    def _cylinder(self, a_cap, a_t):
+        """Elastic energy of the cylinder (r = 1, x = 1/r0^2) and its derivatives in a_cap, a_t."""
+        if self.mu == 0:
+            zero = np.zeros(np.shape(a_t))
+            return zero, zero, zero
+        b = self.basis
+        span = a_t - a_cap
+        a = a_cap[..., None] + span[..., None] * b.xq
+        dens = lambda aa: 0.25 * self.mu * (1.0 / self.reference.radius_squared(aa)  # noqa: E731
+                                            + self.reference.radius_squared(aa) - 2.0)
+        w = span * (dens(a) @ b.wq)
+        return w, -dens(a_cap), dens(a_t)
+
+    def _gradient(self, name, u, fq, cq, span, dwcyl_dcap, dwcyl_dt):
+        """Gradient (B, n) of the energy or of one named constraint."""
+        zeros = np.zeros(u.shape[:-1])
+        one = np.ones(u.shape[:-1])
+        weights_free = {"z": zeros, "v": zeros, "w": zeros, "r2_end": zeros}
+        weights_cap = dict(weights_free)
+        d_acap, d_at = zeros.copy(), zeros.copy()
+        direct_free, direct_cap = None, None
+        if name == "energy":
+            weights_free = {"z": -math.pi * one, "v": zeros, "w": one, "r2_end": zeros}
+            weights_cap = {"z": zeros, "v": -one, "w": one, "r2_end": zeros}
+            d_acap, d_at = dwcyl_dcap + 0.5 * one, dwcyl_dt - 0.5 * one
+            if not self.cap_free:
+                d_acap = zeros
+        elif name == "volume":
+            weights_free = {"z": zeros, "v": one, "w": zeros, "r2_end": zeros}
+            weights_cap = {"z": zeros, "v": one, "w": zeros, "r2_end": zeros}
+            d_acap, d_at = -0.5 * one, 0.5 * one
+        elif name == "rim":
+            weights_free = {"z": zeros, "v": zeros, "w": zeros, "r2_end": one}
+        elif name == "cap_end":
+            weights_cap = {"z": zeros, "v": zeros, "w": zeros, "r2_end": one}
+        elif name == "cap_tangent":
+            direct_cap = self.basis.end
+        elif name == "free_tangent":
+            direct_free = self.basis.start
+        g_th_f, d_a, d_ax = self._region_gradient(fq, weights_free)
+        # free map: a = a_t + span g, a_xi = span g'  (span = a_rim - a_t)
+        d_at = d_at + (d_a * (1.0 - self.g)).sum(-1) - (d_ax * self.gx).sum(-1)
+        if direct_free is not None:
+            g_th_f = g_th_f + direct_free
+        parts = []
+        if self.cap_free:
+            g_th_c, d_a_c, d_ax_c = self._region_gradient(cq, weights_cap)
+            xq = self.basis.xq
+            d_acap = d_acap + (d_a_c * xq**2).sum(-1) + (d_ax_c * 2.0 * xq).sum(-1)
+            if direct_cap is not None:
+                g_th_c = g_th_c + direct_cap
+            parts = [g_th_c, g_th_f, d_acap[..., None], d_at[..., None]]
+        else:
+            parts = [g_th_f, d_at[..., None]]
+        return np.concatenate(parts, axis=-1)
+
+    def lagrangian_hessian(self, u, multipliers):
+        """Hessian of E + multipliers . c at u: central differences of the analytic gradient."""
+        n = u.size
+        h = FD_STEP * np.maximum(1.0, np.abs(u))
+        shifts = np.concatenate([u + np.diag(h), u - np.diag(h)])
+        _, _, g, jac = self.evaluate(shifts)
+        grad_l = g + np.einsum("k,bkn->bn", multipliers, jac)
+        hess = (grad_l[:n] - grad_l[n:]) / (2.0 * h[:, None])
+        return 0.5 * (hess + hess.T)
+
+
+def initial_state(eq: Equilibrium, problem: RitzProblem):
+    """The equilibrium's theta interpolated at the Ritz nodes, and its a_cap, a_t."""
+    p, prof = eq.problem, eq.profile
+    a_t = eq.wall_exit
+    free = prof.select(FREE)
+    g = (free.a - a_t) / (p.rim_area - a_t)
+    xi = problem.free_map.inverse(np.clip(g, 0.0, 1.0))
+    th_f = _spline(xi, free.theta)(problem.basis.nodes)
+    parts = []
+    if problem.cap_free:
+        cap = prof.select(CAP)
+        xi_c = np.sqrt(np.clip(cap.a / eq.cap_area, 0.0, 1.0))
+        parts = [_spline(xi_c, cap.theta)(problem.basis.nodes), th_f, [eq.cap_area], [a_t]]
+    else:
+        parts = [th_f, [a_t]]
+    return np.concatenate(parts)
+
+
+def _spline(x, y):
+    from scipy.interpolate import CubicSpline
+
+    order = np.argsort(x, kind="stable")
+    x, y = np.asarray(x)[order], np.asarray(y)[order]
+    keep = np.concatenate([[True], np.diff(x) > 1e-13])
+    return CubicSpline(x[keep], y[keep])
+
+
+def polish(problem: RitzProblem, u, iterations: int = 8):
+    """Newton's method on the KKT conditions of the Ritz problem from u; returns (u, multipliers,
+    reduced-Hessian eigenvalues, residual)."""
+    k = None
+    lam = None
+    residual = math.inf
+    best = None
+    for _ in range(iterations + 1):
+        _, cons, g, jac = problem.evaluate(u[None])
+        g, jac, cons = g[0], jac[0], cons[0]
+        k = cons.size
+        lam = np.linalg.solve(jac @ jac.T, -(jac @ g))    # least squares: J^T lam ~ -g
+        stationarity = g + jac.T @ lam
+        residual = float(max(np.abs(stationarity).max(), np.abs(cons).max()))
+        hess = problem.lagrangian_hessian(u, lam)
+        if best is None or residual < best[-1]:
+            best = (u, lam, jac, hess, residual)
+        if residual <= STATIONARITY_TOL:
+            break
+        kkt = np.block([[hess, jac.T], [jac, np.zeros((k, k))]])
+        try:
+            step = np.linalg.solve(kkt, -np.concatenate([stationarity, cons]))
+        except np.linalg.LinAlgError:
+            break
+        u = u + step[:u.size]
+    u, lam, jac, hess, residual = best      # Newton can stall at the round-off floor: keep the best
+    q, _ = np.linalg.qr(jac.T, mode="complete")
+    null = q[:, k:]
+    eigenvalues = np.linalg.eigvalsh(null.T @ hess @ null)
+    return u, lam, eigenvalues, residual

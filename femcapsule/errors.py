@@ -61,6 +61,9 @@ class NotConverged(FemcapsuleError):
 OK, INVALID, INFEASIBLE, NOT_CONVERGED, TIME_LIMIT, INTERNAL_ERROR = (
     "ok", "invalid", "infeasible", "not_converged", "time_limit", "internal_error")
 OUTCOMES = (OK, INVALID, INFEASIBLE, NOT_CONVERGED, TIME_LIMIT, INTERNAL_ERROR)
+# the outcomes of a named femcapsule error: refused with a message that says why (acceptable
+# endings, unlike a time limit or an internal error)
+NAMED_ERRORS = (INVALID, INFEASIBLE, NOT_CONVERGED)
 
 
 def outcome_of(exc: BaseException) -> str:

@@ -1,0 +1,1 @@
+"""femcapsule's test suite (a package, so that tests.fuzz and tests.conftest import by name)."""

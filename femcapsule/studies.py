@@ -9,9 +9,11 @@ error on P_c, L, theta_c and the rim tension measured against a reference: the e
 solution when mu = 0, otherwise a P2 finite-element solution with ``reference_elements``
 elements (checked against the shooting solver, the difference is reported).
 
-Stability (``stability``): a documented matrix of stiff and extreme cases (STABILITY_CASES); each
-method either converges to an answer verified against an independent check or raises a named,
-explained error; a per-run wall-clock limit turns a hang into a reported ``TimeLimit``.
+Stability (``stability``): a documented matrix of stiff and extreme cases (``stability_cases``);
+each method either converges to an answer verified against an independent check or raises a
+named, explained error. Each run's status is an outcome of :mod:`femcapsule.errors` ("ok",
+"invalid", "infeasible", "not_converged"; a per-run wall-clock limit turns a hang into
+"time_limit", any other exception is an "internal_error").
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import FemcapsuleError
+from .errors import INTERNAL_ERROR, NAMED_ERRORS, OK, TIME_LIMIT, FemcapsuleError, outcome_of
 from .scene import Scene
 from .solve import feasible_volumes, solve_problem
 
@@ -225,7 +227,7 @@ def _feasible_volume(scene: Scene, where: float) -> float:
 
 
 def stability_cases(base: Scene, quick: bool = False) -> list[StabilityCase]:
-    """The documented matrix (STABILITY.md in the README): P_bar 0.05 .. 1e6, Dc 0.05 Rp ..
+    """The documented matrix (docs/accuracy/stability.md): P_bar 0.05 .. 1e6, Dc 0.05 Rp ..
     0.999 * 2 Rp, volume within 0.1 % of the feasible limits, thin necks, a nearly flat test
     surface, Dp close to Dc, the biconcave reference, mu 1e-9 .. 1 mN/m."""
     rp, pp = base.pipette_radius, base.suction
@@ -264,26 +266,28 @@ def _case_scene(base: Scene, case: StabilityCase) -> Scene:
 
 
 def _run_one(queue, method, scene_dict, options):
-    """Child process: solve and send back the scalars (or the error)."""
+    """Child process: solve and send back the scalars (or the outcome of the error)."""
     try:
         scene = Scene(**scene_dict)
         t0 = time.perf_counter()
         sols = solve_problem(scene.problem(), method, **options)
         seconds = time.perf_counter() - t0
         eq = sols[0]
-        queue.put({"status": "ok", "seconds": seconds, "n": len(sols),
+        queue.put({"status": OK, "seconds": seconds, "n": len(sols),
                    "values": {k: float(f(eq)) for k, f in QUANTITIES.items()},
                    "all_values": [{k: float(f(e)) for k, f in QUANTITIES.items()} for e in sols],
                    "iterations": eq.info.get("iterations"), "residual": eq.info.get("residual"),
                    "warnings": eq.warnings()})
     except FemcapsuleError as exc:
-        queue.put({"status": type(exc).__name__, "message": str(exc)})
+        queue.put({"status": outcome_of(exc), "message": str(exc)})
     except Exception as exc:  # a bug: report it as such, never hide it
-        queue.put({"status": "BUG", "message": f"{type(exc).__name__}: {exc}",
+        queue.put({"status": INTERNAL_ERROR, "message": f"{type(exc).__name__}: {exc}",
                    "trace": traceback.format_exc(limit=3)})
 
 
 def _run_limited(method, scene, options, time_limit):
+    """:func:`_run_one` in a forked child; no answer within ``time_limit`` seconds is the outcome
+    "time_limit" and the child is killed."""
     ctx = mp.get_context("fork")
     queue = ctx.Queue()
     proc = ctx.Process(target=_run_one, args=(queue, method, _scene_fields(scene), options))
@@ -292,7 +296,7 @@ def _run_limited(method, scene, options, time_limit):
     try:
         out = queue.get(timeout=time_limit)
     except Exception:
-        out = {"status": "TimeLimit", "message": f"no answer within {time_limit:g} s (stopped)"}
+        out = {"status": TIME_LIMIT, "message": f"no answer within {time_limit:g} s (stopped)"}
     proc.join(1.0)
     if proc.is_alive():
         proc.kill()
@@ -320,11 +324,13 @@ def stability(base: Scene, *, quick: bool = False, methods=None, time_limit: flo
               progress: bool = True, cases=None) -> list[dict]:
     """Run every case of the stability matrix with every applicable method.
 
-    Each row: case, description, method, status ("ok" or the error class), iterations,
-    residual, seconds, and for a converged run ``check``: the largest relative difference of
-    (P_c, L, theta_c, tau_c) against the independent check -- the exact fluid solution when
-    mu = 0, otherwise the other methods that converged (FE against shooting, shooting against
-    FE, bvp against shooting) -- or the error message.
+    Each row: case, description, method, status (an outcome of :mod:`femcapsule.errors`:
+    "ok", "invalid", "infeasible", "not_converged", "time_limit" or "internal_error"), message
+    (the error's message), iterations, residual, seconds, and for a converged run ``check``: the
+    largest relative difference of (P_c, L, theta_c, tau_c) against the independent check -- the
+    exact fluid solution when mu = 0, otherwise the other methods that converged (FE against
+    shooting, shooting against FE, bvp against shooting) -- with ``check_against`` naming it and
+    ``verified`` ("k of n") how many of the equilibria have a counterpart within 1e-5.
     """
     methods = methods or list(STABILITY_METHODS)
     cases = stability_cases(base, quick=quick) if cases is None else cases
@@ -339,7 +345,7 @@ def stability(base: Scene, *, quick: bool = False, methods=None, time_limit: flo
             scene = _case_scene(base, case)
         except FemcapsuleError as exc:
             rows.append({"case": case.name, "description": case.description, "method": "-",
-                         "status": type(exc).__name__, "message": str(exc)})
+                         "status": outcome_of(exc), "message": str(exc)})
             continue
         results = {}
         for method in methods:
@@ -352,10 +358,10 @@ def stability(base: Scene, *, quick: bool = False, methods=None, time_limit: flo
                    "status": out["status"], "iterations": out.get("iterations"),
                    "residual": out.get("residual"), "seconds": out.get("seconds"),
                    "message": out.get("message", "")}
-            if out["status"] == "ok":
+            if out["status"] == OK:
                 for other in check_order[method]:
                     ref = results.get(other)
-                    if ref and ref["status"] == "ok":
+                    if ref and ref["status"] == OK:
                         # each equilibrium against the nearest of the other method's (same family);
                         # check: the primary's distance; verified: how many have a counterpart
                         distances = [min(_distance(mine, theirs) for theirs in ref["all_values"])
@@ -370,7 +376,9 @@ def stability(base: Scene, *, quick: bool = False, methods=None, time_limit: flo
 
 
 def stability_table(rows) -> str:
-    """Markdown table of a stability run."""
+    """Markdown table of a stability run: one line per row of :func:`stability` (status as the
+    outcome word; check: the distance to the independent method; detail: the error's message
+    or the solution's warnings, cut at 160 characters)."""
     head = "| case | method | status | iterations | residual | time (s) | check | detail |\n|---|---|---|---|---|---|---|---|"
     lines = [head]
     for r in rows:
@@ -389,7 +397,12 @@ def stability_table(rows) -> str:
 
 
 def is_acceptable(row, tolerance: float = 1e-5) -> bool:
-    """The stability contract: converged and verified, or a named femcapsule error."""
-    if row["status"] == "ok":
+    """The stability contract: converged and verified, or a named femcapsule error.
+
+    "ok" with no independent check, or one within ``tolerance`` (relative); or an outcome of
+    NAMED_ERRORS ("invalid", "infeasible", "not_converged"). "time_limit" and
+    "internal_error" never are.
+    """
+    if row["status"] == OK:
         return row.get("check") is None or (math.isfinite(row["check"]) and row["check"] <= tolerance)
-    return row["status"] in ("SceneError", "InfeasibleGeometry", "NotConverged")
+    return row["status"] in NAMED_ERRORS

@@ -3,16 +3,21 @@
 import csv
 import math
 
+import time
+
 import pytest
 
-from femcapsule import Scene
+from femcapsule import InfeasibleGeometry, Scene, studies
+from femcapsule.errors import INFEASIBLE, INTERNAL_ERROR, INVALID, NOT_CONVERGED, OK, OUTCOMES, TIME_LIMIT
 from femcapsule.studies import (CONVERGENCE_COLUMNS, converge, default_settings, is_acceptable,
-                                observed_orders, plot_convergence, stability, stability_cases)
+                                observed_orders, plot_convergence, stability, stability_cases, stability_table)
+
+from .conftest import FLUID_RED_CELL
 
 
 def test_convergence_against_the_exact_fluid_solution(tmp_path):
     """mu = 0: errors against the analytic solution, FE orders 2 (P1) and 4 (P2) observed."""
-    scene = Scene.default().replace(shear_modulus=0.0)
+    scene = FLUID_RED_CELL
     runs = [("fe", {"order": k, "elements": n}) for k in (1, 2) for n in (4, 8, 16, 32)]
     runs += [("shooting", {"tol": t}) for t in (1e-6, 1e-10)]
     study = converge(scene, runs, repeats=1, progress=False)
@@ -80,4 +85,35 @@ def test_stability_matrix_at_ci_size():
     assert len(rows) == 2 * len(cases)
     for row in rows:
         assert is_acceptable(row, tolerance=1e-5), row
-        assert row["status"] == "ok" and row.get("check") is not None
+        assert row["status"] == OK and row.get("check") is not None
+    assert all(f"| {OK} |" in line for line in stability_table(rows).splitlines()[2:])
+
+
+def test_stability_contract_in_the_vocabulary_of_outcomes():
+    """ok and verified, or a named femcapsule error; a hang or any other exception never passes."""
+    assert is_acceptable({"status": OK}) and is_acceptable({"status": OK, "check": 1e-6})
+    assert not is_acceptable({"status": OK, "check": 1e-3}) and not is_acceptable({"status": OK, "check": math.nan})
+    for status in OUTCOMES[1:]:
+        assert is_acceptable({"status": status}) == (status in (INVALID, INFEASIBLE, NOT_CONVERGED)), status
+
+
+def _raise(exc):
+    def solve_problem(problem, method, **options):
+        raise exc
+    return solve_problem
+
+
+def _hang(problem, method, **options):
+    time.sleep(30)
+
+
+@pytest.mark.parametrize("solver,status,detail", [
+    (_raise(InfeasibleGeometry("no equilibrium: the capsule cannot seal")), INFEASIBLE, "cannot seal"),
+    (_raise(ZeroDivisionError("float division by zero")), INTERNAL_ERROR, "ZeroDivisionError: float division"),
+    (_hang, TIME_LIMIT, "no answer within 0.5 s"),
+])
+def test_each_stability_run_ends_in_one_outcome(monkeypatch, solver, status, detail):
+    """Each run of the matrix (in a forked child) reports its ending as an outcome word."""
+    monkeypatch.setattr(studies, "solve_problem", solver)  # the child is forked: it inherits this
+    out = studies._run_limited("fe", Scene.default(), {}, time_limit=0.5)
+    assert out["status"] == status and detail in out["message"], out

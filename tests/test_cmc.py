@@ -20,6 +20,8 @@ from femcapsule import cmc
 from femcapsule.geometry import Problem
 from femcapsule.result import FREE
 
+from .conftest import FLUID_RED_CELL
+
 
 def problem(area=135.0, volume=130.0, rp=2.5, dp=6.0, dc=3.0):
     return Scene(area=area, volume=volume, shear_modulus=0.0, pipette_radius=rp, suction=10.0,
@@ -205,7 +207,7 @@ def test_area_too_small_to_seal():
 
 
 def test_solve_through_scene_api():
-    result = solve(Scene.default().replace(shear_modulus=0.0))
+    result = solve(FLUID_RED_CELL)
     assert result.method == "cmc"  # "auto" picks the exact fluid solver for mu = 0
     assert result.primary is result.solutions[0]
     d = result.primary.to_dict()

@@ -17,24 +17,17 @@ import pytest
 
 from femcapsule import cmc, export
 from femcapsule.errors import SceneError
-from femcapsule.geometry import Problem
 from femcapsule.result import CAP, CONTACT, CYLINDER, FREE
 
 import meshio  # noqa: E402  (the export extra, part of the test extras: a hard requirement)
 
-RP = 2.5  # pipette radius of the example problem, um
-
-
-def example_problem(**changes) -> Problem:
-    kw = dict(area=135 / 6.25, volume=130 / 15.625, contact_radius=0.6, sphere_radius=1.2, mu=0.0,
-              pipette_radius_um=RP, suction_Pa=10)
-    kw.update(changes)
-    return Problem(**kw)
+from .conftest import RED_CELL_RP as RP  # pipette radius of the example problem, um
+from .conftest import red_cell_problem
 
 
 @pytest.fixture(scope="module")
 def equilibrium():
-    return cmc.solve(example_problem())[0]
+    return cmc.solve(red_cell_problem())[0]
 
 
 def merged_meridian(eq):

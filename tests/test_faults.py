@@ -26,19 +26,7 @@ import pytest
 from femcapsule import outputs
 from femcapsule.cli import main
 
-SCENE = """
-[capsule]
-area = "135 um^2"
-volume = "130 um^3"
-shear_modulus = "0 mN/m"
-[pipette]
-radius = "2.5 um"
-suction = "10 Pa"
-[sphere]
-diameter = "6 um"
-[contact]
-diameter = "3 um"
-"""
+from .conftest import RED_CELL_TOML as SCENE  # the fluid red cell: cmc solves it in milliseconds
 
 
 def _listing(directory: Path) -> list[str]:
@@ -314,6 +302,7 @@ def test_sweep_killed_keeps_finished_rows_and_resumes_to_the_same_table(tmp_path
     assert sweep.read_table(out) == reference
 
 
+@pytest.mark.slow
 def test_sweep_parallel_killed_externally_resumes(tmp_path, tmp_path_factory):
     """workers=2 (process pool) killed from outside with SIGKILL while rows are being written."""
     sweep = _sweep_module()

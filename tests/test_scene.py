@@ -7,25 +7,16 @@ import pytest
 from femcapsule import Scene, SceneError
 from femcapsule.geometry import BiconcaveReference, SphereReference, sphere_volume_for_area
 
-GOOD = {
-    "capsule": {"area": "135 um^2", "volume": "130 um^3", "shear_modulus": "0 mN/m", "reference": "sphere"},
-    "pipette": {"radius": "2.5 um", "suction": "100 dyn/cm^2"},
-    "sphere": {"diameter": "6.0 um"},
-    "contact": {"diameter": "3.0 um"},
-}
+from .conftest import red_cell
 
 
 def with_value(table, key, value):
-    data = {t: dict(v) for t, v in GOOD.items()}
-    if value is None:
-        del data[table][key]
-    else:
-        data.setdefault(table, {})[key] = value
-    return data
+    """The red cell's tables with ``table.key`` set to ``value`` (None: the key removed)."""
+    return red_cell(**{f"{table}__{key}": value})
 
 
 def test_units_are_converted_to_canonical():
-    s = Scene.from_dict(GOOD)
+    s = Scene.from_dict(red_cell())
     assert s.suction == pytest.approx(10.0, rel=1e-15)  # 100 dyn/cm^2 = 10 Pa
     assert s.area == 135.0 and s.pipette_radius == 2.5
     s2 = Scene.from_dict(with_value("pipette", "radius", "2500 nm"))
@@ -98,7 +89,7 @@ def test_dc_above_dp_is_rejected():
 
 def test_unknown_table_and_cmc_with_shear():
     with pytest.raises(SceneError, match=r"unknown table \[extra\]"):
-        Scene.from_dict({**GOOD, "extra": {}})
+        Scene.from_dict({**red_cell(), "extra": {}})
     data = with_value("capsule", "shear_modulus", "6e-3 mN/m")
     data["solver"] = {"method": "cmc"}
     with pytest.raises(SceneError, match=r"solver\.method = \"cmc\".*shear_modulus = 0"):

@@ -111,7 +111,7 @@ def _hang(problem, method, **options):
     (_raise(InfeasibleGeometry("no equilibrium: the capsule cannot seal")), INFEASIBLE, "cannot seal"),
     (_raise(ZeroDivisionError("float division by zero")), INTERNAL_ERROR, "ZeroDivisionError: float division"),
     (_hang, TIME_LIMIT, "no answer within 0.5 s"),
-])
+], ids=[INFEASIBLE, INTERNAL_ERROR, TIME_LIMIT])
 def test_each_stability_run_ends_in_one_outcome(monkeypatch, solver, status, detail):
     """Each run of the matrix (in a forked child) reports its ending as an outcome word."""
     monkeypatch.setattr(studies, "solve_problem", solver)  # the child is forked: it inherits this

@@ -18,7 +18,7 @@ c  FE single solve with shear (default red cell, mu_dim = 6e-3 mN/m) at <= 1e-6 
    (target >= 5x faster than solve_bvp; goal < 50 ms).
 d  FE cost against element count (assembly + solve), log-log plot with the fitted exponent.
 e  40-step detachment sequence with continuation (< 2 s), fit of A and V to 10 steps with the
-   fluid model (< 5 s) -- when femcapsule.analysis exists.
+   fluid model (< 5 s) -- when femcapsule.sequences and femcapsule.fit exist.
 f  sweep throughput: 96 fluid points serially and on 2 local processes; 400 FE points (CLI) on 1 and 2.
 """
 
@@ -371,41 +371,43 @@ def bench_fe_cost(table: Table, repeats: int, plot: Path):
 
 # ---- (e) sequences and fits -------------------------------------------------------------------
 def bench_analysis(table: Table, repeats: int):
-    if not available("femcapsule.analysis", "sequence"):
-        table.add("e", "40-step detachment sequence", None, "< 2 s", note="femcapsule.analysis not available yet")
-        table.add("e", "fit of A and V to 10 steps", None, "< 5 s", note="femcapsule.analysis not available yet")
+    if not available("femcapsule.sequences", "sequence"):
+        table.add("e", "40-step detachment sequence", None, "< 2 s", note="femcapsule.sequences not available yet")
+        table.add("e", "fit of A and V to 10 steps", None, "< 5 s", note="femcapsule.sequences not available yet")
         return
     import numpy as np
 
-    from femcapsule import analysis
+    from femcapsule import sequences
 
     scene = fluid_scene()
     diameters = np.linspace(3.0, 1.5, 40)
-    seq = analysis.sequence(scene, diameters)
+    seq = sequences.sequence(scene, diameters)
     n_ok = sum(step.ok for step in seq.steps)
-    t_seq, = median_times([lambda: analysis.sequence(scene, diameters)], repeats=max(3, repeats // 2))
+    t_seq, = median_times([lambda: sequences.sequence(scene, diameters)], repeats=max(3, repeats // 2))
     table.add("e", "40-step detachment sequence (fluid, continuation)", t_seq, "< 2 s",
               note=f"Dc {diameters[0]:g} -> {diameters[-1]:g} um, {n_ok}/40 steps ok")
     shear = red_cell_scene()
     try:
-        t_seq_fe, = median_times([lambda: analysis.sequence(shear, diameters)], repeats=max(3, repeats // 4))
-        n_ok = sum(step.ok for step in analysis.sequence(shear, diameters).steps)
+        t_seq_fe, = median_times([lambda: sequences.sequence(shear, diameters)], repeats=max(3, repeats // 4))
+        n_ok = sum(step.ok for step in sequences.sequence(shear, diameters).steps)
         table.add("e", "40-step detachment sequence (with shear, FE defaults)", t_seq_fe, "< 2 s",
                   note=f"{n_ok}/40 steps ok")
     except Exception as exc:  # noqa: BLE001
         table.add("e", "40-step detachment sequence (with shear, FE)", None, note=f"{type(exc).__name__}: {exc}")
-    if not hasattr(analysis, "fit_experiment"):
-        table.add("e", "fit of A and V to 10 steps", None, "< 5 s", note="analysis.fit_experiment not available yet")
+    if not available("femcapsule.fit", "fit_experiment"):
+        table.add("e", "fit of A and V to 10 steps", None, "< 5 s", note="femcapsule.fit not available yet")
         return
+    from femcapsule.fit import fit_experiment
+
     # synthetic experiment: L(Dc) of the fluid model itself at known A, V (10 steps); the fit
     # must recover them
     truth = scene.replace(area=135.0, volume=128.0)
-    steps = analysis.sequence(truth, np.linspace(3.2, 2.0, 10)).steps
+    steps = sequences.sequence(truth, np.linspace(3.2, 2.0, 10)).steps
     with tempfile.TemporaryDirectory() as tmp:
         csv_path = Path(tmp) / "experiment.csv"
         csv_path.write_text("suction_Pa,contact_diameter_um,length_um\n" + "".join(
             f"{st.suction!r},{st.contact_diameter!r},{st.equilibrium.length * 2.5!r}\n" for st in steps if st.ok))
-        fit = lambda: analysis.fit_experiment(csv_path, pipette_radius=2.5, sphere_diameter=6.0)  # noqa: E731
+        fit = lambda: fit_experiment(csv_path, scene)  # noqa: E731  (Rp = 2.5 um, Dp = 6 um, fluid)
         result = fit()
         t_fit, = median_times([fit], repeats=max(3, repeats // 4), warmup=0)
     table.add("e", f"fit of A and V to {sum(st.ok for st in steps)} steps (fluid model, synthetic data)", t_fit,

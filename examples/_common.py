@@ -8,8 +8,8 @@ import warnings
 from pathlib import Path
 
 from femcapsule import Scene
-from femcapsule.analysis import _new_figure as new_figure  # noqa: F401  (Agg canvas, no pyplot)
-from femcapsule.analysis import save_figure  # noqa: F401  (atomic PNG write)
+from femcapsule.plotting import new_figure  # noqa: F401  (Agg canvas, no pyplot)
+from femcapsule.plotting import save_figure  # noqa: F401  (atomic PNG write)
 from femcapsule.outputs import ensure_output_dir
 
 RED_CELL_SHEAR_MODULUS = 6e-3  # mN/m (seed: mu ~ 6e-3 dyn/cm)

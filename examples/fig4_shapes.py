@@ -2,7 +2,7 @@
 
 Parameters of the seed's Figs. 1 and 4: A = 135 um^2, V = 115 um^3, pipette inner diameter
 4.6 um, test sphere diameter 6.0 um. The contact shrinks from 4.55 um; one equilibrium family
-is followed by continuation (femcapsule.analysis.sequence) and a new one started where a family
+is followed by continuation (femcapsule.sequences.sequence) and a new one started where a family
 ends ("restart"); every shape drawn is an exact fluid equilibrium of this model.
 
     python examples/fig4_shapes.py --out figures [--quick]
@@ -15,7 +15,7 @@ import math
 import numpy as np
 from _common import arguments, done, new_figure, save_figure, seed_scene
 
-from femcapsule.analysis import sequence
+from femcapsule.sequences import sequence
 
 
 def draw_shape(ax, eq, color, label):

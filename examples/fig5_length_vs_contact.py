@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from _common import arguments, done, new_figure, save_figure, seed_scene
 
-from femcapsule.analysis import sequence
+from femcapsule.sequences import sequence
 
 
 def main():

@@ -4,7 +4,7 @@ tau_c / mu against P_bar = Pp Rp / mu at a fixed contact Dc = 3.0 um (A = 135 um
 5.0 um, sphere 6.0 um, mu = 6e-3 mN/m) for (a) V = 115 um^3 and (b) V = 130 um^3, for the three
 solutions of the seed: the full solution with shear and fixed volume (finite elements,
 method "fe"), the fully pressurized fluid capsule (mu = 0, exact) and the "pressure-less" capsule
-(Pc = 0, volume free, FE). femcapsule.analysis.suction_sweep follows each by continuation from the
+(Pc = 0, volume free, FE). femcapsule.sequences.suction_sweep follows each by continuation from the
 largest suction down. Points without an equilibrium are reported and left out (open circle at the
 axis). If the FE solver is not installed, only the fluid curve is drawn and the figure says so.
 --quick: P_bar = 3 and 10 and only the full and fluid solutions (the pressure-less search is the
@@ -25,7 +25,7 @@ from _common import (
     seed_scene,
 )
 
-from femcapsule.analysis import method_available, suction_sweep
+from femcapsule.sequences import method_available, suction_sweep
 
 STYLE = {"full": ("^", "-", "C3", "full (shear, fixed V; FE)"),
          "fluid": (None, "--", "C0", "fully pressurized (mu = 0)"),

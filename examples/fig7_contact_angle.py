@@ -22,7 +22,7 @@ from _common import (
     seed_scene,
 )
 
-from femcapsule.analysis import method_available, sequence
+from femcapsule.sequences import method_available, sequence
 
 
 def plot_families(ax, seq, style, color, label):

@@ -17,7 +17,7 @@ import argparse
 import numpy as np
 
 from femcapsule import Scene
-from femcapsule.analysis import sequence
+from femcapsule.sequences import sequence
 from femcapsule.outputs import atomic_write_text
 
 AREA, VOLUME, RP, DP, NOISE_UM, SEED = 135.0, 130.0, 2.5, 6.0, 0.03, 2024

@@ -1,5 +1,10 @@
 """The ``femcapsule`` command line: thin wrappers around the library.
 
+Each ``cmd_*`` parses its options, calls the library and prints; the work is in the library
+(:mod:`femcapsule.solve`, :mod:`femcapsule.sequences`, :mod:`femcapsule.fit`,
+:mod:`femcapsule.sweep`, :mod:`femcapsule.studies`, :mod:`femcapsule.plotting`, ...), which is
+imported inside the commands so that ``femcapsule --help`` stays fast.
+
 Contract: on any error the exit status is 2 and stderr holds one line starting ``error:``
 (no traceback). ``--json`` commands print one JSON document on stdout and nothing else.
 """
@@ -7,6 +12,7 @@ Contract: on any error the exit status is 2 and stderr holds one line starting `
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -28,6 +34,47 @@ def _apply_method(scene, args):
     if getattr(args, "method", None):
         scene = scene.replace(solver={"method": args.method})
     return scene
+
+
+def parse_values(text: str, key: str) -> list[float]:
+    """Values from ``"start:stop:count"`` (``count`` evenly spaced values, both ends included) or
+    a comma list ``"3.0,2.5,2.0"`` (a single number is a list of one).
+
+    Returns a list of finite floats in the order given. Raises SceneError naming ``key`` (e.g.
+    ``"--contact-diameters"``) for text that is neither form, a count that is not an integer >= 2,
+    or a non-finite number.
+    """
+    if not isinstance(text, str) or not text.strip():
+        raise SceneError(f"{key}: expected start:stop:count or a comma list of numbers, got {text!r}", key)
+    raw = text.strip()
+
+    def number(piece, what):
+        try:
+            value = float(piece)
+        except ValueError:
+            raise SceneError(f"{key}: {what} {piece.strip()!r} is not a number (in {raw!r})", key) from None
+        if not math.isfinite(value):
+            raise SceneError(f"{key}: {what} {piece.strip()!r} must be finite (in {raw!r})", key)
+        return value
+
+    if ":" in raw:
+        parts = raw.split(":")
+        if len(parts) != 3:
+            raise SceneError(f"{key}: a range is start:stop:count (three fields), got {raw!r}", key)
+        start, stop = number(parts[0], "start"), number(parts[1], "stop")
+        try:
+            count = int(parts[2].strip())
+        except ValueError:
+            raise SceneError(f"{key}: count {parts[2].strip()!r} must be an integer >= 2 (in {raw!r})", key) from None
+        if count < 2:
+            raise SceneError(f"{key}: count must be an integer >= 2, got {count} (in {raw!r})", key)
+        import numpy as np
+
+        return [float(v) for v in np.linspace(start, stop, count)]
+    pieces = raw.split(",")
+    if any(not p.strip() for p in pieces):
+        raise SceneError(f"{key}: empty entry in the comma list {raw!r}", key)
+    return [number(p, "value") for p in pieces]
 
 
 # ---- commands ---------------------------------------------------------------------------
@@ -71,7 +118,7 @@ def _optional_outputs(scene, result, out: Path) -> list:
 
         written.append(render_png(result.primary, out / o.png))
     if o.profile_png:
-        from .render import profile_png
+        from .plotting import profile_png
 
         written.append(profile_png(result.primary, out / o.profile_png))
     return written
@@ -138,7 +185,7 @@ def cmd_render(args) -> int:
 
         print(f"png: {render_png(eq, args.png)}")
     if args.profile:
-        from .render import profile_png
+        from .plotting import profile_png
 
         print(f"profile: {profile_png(eq, args.profile)}")
     return 0
@@ -147,7 +194,8 @@ def cmd_render(args) -> int:
 def cmd_converge(args) -> int:
     """Convergence study: error against dofs and run time, CSV and two log-log plots."""
     from .outputs import atomic_write_text, csv_text, ensure_output_dir
-    from .studies import converge, default_settings, plot_convergence
+    from .plotting import plot_convergence
+    from .studies import converge, default_settings
 
     out = ensure_output_dir(args.out)
     scene = _scene(args.scene)
@@ -194,8 +242,8 @@ def cmd_stability(args) -> int:
 
 def cmd_sequence(args) -> int:
     """Follow one equilibrium family as the contact shrinks (or the suction changes)."""
-    from .analysis import parse_values, sequence
     from .outputs import json_text
+    from .sequences import sequence
 
     scene = _apply_method(_scene(args.scene), args)
     diameters = parse_values(args.contact_diameters, "--contact-diameters")
@@ -210,8 +258,8 @@ def cmd_sequence(args) -> int:
 
 def cmd_suction_sweep(args) -> int:
     """Tension at the rim against suction at a fixed contact (seed Fig. 6)."""
-    from .analysis import VARIANTS, parse_values, suction_sweep
     from .outputs import json_text
+    from .sequences import VARIANTS, suction_sweep
 
     scene = _apply_method(_scene(args.scene), args)
     variants = tuple(v.strip() for v in args.variants.split(",")) if args.variants else VARIANTS
@@ -226,18 +274,48 @@ def cmd_suction_sweep(args) -> int:
     return 0
 
 
+def _fit_scene(args):
+    """The base scene of ``femcapsule fit`` from its options: pipette, sphere, membrane, method.
+
+    The fit varies A and V and reads Dc and Pp from the CSV, so the scene's own area, volume,
+    contact and suction are placeholders, chosen only to be a valid scene (a sphere of area
+    4 pi Rp^2 half full, Dc = min(Rp, Dp), 10 Pa).
+    """
+    from .geometry import sphere_volume_for_area
+    from .scene import Scene, SolverSettings, parse_quantity
+
+    rp = parse_quantity(args.pipette_radius, "um", "--pipette-radius")
+    dp = parse_quantity(args.sphere_diameter, "um", "--sphere-diameter")
+    mu = parse_quantity(args.shear_modulus or 0.0, "mN/m", "--shear-modulus")
+    area = 4 * math.pi * rp**2
+    return Scene(area=area, volume=0.5 * sphere_volume_for_area(area), shear_modulus=mu, pipette_radius=rp,
+                 suction=10.0, sphere_diameter=dp, contact_diameter=min(rp, dp), reference=args.reference,
+                 solver=SolverSettings(method=args.method or "auto"))
+
+
 def cmd_fit(args) -> int:
     """Estimate A and V from a detachment experiment, then analyse every step."""
-    from .analysis import fit_experiment
+    from .fit import fit_experiment
     from .outputs import json_text
 
-    fit = fit_experiment(args.experiment, pipette_radius=args.pipette_radius, sphere_diameter=args.sphere_diameter,
-                         shear_modulus=args.shear_modulus or 0.0, method=args.method, reference=args.reference,
-                         out=args.out)
+    fit = fit_experiment(args.experiment, _fit_scene(args), out=args.out)
     if args.json:
         sys.stdout.write(json_text(fit.to_dict()))
     else:
         print(fit.summary_table())
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    """``femcapsule sweep SWEEP.toml``: run (or resume) the sweep, print a one-line summary."""
+    if args.workers is not None and args.workers < 1:
+        raise SceneError(f"--workers {args.workers}: must be >= 1", "--workers")
+    from .sweep import load_sweep, run_sweep, summary_line
+
+    spec = load_sweep(args.sweep)
+    path = run_sweep(spec, workers=args.workers, scheduler=args.scheduler, resume=not args.restart,
+                     progress=not args.no_progress, output=args.out)
+    print(summary_line(spec, path))
     return 0
 
 
@@ -262,9 +340,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=methods, help="override [solver] method")
     p.set_defaults(func=cmd_solve)
 
-    from .sweep import add_parser as add_sweep_parser
-
-    add_sweep_parser(sub)
+    p = sub.add_parser("sweep", help="solve every point of a sweep file into a resumable CSV table")
+    p.add_argument("sweep", help="TOML sweep file (base scene + [sweep] grid or points)")
+    p.add_argument("--workers", type=int, help="local processes (default: [sweep] workers, else automatic: 1 for "
+                   "a small fluid sweep, else the CPU count)")
+    p.add_argument("--scheduler", help="address of a Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    p.add_argument("--out", help="result table (default: [sweep] output)")
+    p.add_argument("--restart", action="store_true", help="discard an existing table instead of resuming it")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("export", help="write the revolved 3D capsule, sphere and pipette (VTK/XDMF via meshio)")
     p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")

@@ -1,11 +1,11 @@
-"""Pictures of an equilibrium scene: a 3D off-screen rendering (pyvista) and a 2D meridian plot.
+"""A 3D off-screen picture of an equilibrium scene (pyvista).
 
 :func:`render_png` draws the capsule coloured by its meridional tension (with a scalar bar in
 mN/m), the bonded contact patch in a solid colour, the test sphere translucent grey and the
 pipette cut open along a plane through its axis (the half facing the camera removed) so that
-the aspirated part of the capsule is visible. :func:`profile_png` draws the meridian in the
-r-z plane with matplotlib (Agg, no display). Both write atomically (temporary file in the same
-directory, then ``os.replace``).
+the aspirated part of the capsule is visible, and writes it atomically (temporary file in the
+same directory, then ``os.replace``). The 2D meridian plot (matplotlib) is
+:func:`femcapsule.plotting.profile_png`.
 
 Rendering needs an OpenGL context without a display. The vtk wheels from PyPI (9.4 and later)
 choose one at run time: an X display if there is one, otherwise EGL, otherwise OSMesa, through
@@ -40,13 +40,11 @@ from .export import (
     PIPETTE_WALL,
     capsule_surface,
     pipette_surface,
-    rim_height,
     sphere_centre_height,
     sphere_surface,
-    wall_exit_height,
 )
 from .outputs import atomic_write_bytes
-from .result import CAP, CONTACT, CYLINDER, FREE, REGION_NAMES, Equilibrium
+from .result import CONTACT, Equilibrium
 
 INSTALL_HINT = (
     "off-screen rendering needs an OpenGL library VTK can load without a display: on Debian/Ubuntu "
@@ -57,7 +55,6 @@ TENSION_COLORMAP = "viridis"
 CONTACT_COLOR = (0.70, 0.16, 0.16)
 SPHERE_COLOR = (0.62, 0.62, 0.62)
 GLASS_COLOR = (0.72, 0.80, 0.88)
-REGION_COLORS = {CAP: "tab:blue", CYLINDER: "tab:green", FREE: "tab:orange", CONTACT: "tab:red"}
 
 _PROBE = r"""
 import numpy as np, pyvista as pv
@@ -248,67 +245,4 @@ def render_png(equilibrium: Equilibrium, path, *, window_size=(1200, 900), divis
     return atomic_write_bytes(path, _png_bytes_of_array(image))
 
 
-def profile_figure(equilibrium: Equilibrium):
-    """The meridian plot as a matplotlib Figure (no pyplot, Agg canvas).
-
-    z horizontal (pipette on the left, sphere on the right), r vertical and mirrored to -r,
-    both in micrometres with equal aspect; regions coloured; pipette walls and the sphere
-    drawn.
-    """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Circle, Rectangle
-
-    p = equilibrium.problem
-    rp = p.pipette_radius_um
-    prof = equilibrium.full_profile()
-    fig = Figure(figsize=(9.0, 4.8), dpi=120)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    z_back = -PIPETTE_BEHIND_POLE * rp
-    z_mouth = wall_exit_height(equilibrium) * rp
-    for sign in (1.0, -1.0):
-        lower = rp if sign > 0 else -(1.0 + PIPETTE_WALL) * rp
-        ax.add_patch(Rectangle((z_back, lower), z_mouth - z_back, PIPETTE_WALL * rp, facecolor="0.8",
-                               edgecolor="0.35", linewidth=0.8, label="pipette" if sign > 0 else None))
-    zc = sphere_centre_height(equilibrium) * rp
-    ax.add_patch(Circle((zc, 0.0), p.sphere_radius * rp, facecolor="0.9", edgecolor="0.45", linewidth=0.8,
-                        label="test sphere"))
-    for region in (CAP, CYLINDER, FREE, CONTACT):
-        idx = np.flatnonzero(prof.region == region)
-        if not idx.size:
-            continue
-        # extend each region by one sample so the drawn meridian has no gaps at junctions
-        idx = np.arange(idx[0], min(idx[-1] + 2, prof.region.size))
-        z, r = prof.z[idx] * rp, prof.r[idx] * rp
-        for sign in (1.0, -1.0):
-            ax.plot(z, sign * r, color=REGION_COLORS[region], linewidth=2.0,
-                    label=REGION_NAMES[region] if sign > 0 else None)
-    ax.axhline(0.0, color="0.6", linewidth=0.6, linestyle="--")
-    ax.axvline(rim_height(equilibrium) * rp, color="0.6", linewidth=0.6, linestyle=":")
-    ax.set_aspect("equal")
-    ax.set_xlabel("z (um)")
-    ax.set_ylabel("r (um)")
-    d = equilibrium.to_dict()
-    ax.set_title(
-        f"{equilibrium.method}: P_c/P_p = {d['internal_pressure_ratio']:.4g}, tension at rim "
-        f"{d['tension_rim_mN_per_m']:.4g} mN/m, contact angle {d['contact_angle_deg']:.4g} deg",
-        fontsize=9,
-    )
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), fontsize=8, ncol=6, frameon=False)
-    ax.margins(0.05)
-    ax.autoscale_view()
-    fig.tight_layout()
-    return fig
-
-
-def profile_png(equilibrium: Equilibrium, path, *, dpi: int = 120) -> Path:
-    """Write :func:`profile_figure` as a PNG file, atomically; returns the path."""
-    fig = profile_figure(equilibrium)
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=dpi)
-    return atomic_write_bytes(path, buffer.getvalue())
-
-
-__all__ = ["INSTALL_HINT", "RenderError", "profile_figure", "profile_png", "render_image", "render_png",
-           "rendering_available", "tension_range"]
+__all__ = ["INSTALL_HINT", "RenderError", "render_image", "render_png", "rendering_available", "tension_range"]

@@ -7,7 +7,8 @@ Convergence (``converge``): each method and setting (FE order 1 and 2 over eleme
 shooting and solve_bvp over tolerances) is timed (median of ``repeats`` runs) and its relative
 error on P_c, L, theta_c and the rim tension measured against a reference: the exact fluid
 solution when mu = 0, otherwise a P2 finite-element solution with ``reference_elements``
-elements (checked against the shooting solver, the difference is reported).
+elements (checked against the shooting solver, the difference is reported). Its two log-log
+plots are drawn by :func:`femcapsule.plotting.plot_convergence`.
 
 Stability (``stability``): a documented matrix of stiff and extreme cases (STABILITY_CASES); each
 method either converges to an answer verified against an independent check or raises a named,
@@ -166,42 +167,6 @@ def converge(scene: Scene, runs=None, *, reference_elements: int = 1024, repeats
 def _closest(solutions, reference):
     """The equilibrium of ``solutions`` nearest the reference (same family)."""
     return min(solutions, key=lambda e: abs(e.internal_pressure_ratio - reference.internal_pressure_ratio))
-
-
-def plot_convergence(study: ConvergenceStudy, path_dofs, path_time):
-    """Two log-log PNGs: error of the rim tension against dofs and against seconds."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .outputs import atomic_path
-
-    groups = {}
-    for r in study.rows:
-        if r["status"] != "ok":
-            continue
-        label = f"FE P{r['order']}" if r["method"] == "fe" else r["method"]
-        groups.setdefault(label, []).append(r)
-    for path, xkey, xlabel in ((path_dofs, "dofs", "degrees of freedom"), (path_time, "seconds", "run time (s)")):
-        fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=120)
-        for label, rows in groups.items():
-            # in order of refinement (more elements, tighter tolerance): a work-precision line
-            rows = sorted(rows, key=lambda r: (r["elements"] or 0, -(r["tolerance"] or 0.0)))
-            err = [max(r[f"err_{q}"] for q in QUANTITIES) for r in rows]
-            ax.loglog([r[xkey] for r in rows], err, "o-", label=label)
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel("max relative error (Pc, L, theta_c, tau_c)")
-        title = "reference: " + study.reference_note
-        if study.orders:
-            title += "\n" + ", ".join(f"{k}: order {v:.2f}" for k, v in study.orders.items())
-        ax.set_title(title, fontsize=8)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend()
-        fig.tight_layout()
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, format="png")
-        plt.close(fig)
 
 
 # ---- stability matrix ------------------------------------------------------------------

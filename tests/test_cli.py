@@ -6,10 +6,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from femcapsule import Scene, solve
-from femcapsule.cli import main
+from femcapsule import Scene, SceneError, solve
+from femcapsule.cli import main, parse_values
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 CONTRACT_KEYS = {
     "internal_pressure_ratio", "internal_pressure_Pa", "tension_rim_mN_per_m", "tension_rim_bar",
@@ -145,7 +148,7 @@ def test_run_writes_the_outputs_a_scene_asks_for(tmp_path):
 
 def test_sequence_and_suction_sweep_commands(tmp_path):
     """The analysis commands print their documented JSON; numbers equal the library's."""
-    from femcapsule.analysis import sequence
+    from femcapsule.sequences import sequence
 
     proc = run_cli("sequence", write_scene(tmp_path, 130), "--contact-diameters", "3.0:2.0:3", "--json")
     assert proc.returncode == 0, proc.stderr
@@ -162,3 +165,37 @@ def test_sequence_and_suction_sweep_commands(tmp_path):
     assert proc.returncode == 2 and proc.stderr.startswith("error: --variants 'sideways'")
     proc = run_cli("sequence", "--contact-diameters", "3.0:x:3")
     assert proc.returncode == 2 and proc.stderr.startswith("error: --contact-diameters")
+
+
+# ---- parse_values (the value lists of --contact-diameters, --suctions) ------------------------------------------------------------------------------
+def test_parse_values_range_and_list():
+    assert parse_values("4.5:1.0:8", "--contact-diameters") == pytest.approx(list(np.linspace(4.5, 1.0, 8)), abs=0)
+    assert parse_values("3, 2.5,2", "--contact-diameters") == [3.0, 2.5, 2.0]
+    assert parse_values("3.0", "--contact-diameters") == [3.0]
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("", "start:stop:count"), ("4:1", "three fields"), ("4:1:x", "integer"), ("4:1:1", ">= 2"),
+    ("a:1:3", "start 'a'"), ("3,,2", "empty entry"), ("3,inf", "finite"), ("3;2", "not a number"),
+])
+def test_parse_values_errors_name_the_option(text, needle):
+    with pytest.raises(SceneError) as err:
+        parse_values(text, "--contact-diameters")
+    msg = str(err.value)
+    assert msg.startswith("--contact-diameters:") and needle in msg and "\n" not in msg
+    assert err.value.key == "--contact-diameters"
+
+
+def test_fit_command_builds_the_base_scene_from_its_options(capsys):
+    """``femcapsule fit`` with units in its options gives the library's fit of the same base scene."""
+    from femcapsule.fit import fit_experiment
+
+    csv_path = EXAMPLES / "detachment_experiment.csv"
+    assert main(["fit", str(csv_path), "--pipette-radius", "2.5 um", "--sphere-diameter", "6um", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    lib = fit_experiment(csv_path, Scene.default().replace(shear_modulus=0.0)).to_dict()
+    assert (doc["area_um2"], doc["volume_um3"]) == (lib["area_um2"], lib["volume_um3"])
+    assert (doc["pipette_radius_um"], doc["sphere_diameter_um"], doc["method"]) == (2.5, 6.0, "cmc")
+    assert [s["status"] for s in doc["steps"]] == [s["status"] for s in lib["steps"]]
+    proc = run_cli("fit", csv_path, "--pipette-radius", "2.5 Pa", "--sphere-diameter", "6")
+    assert proc.returncode == 2 and proc.stderr.startswith("error: --pipette-radius:")

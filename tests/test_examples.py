@@ -34,7 +34,7 @@ def test_figure_script_writes_a_png(tmp_path, name):
 
 
 def test_sample_experiment_is_readable_and_documented():
-    from femcapsule.analysis import read_experiment
+    from femcapsule.experiment import read_experiment
 
     exp = read_experiment(EXAMPLES / "detachment_experiment.csv")
     assert len(exp) == 10 and any("SYNTHETIC" in c for c in exp.comments)

@@ -288,7 +288,7 @@ def _kill_script(sweep_path: Path, torn: bool, after_batches: int) -> str:
                     real_write(fd, data[: max(1, len(data) // 2)])
                     os.kill(os.getpid(), signal.SIGKILL)
                 return real_write(fd, data)
-            sweep.os.write = torn_write
+            sweep.table.os.write = torn_write  # the os.write the result table appends with
         sweep.run_sweep({str(sweep_path)!r}, workers=1, resume=False, progress=False, on_batch=on_batch)
     """)
 

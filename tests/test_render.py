@@ -1,4 +1,5 @@
-"""Tests of femcapsule.render: off-screen 3D pictures and the 2D meridian plot, by pixel statistics.
+"""Tests of femcapsule.render (off-screen 3D pictures) and of the 2D meridian plot
+(femcapsule.plotting), by pixel statistics.
 
 The pictures are judged by numbers, not by eye: fraction of non-background pixels, colours of
 the tension colormap where the capsule must be, and the direction of the colour gradient for a
@@ -19,7 +20,7 @@ from matplotlib import colormaps
 from matplotlib.colors import to_rgb
 from matplotlib.image import imread
 
-from femcapsule import cmc, render
+from femcapsule import cmc, plotting, render
 from femcapsule.geometry import Problem
 
 WINDOW = (480, 360)  # small windows keep the tests fast; the layout is relative to the window
@@ -145,18 +146,18 @@ def test_tension_range_pads_uniform_tension(equilibrium, graded_equilibrium):
 def test_profile_png(equilibrium, tmp_path):
     path = tmp_path / "profile.png"
     path.write_bytes(b"old")
-    assert render.profile_png(equilibrium, path) == path
+    assert plotting.profile_png(equilibrium, path) == path
     image = rgb(path)
     assert image.shape[0] > 300 and image.shape[1] > 600
     assert 0.02 < 1.0 - np.all(image > 0.97, axis=-1).mean() < 0.6
-    for colour in render.REGION_COLORS.values():  # every region is drawn in its colour
+    for colour in plotting.REGION_COLORS.values():  # every region is drawn in its colour
         close = np.linalg.norm(image - np.array(to_rgb(colour)), axis=-1) < 0.08
         assert close.sum() > 30, colour
     assert [p.name for p in tmp_path.iterdir()] == ["profile.png"]
 
 
 def test_profile_figure_is_equal_aspect_in_micrometres(equilibrium):
-    fig = render.profile_figure(equilibrium)
+    fig = plotting.profile_figure(equilibrium)
     ax = fig.axes[0]
     assert ax.get_aspect() == 1.0
     assert ax.get_xlabel() == "z (um)" and ax.get_ylabel() == "r (um)"

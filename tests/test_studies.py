@@ -6,8 +6,9 @@ import math
 import pytest
 
 from femcapsule import Scene
+from femcapsule.plotting import plot_convergence
 from femcapsule.studies import (CONVERGENCE_COLUMNS, converge, default_settings, is_acceptable,
-                                observed_orders, plot_convergence, stability, stability_cases)
+                                observed_orders, stability, stability_cases)
 
 
 def test_convergence_against_the_exact_fluid_solution(tmp_path):

@@ -6,7 +6,6 @@ read back bit for bit); tables from different executors and from interrupted-the
 are compared with an uninterrupted serial run, row for row.
 """
 
-import argparse
 import csv
 import os
 import signal
@@ -24,7 +23,6 @@ from femcapsule.sweep import (
     RENAMED,
     RESULT_COLUMNS,
     SweepSpec,
-    add_parser,
     load_sweep,
     read_table,
     run_sweep,
@@ -306,9 +304,9 @@ def test_unwritable_output_is_a_scene_error_before_any_computation(tmp_path):
 
 
 def test_command_line_entry_prints_a_summary(tmp_path, capsys):
-    parser = argparse.ArgumentParser(prog="femcapsule")
-    add_parser(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["sweep", str(write_sweep(tmp_path)), "--workers", "1", "--no-progress"])
+    from femcapsule.cli import build_parser
+
+    args = build_parser().parse_args(["sweep", str(write_sweep(tmp_path)), "--workers", "1", "--no-progress"])
     assert args.func(args) == 0
     line = capsys.readouterr().out.strip()
     rows = read_table(tmp_path / "results.csv")
@@ -323,12 +321,12 @@ def test_worker_processes_get_single_threaded_blas(monkeypatch):
     import subprocess
     import sys
 
-    from femcapsule import sweep
+    from femcapsule.sweep import executors
 
     monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
     monkeypatch.setenv("OMP_NUM_THREADS", "3")
     probe = [sys.executable, "-c", "import os; print(os.environ.get('OPENBLAS_NUM_THREADS'), os.environ['OMP_NUM_THREADS'])"]
-    with sweep._single_threaded_children():
+    with executors._single_threaded_children():
         seen = subprocess.run(probe, capture_output=True, text=True, check=True).stdout.split()
     assert seen == ["1", "3"]
     assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["OMP_NUM_THREADS"] == "3"

@@ -9,8 +9,9 @@ import pytest
 
 from femcapsule import InfeasibleGeometry, Scene, studies
 from femcapsule.errors import INFEASIBLE, INTERNAL_ERROR, INVALID, NOT_CONVERGED, OK, OUTCOMES, TIME_LIMIT
+from femcapsule.plotting import plot_convergence
 from femcapsule.studies import (CONVERGENCE_COLUMNS, converge, default_settings, is_acceptable,
-                                observed_orders, plot_convergence, stability, stability_cases, stability_table)
+                                observed_orders, stability, stability_cases, stability_table)
 
 from .conftest import FLUID_RED_CELL
 

@@ -1,4 +1,4 @@
-"""Shared bits of the figure scripts: command line, figure creation, the seed's parameter sets."""
+"""Shared bits of the figure scripts: command line, figure creation, the paper's parameter sets."""
 
 from __future__ import annotations
 
@@ -28,11 +28,11 @@ def arguments(description: str) -> argparse.Namespace:
 
 def seed_scene(area=135.0, volume=130.0, pipette_diameter=5.0, sphere_diameter=6.0, shear_modulus=0.0,
                contact_diameter=3.0, suction=10.0) -> Scene:
-    """A scene from the seed's parameter table (physics.md), lengths in um, suction in Pa."""
+    """A scene from the paper's parameter table (docs/model.md), lengths in um, suction in Pa."""
     return Scene.default().replace(
         area=area, volume=volume, pipette_radius=pipette_diameter / 2, sphere_diameter=sphere_diameter,
         shear_modulus=shear_modulus, contact_diameter=contact_diameter, suction=suction,
-        solver={"method": "auto", "variant": "full"}, source="<seed parameter set>")
+        solver={"method": "auto", "variant": "full"}, source="<paper parameter set>")
 
 
 def done(path: Path) -> None:

@@ -1,6 +1,6 @@
-"""Seed Fig. 4: capsule shapes in the course of detachment (fluid membrane, exact solution).
+"""Berk & Evans (1991) Fig. 4: capsule shapes in the course of detachment (fluid membrane, exact solution).
 
-Parameters of the seed's Figs. 1 and 4: A = 135 um^2, V = 115 um^3, pipette inner diameter
+Parameters of Berk & Evans' Figs. 1 and 4: A = 135 um^2, V = 115 um^3, pipette inner diameter
 4.6 um, test sphere diameter 6.0 um. The contact shrinks from 4.55 um; one equilibrium family
 is followed by continuation (femcapsule.sequences.sequence) and a new one started where a family
 ends ("restart"); every shape drawn is an exact fluid equilibrium of this model.

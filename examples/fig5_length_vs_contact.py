@@ -1,11 +1,11 @@
-"""Seed Fig. 5: end-to-end length L against contact diameter Dc for V = 110, 120, 130 um^3.
+"""Berk & Evans (1991) Fig. 5: end-to-end length L against contact diameter Dc for V = 110, 120, 130 um^3.
 
 A = 135 um^2, pipette inner diameter 5.0 um (Rp = 2.5 um), sphere 6.0 um, fluid membrane (the
-seed's curves are for the pressurized capsule, exact here). For each volume the contact is swept
+the paper's curves are for the pressurized capsule, exact here). For each volume the contact is swept
 from 4.95 um down to 1.0 um; one family is followed by continuation and, where it ends (fold or
 loss of the seal), a new family is started at the next contact that has an equilibrium. Contacts
 without any sealed equilibrium are left blank and marked on the axis: under this model the
-capsule cannot seal there (physics.md: "do not bend the model").
+capsule cannot seal there (docs/model.md: "do not bend the model").
 
     python examples/fig5_length_vs_contact.py --out figures [--quick]
 """

@@ -1,4 +1,4 @@
-"""Seed Fig. 6: dimensionless tension at the contact perimeter against dimensionless suction.
+"""Berk & Evans (1991) Fig. 6: dimensionless tension at the contact perimeter against dimensionless suction.
 
 tau_c / mu against P_bar = Pp Rp / mu at a fixed contact Dc = 3.0 um (A = 135 um^2, pipette
 5.0 um, sphere 6.0 um, mu = 6e-3 mN/m) for (a) V = 115 um^3 and (b) V = 130 um^3, for the three

@@ -1,11 +1,11 @@
-"""Seed Fig. 7: contact angle theta_c against contact diameter Dc.
+"""Berk & Evans (1991) Fig. 7: contact angle theta_c against contact diameter Dc.
 
-A = 135 um^2, V = 115 um^3, pipette inner diameter 4.6 um, sphere 6.0 um (the seed's Fig. 1
+A = 135 um^2, V = 115 um^3, pipette inner diameter 4.6 um, sphere 6.0 um (Berk & Evans' Fig. 1
 cell). Solid: the fully pressurized (fluid) capsule, exact, families followed by continuation as
 the contact shrinks (a new family where one ends). Dashed: the full solution with shear
 (mu = 6e-3 mN/m, FE) at P_bar = Pp Rp / mu = 4 (Pp = 10.4 Pa), if the FE solver is available
 (not in --quick). theta_c is the angle between the free membrane and the uncovered sphere through
-the outside medium (physics.md), pi - |theta_rim - alpha|.
+the outside medium (docs/model.md), pi - |theta_rim - alpha|.
 
     python examples/fig7_contact_angle.py --out figures [--quick]
 """

@@ -257,7 +257,7 @@ def cmd_sequence(args) -> int:
 
 
 def cmd_suction_sweep(args) -> int:
-    """Tension at the rim against suction at a fixed contact (seed Fig. 6)."""
+    """Tension at the rim against suction at a fixed contact (Berk & Evans Fig. 6)."""
     from .outputs import json_text
     from .sequences import VARIANTS, suction_sweep
 
@@ -382,7 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="also write the markdown table to this file")
     p.set_defaults(func=cmd_stability)
 
-    p = sub.add_parser("sequence", help="follow one equilibrium family as the contact shrinks (seed Fig. 4)")
+    p = sub.add_parser("sequence", help="follow one equilibrium family as the contact shrinks (Berk & Evans Fig. 4)")
     p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")
     p.add_argument("--contact-diameters", required=True,
                    help="um: start:stop:count (ends included) or a comma list, e.g. 4.5:1.0:40")
@@ -393,7 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help='print {"steps": [...], "events": [...]} on stdout')
     p.set_defaults(func=cmd_sequence)
 
-    p = sub.add_parser("suction-sweep", help="tension at the rim against suction at a fixed contact (seed Fig. 6)")
+    p = sub.add_parser("suction-sweep", help="tension at the rim against suction at a fixed contact (Berk & Evans Fig. 6)")
     p.add_argument("scene", nargs="?", help="TOML scene file with shear_modulus > 0 (default: embedded)")
     p.add_argument("--suctions", required=True, help="Pa: start:stop:count or a comma list, e.g. 2:40:20")
     p.add_argument("--variants", help="comma list of full, fluid, pressureless (default: all three)")

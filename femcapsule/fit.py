@@ -352,7 +352,7 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
         best points (at different areas) start ``scipy.optimize.least_squares`` runs (trust region, x
         scaled by the start); the best optimum is kept. Further starts are refined only if their
         grid cost is within START_COST_RATIO (4) of the best one's. With shear the fluid optimum
-        (the seed's fully pressurized limit) starts a final least-squares run of the full model.
+        (the paper's fully pressurized limit) starts a final least-squares run of the full model.
     starts : int
         Number of grid starts refined at most.
     max_evaluations : int

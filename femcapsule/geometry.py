@@ -1,6 +1,6 @@
 """The dimensionless problem shared by every solver.
 
-Scaling (seed Eq. 6, ``physics.md``): lengths are divided by the pipette radius Rp, pressures by
+Scaling (Berk & Evans Eq. 6, ``docs/model.md``): lengths are divided by the pipette radius Rp, pressures by
 the suction Pp and tensions by Pp Rp / 2. In these units
 
 * the normal balance reads ``P = (tau_m k_m + tau_phi k_phi) / 2`` (P = DeltaP / Pp),
@@ -25,12 +25,12 @@ from numpy.polynomial import chebyshev as cheb
 
 TWO_PI = 2.0 * math.pi
 HALF_PI = 0.5 * math.pi
-# the cap in the pipette in the seed's simplification and in the fluid solution: a hemisphere of
+# the cap in the pipette in Berk & Evans' simplification and in the fluid solution: a hemisphere of
 # radius Rp (dimensionless area and volume)
 HEMISPHERE_AREA = TWO_PI
 HEMISPHERE_VOLUME = TWO_PI / 3.0
 
-# Evans-Fung biconcave disc (physics.md): z = +-(R0/2) sqrt(1 - x^2) (C0 + C1 x^2 + C2 x^4)
+# Evans-Fung biconcave disc (docs/model.md): z = +-(R0/2) sqrt(1 - x^2) (C0 + C1 x^2 + C2 x^4)
 EVANS_FUNG_R0_UM = 3.91
 EVANS_FUNG_C = (0.207161, 2.002558, -1.122762)
 
@@ -193,7 +193,7 @@ class Problem:
     reference_kind : str
         "sphere" or "biconcave".
     pressureless : bool
-        Seed Fig. 6 "pressure-less" variant: Pc = 0 and the volume is free.
+        Berk & Evans (1991) Fig. 6 "pressure-less" variant: Pc = 0 and the volume is free.
     bending_tension : float
         8 B / rc^2 in units of the tension scale (the bending check's threshold).
     pipette_radius_um, suction_Pa : float

@@ -233,7 +233,7 @@ class Equilibrium:
 
     @property
     def contact_angle(self) -> float:
-        """theta_c = pi - |theta_rim - alpha| (rad), physics.md."""
+        """theta_c = pi - |theta_rim - alpha| (rad), docs/model.md."""
         return math.pi - abs(self.rim_angle - self.problem.contact_half_angle)
 
     @property
@@ -261,7 +261,7 @@ class Equilibrium:
 
     # ---- validity ------------------------------------------------------------------------
     def warnings(self) -> list[str]:
-        """Physical validity checks of physics.md, as readable strings (empty: all passed)."""
+        """Physical validity checks of docs/model.md, as readable strings (empty: all passed)."""
         p = self.problem
         out = []
         if self.internal_pressure_ratio < 0:

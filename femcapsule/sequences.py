@@ -1,8 +1,8 @@
 """Detachment sequences (one family followed as the contact shrinks) and suction sweeps.
 
-:func:`sequence` follows one equilibrium family along requested contact diameters (seed Fig. 4,
+:func:`sequence` follows one equilibrium family along requested contact diameters (Berk & Evans Fig. 4,
 5 and 7); :func:`suction_sweep` follows the tension at the rim against suction at a fixed
-contact for the full, fluid and pressureless variants (seed Fig. 6). Both are loops over scenes
+contact for the full, fluid and pressureless variants (Berk & Evans Fig. 6). Both are loops over scenes
 that call :func:`femcapsule.solve.solve` through :class:`femcapsule.follow.Follower`; they work
 for every method ("cmc" for a fluid membrane, "fe", "shooting", "bvp" with shear) and never
 reach into a solver's internals. How a family is followed, how its end is located and what the
@@ -141,7 +141,7 @@ def _check_contacts(scene: Scene, diameters, key: str):
 def sequence(scene: Scene, contact_diameters, method: str | None = None, *, suctions=None,
              after_end: str = "stop", max_jump: float = 0.05, resolution: float = 1e-3,
              **options) -> SequenceResult:
-    """Follow one equilibrium family as the contact diameter changes (seed Fig. 4).
+    """Follow one equilibrium family as the contact diameter changes (Berk & Evans Fig. 4).
 
     Parameters
     ----------
@@ -189,7 +189,7 @@ def sequence(scene: Scene, contact_diameters, method: str | None = None, *, suct
     return SequenceResult(scene=scene, method=chosen, steps=steps, events=follower.events)
 
 
-# ==== suction sweeps (seed Fig. 6) ===========================================================
+# ==== suction sweeps (Berk & Evans Fig. 6) ===========================================================
 VARIANTS = ("full", "fluid", "pressureless")
 
 
@@ -255,7 +255,7 @@ class SweepResult:
 
 def suction_sweep(scene: Scene, suctions, variants=VARIANTS, method: str | None = None, *,
                   max_jump: float = 0.05, resolution: float = 1e-3, **options) -> SweepResult:
-    """Tension at the rim against suction at the scene's fixed contact (seed Fig. 6).
+    """Tension at the rim against suction at the scene's fixed contact (Berk & Evans Fig. 6).
 
     Parameters
     ----------

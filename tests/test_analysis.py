@@ -22,7 +22,7 @@ RP = 2.5
 
 
 def fluid(volume=130.0, **changes):
-    """The seed's Fig. 5 / 6b cell as a fluid membrane (mu = 0, exact solver)."""
+    """the paper's Fig. 5 / 6b cell as a fluid membrane (mu = 0, exact solver)."""
     return Scene.default().replace(shear_modulus=0.0, volume=volume, solver={"method": "auto"}, **changes)
 
 
@@ -100,7 +100,7 @@ def test_sequence_reports_branch_switch_where_the_rim_passes_the_neck(fine_seque
     assert switches, "the V = 130 family goes from branch 0 (rim before the neck) to branch 1"
     ok = [s for s in fine_sequence.steps if s.ok]
     for s in ok:
-        # branch 0: rim on the first descending part, theta_rim > pi/2; branch 1 past the neck (physics.md)
+        # branch 0: rim on the first descending part, theta_rim > pi/2; branch 1 past the neck (docs/model.md)
         b = s.equilibrium.info["branch"]
         assert (s.equilibrium.rim_angle > math.pi / 2) == (b == 0)
 
@@ -159,7 +159,7 @@ def test_suction_sweep_fluid_curve_is_the_uniform_tension(monkeypatch):
 
 
 def test_suction_sweep_full_tends_to_fluid_at_high_suction():
-    """Seed Fig. 6: the full solution approaches the pressurized one as P_bar grows (FE)."""
+    """Berk & Evans (1991) Fig. 6: the full solution approaches the pressurized one as P_bar grows (FE)."""
     scene = Scene.default()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -46,5 +46,5 @@ def test_fe_agrees_with_solve_bvp(name):
 
 
 def test_hemisphere_cap_option_agrees_across_methods():
-    """The seed's simplification (cap assumed a hemisphere) is the same model in every method."""
+    """Berk & Evans' simplification (cap assumed a hemisphere) is the same model in every method."""
     assert_agree(fe.solve(DEFAULT, cap="hemisphere")[0], shooting.solve(DEFAULT, cap="hemisphere")[0], rel=1e-6)

@@ -15,7 +15,7 @@ import pytest
 from femcapsule import Scene, cmc, energy, ritz, solve
 from femcapsule.result import FREE
 
-FLUID = Scene.default().replace(shear_modulus=0.0)      # A 135, V 130, Rp 2.5, Dp 6 (physics.md's cell)
+FLUID = Scene.default().replace(shear_modulus=0.0)      # A 135, V 130, Rp 2.5, Dp 6 (the cell of docs/model.md)
 SHEAR = Scene.default()                                 # mu 6e-3 mN/m, P_bar = 4.17
 FOLD_DC = 1.457                                         # the fluid family's fold in Dc (um), bracketed below
 
@@ -47,7 +47,7 @@ def test_ritz_gradients_match_finite_differences(scene):
 @pytest.mark.parametrize("dc", [1.6, 2.0, 2.5, 3.0])
 def test_release_rate_is_young_dupre_for_the_fluid_membrane(dc):
     """G = dE/dA_c equals tau_c (1 - cos theta_c) to 1e-8 on every exact fluid equilibrium
-    (physics.md: measured to 1e-8 on an independent implementation; achieved ~1e-9)."""
+    (docs/model.md: measured to 1e-8 on an independent implementation; achieved ~1e-9)."""
     for eq in solve(FLUID.replace(contact_diameter=dc)).solutions:
         yd = energy.young_dupre(eq)
         assert energy.release_rate(eq) == pytest.approx(yd, rel=1e-8)

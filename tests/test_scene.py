@@ -130,7 +130,7 @@ def test_reference_shapes():
 
     vol = 2 * quad(lambda x: 2 * math.pi * R * x * z(x) * R, 0, 1, epsabs=1e-13)[0]
     assert disc.volume() == pytest.approx(vol, rel=1e-10)
-    # unscaled Evans-Fung disc (R0 = 3.91 um): about 135 um^2 and 94 um^3 (physics.md)
+    # unscaled Evans-Fung disc (R0 = 3.91 um): about 135 um^2 and 94 um^3 (docs/model.md)
     assert 3.85 < R < 3.95
     assert 90 < disc.volume() < 100
     # cumulative area to x = 0.5 on one face, by quadrature in x, against r0^{-1}

@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .outputs import json_text
-from .result import CAP, FREE
+from .result import CAP, FREE, order_solutions
 
 
 class Tolerance(NamedTuple):
@@ -202,7 +202,9 @@ def check_result(result) -> list[str]:
     * every equilibrium passes :func:`check_equilibrium` with its method's
       :data:`TOLERANCES` (:data:`DEFAULT_TOLERANCE` for a method not listed), each violation
       prefixed with ``solution <i>:``;
-    * the solutions are ordered by free area (smallest first, as ``solve`` promises);
+    * the solutions are in the promised order: the primary first (the stable equilibrium of
+      lowest energy when one is known to be stable, ``result.primary_rule``), the rest by free
+      area (:func:`femcapsule.result.order_solutions`);
     * ``Result.to_dict()`` is free of NaN and infinity and ``json_text`` accepts it.
     """
     if not result.solutions:
@@ -211,9 +213,8 @@ def check_result(result) -> list[str]:
     bad = []
     for i, eq in enumerate(result.solutions):
         bad += [f"solution {i}: {v}" for v in check_equilibrium(eq, *tols)]
-    areas = [eq.free_area for eq in result.solutions]
-    if areas != sorted(areas):
-        bad.append("solutions not ordered by free area")
+    if [id(e) for e in order_solutions(result.solutions)] != [id(e) for e in result.solutions]:
+        bad.append(f"solutions not in the promised order (primary by: {result.primary_rule}; then by free area)")
     try:
         doc = result.to_dict()
         bad += [f"non-finite Result.to_dict() value at {k}" for k in non_finite_paths(doc)]

@@ -131,6 +131,19 @@ def analyse(eq: Equilibrium) -> Analysis:
                     stability=stability)
 
 
+def annotate(eq: Equilibrium) -> Equilibrium:
+    """Set ``eq.energy``, ``eq.release_rate`` and ``eq.stability`` from :func:`analyse` (in place;
+    returns ``eq``). A Ritz problem that cannot be solved leaves them None and says so in the
+    equilibrium's warnings: the equilibrium itself is not in question."""
+    try:
+        found = analyse(eq)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError, FloatingPointError) as exc:
+        eq.info.warnings.append(f"energy and stability not established (Ritz check failed: {exc})")
+        return eq
+    eq.energy, eq.release_rate, eq.stability = found.energy, found.release_rate, found.stability
+    return eq
+
+
 def energy(eq: Equilibrium) -> float:
     """E of ``eq`` in units of Pp Rp^3 (:func:`analyse`)."""
     return analyse(eq).energy

@@ -19,7 +19,7 @@ import numpy as np
 
 from .errors import InfeasibleGeometry, SceneError
 from .experiment import Experiment, read_experiment
-from .follow import EXCLUDED, Follower, ScenePath, Step
+from .follow import EXCLUDED, Follower, ScenePath, Step, annotate_steps
 from .geometry import sphere_volume_for_area
 from .scene import Scene
 from .sequences import SequenceResult, sequence, steps_table
@@ -474,7 +474,7 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
     # -- analysis of every row at the optimum --
     scene = (base if mu > 0 else fluid_base).replace(area=float(x_best[0]), volume=float(x_best[1]))
     followed = objective.follow(*x_best)
-    steps_sorted, events = followed[0], followed[1]
+    steps_sorted, events = annotate_steps(followed[0]), followed[1]
     steps = [None] * len(exp)
     for j, i in enumerate(order):
         steps[i] = steps_sorted[j]

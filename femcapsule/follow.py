@@ -156,6 +156,17 @@ class ScenePath:
 ENDS_REACH = 4.0
 
 
+def annotate_steps(steps) -> list:
+    """Give the equilibrium of every ok step its energy, energy release rate and stability
+    (:func:`femcapsule.energy.annotate`; once per equilibrium); returns ``steps``."""
+    from .energy import annotate
+
+    for step in steps:
+        if step.ok and step.equilibrium.stability is None:
+            annotate(step.equilibrium)
+    return steps
+
+
 class Follower:
     """Follows equilibrium families along a ScenePath (see the module docstring).
 
@@ -182,10 +193,13 @@ class Follower:
         self.solves = 0
 
     # -- one solver call --
-    def _candidates(self, t: float, previous: Equilibrium | None):
+    def _candidates(self, t: float, previous: Equilibrium | None, analyse: bool = False):
+        """The equilibria at path point t (from ``previous`` for methods that take a start). Only
+        the start of a family is analysed (energy, stability: the primary is the stable equilibrium
+        of lowest energy); the continuation's candidates are only compared."""
         scene = self.path.scene(t)
         self.solves += 1
-        return solve(scene, method=self.method, start=previous, **self.options).solutions
+        return solve(scene, method=self.method, start=previous, analyse=analyse, **self.options).solutions
 
     def _select(self, candidates, predicted):
         if not candidates:
@@ -312,7 +326,7 @@ class Follower:
                 continue
             # search: start a family at the primary equilibrium here
             try:
-                candidates = self._candidates(float(k), None)
+                candidates = self._candidates(float(k), None, analyse=True)
             except InfeasibleGeometry as exc:
                 status = f"{ENDED}: {end_message}; {exc}" if end_message else f"{INFEASIBLE}: {exc}"
                 steps.append(Step(dc, pp, status, None, family if end_message else None))

@@ -186,6 +186,14 @@ class Equilibrium:
         cap, cylinder and free region samples (the contact region is added here).
     info : SolverInfo
         How the method reached it (a dict given here is converted, see :meth:`SolverInfo.of`).
+    energy : float or None
+        The potential energy E = W_el - Pp V_bore in units of Pp Rp^3, up to a constant that is
+        the same for every equilibrium of one scene (set by :func:`femcapsule.energy.annotate`).
+    release_rate : float or None
+        G = dE/dA_c along the family at fixed Pp, A, V, in units of Pp Rp (the energy released per
+        unit of contact area lost; without bending it equals tau_c (1 - cos theta_c) / 2 here).
+    stability : femcapsule.energy.Stability or None
+        The inertia of the constrained second variation of E (``.stable``, ``.index``).
     """
 
     problem: Problem
@@ -202,6 +210,9 @@ class Equilibrium:
     rim_tension: float
     profile: Profile
     info: SolverInfo = field(default_factory=SolverInfo)
+    energy: float | None = None
+    release_rate: float | None = None
+    stability: object = None
 
     def __post_init__(self):
         self.info = SolverInfo.of(self.info)
@@ -354,6 +365,12 @@ class Equilibrium:
             if self.wall_reaction().size
             else None,
             "dimensionless_suction": None if p.mu == 0 else p.dimensionless_suction,
+            # Pp Rp^3 in fJ: Pa um^3 = 1e-18 J; Pp Rp in mJ/m^2: Pa um = 1e-3 mN/m
+            "energy_fJ": None if self.energy is None else self.energy * p.suction_Pa * rp**3 * 1e-3,
+            "energy_release_rate_mJ_per_m2": None if self.release_rate is None
+            else self.release_rate * p.suction_Pa * rp * 1e-3,
+            "stable": None if self.stability is None else self.stability.stable,
+            "stability_index": None if self.stability is None else self.stability.index,
             "reference": p.reference_kind,
             "warnings": self.warnings(),
         }
@@ -395,15 +412,46 @@ class Result:
 
     @property
     def primary(self) -> Equilibrium:
-        """The equilibrium with the smallest free region."""
+        """The primary equilibrium (first of ``solutions``; see :attr:`primary_rule`)."""
         return self.solutions[0]
+
+    @property
+    def primary_rule(self) -> str:
+        """Which rule put the primary equilibrium first (:func:`order_solutions`)."""
+        return primary_rule(self.solutions)
 
     def to_dict(self) -> dict:
         return {
             "method": self.method,
             "scene": self.scene.canonical() if self.scene is not None else None,
+            "primary_rule": self.primary_rule,
             "solutions": [s.to_dict() for s in self.solutions],
         }
+
+
+STABLE_LOWEST_ENERGY = "stable equilibrium of lowest energy"
+SMALLEST_FREE_AREA = "smallest free area"
+
+
+def primary_rule(solutions) -> str:
+    """The rule that picks the primary of ``solutions``: the stable equilibrium of lowest energy
+    where some equilibrium is known to be stable, else the smallest free area (saying why)."""
+    known = [s.stability is not None and s.stability.stable is not None for s in solutions]
+    if any(s.stability is not None and s.stability.stable for s in solutions) and all(
+            s.energy is not None for s in solutions if s.stability is not None and s.stability.stable):
+        return STABLE_LOWEST_ENERGY
+    if solutions and all(known):
+        return f"{SMALLEST_FREE_AREA} (no equilibrium is stable)"
+    return f"{SMALLEST_FREE_AREA} (stability not established)"
+
+
+def order_solutions(solutions) -> list:
+    """The primary first (:func:`primary_rule`), then the others by free area."""
+    by_area = sorted(solutions, key=lambda e: e.free_area)
+    if primary_rule(by_area) != STABLE_LOWEST_ENERGY:
+        return by_area
+    primary = min((s for s in by_area if s.stability is not None and s.stability.stable), key=lambda e: e.energy)
+    return [primary] + [s for s in by_area if s is not primary]
 
 
 # columns of the readable summary table: (header, JSON key, format)
@@ -417,7 +465,18 @@ SUMMARY_COLUMNS = (
     ("L um", "length_um", "{:>9.4f}"),
     ("Lcyl um", "cylinder_length_um", "{:>9.4f}"),
     ("A_free um2", "free_area_um2", "{:>10.4f}"),
+    ("G mJ/m2", "energy_release_rate_mJ_per_m2", "{:>10.6f}"),
+    ("stable", "stable", "{:>6}"),
 )
+
+
+def _cell(fmt: str, value) -> str:
+    width = len(fmt.format(0))
+    if value is None:
+        return f"{'-':>{width}}"
+    if isinstance(value, bool):
+        return f"{'yes' if value else 'no':>{width}}"
+    return fmt.format(value)
 
 
 def summary_table(result: Result) -> str:
@@ -431,13 +490,14 @@ def summary_table(result: Result) -> str:
             f"Pp = {s.suction:g} Pa, Dp = {s.sphere_diameter:g} um, Dc = {s.contact_diameter:g} um"
         )
     n = len(result.solutions)
-    lines.append(f"method {result.method}: {n} equilibri{'um' if n == 1 else 'a'} (ordered by free area, primary first)")
+    lines.append(f"method {result.method}: {n} equilibri{'um' if n == 1 else 'a'} (primary first: "
+                 f"{result.primary_rule}; then by free area)")
     header = "  ".join(f"{h:>{len(f.format(0) if k else f.format(0))}}" for h, k, f in SUMMARY_COLUMNS)
     lines.append(header)
     warnings = []
     for i, sol in enumerate(result.solutions):
         d = sol.to_dict()
-        cells = [f.format(i) if k is None else f.format(d[k]) for _, k, f in SUMMARY_COLUMNS]
+        cells = [f.format(i) if k is None else _cell(f, d[k]) for _, k, f in SUMMARY_COLUMNS]
         lines.append("  ".join(cells))
         warnings += [f"  solution {i}: {w}" for w in d["warnings"]]
     estimates = [s.info.get("error_estimate") for s in result.solutions]

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import INVALID, OK, SceneError
-from .follow import Follower, ScenePath, Step
+from .follow import Follower, ScenePath, Step, annotate_steps
 from .scene import Scene
 from .solve import method as method_entry
 from .solve import resolve
@@ -185,7 +185,7 @@ def sequence(scene: Scene, contact_diameters, method: str | None = None, *, suct
     chosen = resolve(scene, method)
     follower = Follower(ScenePath(scene, diameters, suctions), chosen, options, max_jump=max_jump,
                          resolution=resolution, after_end=after_end)
-    steps = follower.run()
+    steps = annotate_steps(follower.run())
     return SequenceResult(scene=scene, method=chosen, steps=steps, events=follower.events)
 
 
@@ -311,7 +311,7 @@ def suction_sweep(scene: Scene, suctions, variants=VARIANTS, method: str | None 
             continue
         follower = Follower(ScenePath(base, dc, [values[i] for i in order]), chosen, opts,
                              max_jump=max_jump, resolution=resolution)
-        followed = follower.run(backward=True)
+        followed = annotate_steps(follower.run(backward=True))
         steps = [None] * len(values)
         for j, i in enumerate(order):
             steps[i] = followed[j]

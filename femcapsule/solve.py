@@ -14,7 +14,7 @@ import importlib.util
 from dataclasses import dataclass
 
 from .errors import SceneError
-from .result import Equilibrium, Result
+from .result import Equilibrium, Result, order_solutions
 from .scene import METHODS, Scene
 
 
@@ -111,8 +111,9 @@ def solve_problem(problem, name: str, **options) -> list[Equilibrium]:
     return sorted(method(name).solver()(problem, **options), key=lambda e: e.free_area)
 
 
-def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None = None, **options) -> Result:
-    """All equilibria of ``scene`` found by ``method``, smallest free area first.
+def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None = None, analyse: bool = True,
+          **options) -> Result:
+    """All equilibria of ``scene`` found by ``method``, the primary first (see below).
 
     Parameters
     ----------
@@ -124,6 +125,11 @@ def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None 
     start : Equilibrium, optional
         Start the method at this equilibrium (of a neighbouring scene, same method) instead of
         its own starts, for methods that can (``REGISTRY[name].takes_start``); ignored otherwise.
+    analyse : bool
+        Give every equilibrium its energy, energy release rate and stability
+        (:func:`femcapsule.energy.annotate`, ~10-50 ms each); then the primary is the stable
+        equilibrium of lowest energy (``Result.primary_rule``), else the one with the smallest
+        free area. False: no analysis, smallest free area first (for loops that only compare).
     **options
         Passed to the method (e.g. ``order``, ``elements`` for "fe"), overriding the scene's.
 
@@ -141,8 +147,13 @@ def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None 
         if initial is not None:
             kwargs["initial"] = initial
     kwargs.update(options)
-    solutions = sorted(entry.solver()(problem, **kwargs), key=lambda e: e.free_area)
-    return Result(problem=problem, method=chosen, solutions=solutions, scene=scene)
+    solutions = entry.solver()(problem, **kwargs)
+    if analyse:
+        from .energy import annotate
+
+        for eq in solutions:
+            annotate(eq)
+    return Result(problem=problem, method=chosen, solutions=order_solutions(solutions), scene=scene)
 
 
 def feasible_volumes(scene: Scene) -> list[tuple[int, float, float]]:

@@ -53,15 +53,19 @@ def test_solve_json_contract(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == ""
     doc = json.loads(proc.stdout)  # stdout holds one JSON document and nothing else
-    assert set(doc) == {"method", "scene", "solutions"}
+    assert set(doc) == {"method", "scene", "primary_rule", "solutions"}
+    assert doc["primary_rule"] == "stable equilibrium of lowest energy"
     assert doc["method"] == "cmc"
     assert doc["scene"]["suction_Pa"] == pytest.approx(10.0)
     assert len(doc["solutions"]) == 2
     for sol in doc["solutions"]:
         assert CONTRACT_KEYS <= set(sol)
         assert isinstance(sol["warnings"], list)
-    areas = [s["free_area_um2"] for s in doc["solutions"]]
-    assert areas == sorted(areas)  # primary first
+    # primary first: the stable equilibrium of lowest energy (here not the one with the smaller
+    # free region: that deep-neck shape, Pc/Pp = 5.81, is unstable), then by free area
+    primary, other = doc["solutions"]
+    assert primary["stable"] is True and other["stable"] is False
+    assert primary["energy_fJ"] < other["energy_fJ"]
     # the numbers are the library's (itself verified against independent references in test_cmc)
     lib = solve(Scene.from_toml(write_scene(tmp_path, 115))).to_dict()
     assert doc["solutions"][0]["internal_pressure_ratio"] == lib["solutions"][0]["internal_pressure_ratio"]

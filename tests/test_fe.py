@@ -4,6 +4,7 @@ References: the analytic fluid solution (femcapsule.cmc, exact to ~1e-13) for mu
 P2 mesh for mu > 0; finite differences for the Jacobian; scikit-fem's own assembly of the forms.
 """
 
+import importlib.util
 import math
 from pathlib import Path
 from dataclasses import replace
@@ -13,6 +14,7 @@ import pytest
 from skfem import CellBasis, asm
 
 from femcapsule import cmc, families, fe
+from femcapsule.fe import assembly, forms, numba_policy
 from femcapsule.errors import InfeasibleGeometry, NotConverged
 from femcapsule.geometry import Problem
 from femcapsule.result import CAP, CYLINDER, FREE
@@ -24,7 +26,8 @@ FLUID = replace(RED_CELL, mu=0.0)
 # numba is a core dependency, so CI always runs the compiled-assembly tests; they skip only where
 # the compiled path is off (FEMCAPSULE_NUMBA=0, or a platform without numba), and the numpy
 # assembly -- then the one in use -- is still tested by everything else here
-NEEDS_NUMBA = pytest.mark.skipif(not fe.fe_kernels.AVAILABLE, reason="compiled assembly off (numba missing or FEMCAPSULE_NUMBA=0)")
+NEEDS_NUMBA = pytest.mark.skipif(not numba_policy.compiled_available(),
+                                 reason="compiled assembly off (numba missing or FEMCAPSULE_NUMBA=0)")
 # observed orders of the scalars must lie in these bands around cG(k)'s 2k
 ORDER_BANDS = {1: (1.85, 2.2), 2: (3.7, 4.3)}
 
@@ -185,15 +188,15 @@ def test_infeasible_geometry_is_reported():
     pressure-less variant without shear is refused; no fluid start at all is cmc's message."""
     disc = fe.discretization(2, 4)
     state = fe.state_from_equilibrium(cmc.solve(FLUID)[0], disc, RED_CELL)
-    fe._check_feasible(RED_CELL, state, None)  # the red cell seals: no error
+    fe.check_feasible(RED_CELL, state)  # the red cell seals: no error
     unsealed = state.copy()
     unsealed.a_t = unsealed.a_cap - 0.1
     with pytest.raises(InfeasibleGeometry, match="cannot seal"):
-        fe._check_feasible(RED_CELL, unsealed, None)
+        fe.check_feasible(RED_CELL, unsealed)
     slack = state.copy()
     slack.pc = -1.0 + 0.5 * families.TENSION_FLOOR
     with pytest.raises(InfeasibleGeometry, match="tension in the pipette vanishes"):
-        fe._check_feasible(RED_CELL, slack, None)
+        fe.check_feasible(RED_CELL, slack)
     with pytest.raises(InfeasibleGeometry, match="mu > 0"):
         fe.solve(replace(FLUID, pressureless=True))
     with pytest.raises(InfeasibleGeometry, match="cannot seal"):
@@ -274,7 +277,7 @@ def test_jacobian_matches_finite_differences(order, cap, variant):
     x = np.concatenate([u, s])
 
     def residual(y):
-        out = system.evaluate(system.unpack(y[:u.size], y[u.size:], state), jacobian=False)
+        out = system.evaluate(system.unpack(y[:u.size], y[u.size:], state))
         return np.concatenate([out["field"], out["scalar"]])
 
     step = 1e-6
@@ -286,21 +289,20 @@ def test_jacobian_matches_finite_differences(order, cap, variant):
     assert np.max(np.abs(jac - fd)) <= 1e-6 * np.max(np.abs(jac))
 
 
-@pytest.mark.parametrize("assembly", ["numpy", "compiled"])
+@pytest.mark.parametrize("loops", ["numpy", "compiled"])
 @pytest.mark.parametrize("order", [1, 2])
-def test_vectorised_assembly_equals_skfem_forms(order, assembly, monkeypatch):
+def test_vectorised_assembly_equals_skfem_forms(order, loops):
     """Rows (K), (N), the interior part of (F) and the volume, assembled by scikit-fem's asm from
     the LinearForm/Functional statement, equal the vectorised (numpy) and the compiled (numba)
     assembly to round-off (1e-12)."""
-    if assembly == "compiled" and not fe.fe_kernels.AVAILABLE:
+    if loops == "compiled" and not numba_policy.compiled_available():
         pytest.skip("compiled assembly off (numba missing or FEMCAPSULE_NUMBA=0): see NEEDS_NUMBA")
-    monkeypatch.setattr(fe, "ASSEMBLY", assembly)
     disc = fe.discretization(order, 7)
     state = fe.state_from_equilibrium(cmc.solve(FLUID)[0], disc, RED_CELL)
     state.fields["free"][2] += 0.1 * np.sin(5 * disc.nodes)  # any non-equilibrium fields
     for kind, fields, a0, a1, p in (("cap", state.fields["cap"], 0.0, state.a_cap, 2 * (state.pc + 1)),
                                     ("free", state.fields["free"], state.a_t, RED_CELL.rim_area, 2 * state.pc)):
-        terms = fe.region_terms(disc, kind, fields, a0, a1, p, RED_CELL.mu, RED_CELL.reference)
+        terms = assembly.region_terms(disc, kind, fields, a0, a1, p, RED_CELL.mu, RED_CELL.reference, assembly=loops)
         kin, normal, axial_interior, volume = fe.skfem_forms(kind, a0, a1, p, RED_CELL.mu, RED_CELL.reference)
         w = {n: disc.trial.interpolate(f) for n, f in zip(("r", "theta", "tau"), fields)}
         assert np.max(np.abs(asm(kin, disc.test, **w) / disc.h - terms.res[0])) <= 1e-12
@@ -328,14 +330,7 @@ def _perturbed_terms(order, kinds, variant, seed, negative_radius=False):
     reference = fe.fast_reference(p.reference)
     args = (disc, kinds, fields, (0.0, state.a_t), (state.a_cap, p.rim_area), (2 * (state.pc + 1), 2 * state.pc),
             p.mu, reference)
-    out, in_use = {}, fe.ASSEMBLY
-    for assembly in ("numpy", "compiled"):
-        fe.ASSEMBLY = assembly
-        try:
-            out[assembly] = fe.regions_terms(*args)
-        finally:
-            fe.ASSEMBLY = in_use
-    return out
+    return {loops: assembly.regions_terms(*args, assembly=loops) for loops in ("numpy", "compiled")}
 
 
 @NEEDS_NUMBA
@@ -343,7 +338,7 @@ def _perturbed_terms(order, kinds, variant, seed, negative_radius=False):
 @pytest.mark.parametrize("variant,graded", [({}, False), ({}, True), ({"reference_kind": "biconcave"}, False),
                                             ({"mu": 7.5}, True)])
 def test_compiled_assembly_equals_numpy(order, variant, graded):
-    """The compiled element loops (femcapsule.fe_kernels) give every residual row, volume, local
+    """The compiled element loops (femcapsule.fe.compiled) give every residual row, volume, local
     Jacobian block and parameter derivative of the vectorised numpy assembly, to round-off
     (1e-13 relative to each array's largest entry): P1 and P2, uniform and graded free-region maps,
     sphere and biconcave (Chebyshev proxy) references, weak and strong shear."""
@@ -361,7 +356,7 @@ def test_compiled_assembly_equals_numpy(order, variant, graded):
             assert np.all(np.isfinite(have)), name
             assert np.max(np.abs(have - want)) <= 1e-13 * scale, (name, np.max(np.abs(have - want)) / scale)
             checked += 1
-    assert checked == 2 * len(fe.RegionTerms.__dataclass_fields__)
+    assert checked == 2 * len(assembly.RegionTerms.__dataclass_fields__)
 
 
 @NEEDS_NUMBA
@@ -377,27 +372,50 @@ def test_compiled_assembly_flags_a_negative_radius_like_numpy():
     assert np.max(np.abs(got.res[ok] - ref.res[ok])) <= 1e-13 * np.max(np.abs(ref.res[ok]))
 
 
-def test_numba_can_be_switched_off():
-    """FEMCAPSULE_NUMBA=0 selects the numpy assembly (e.g. to compare, or where numba is missing),
-    the result's info says which assembly ran, and the solve gives the same equilibrium to
-    round-off (1e-12)."""
+def test_assembly_modes_from_the_environment():
+    """FEMCAPSULE_NUMBA=0 selects the numpy assembly, =1 the compiled one from the first solve, and
+    by default ("auto") a one-off solve runs numpy without importing numba (it would not pay for
+    loading it: femcapsule.fe.numba_policy). The result's info says which assembly ran, and the
+    solves agree to round-off (1e-12)."""
     import json
     import os
     import subprocess
     import sys
 
-    code = ("import json; from femcapsule import fe; from femcapsule.scene import Scene; "
+    code = ("import json, sys; from femcapsule import fe; from femcapsule.scene import Scene; "
             "e = fe.solve(Scene.default().problem(), elements=32)[0]; "
-            "print(json.dumps([fe.ASSEMBLY, e.info['assembly'], e.internal_pressure_ratio, e.length, e.rim_tension]))")
+            "print(json.dumps([fe.numba_policy.mode(), e.info['assembly'], 'numba' in sys.modules, "
+            "e.internal_pressure_ratio, e.length, e.rim_tension]))")
     runs = {}
-    for flag in ("0", "1"):
-        env = {**os.environ, "FEMCAPSULE_NUMBA": flag}
+    for flag in ("0", "1", None):
+        env = {k: v for k, v in os.environ.items() if k != "FEMCAPSULE_NUMBA"}
+        if flag is not None:
+            env["FEMCAPSULE_NUMBA"] = flag
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
         runs[flag] = json.loads(out.stdout.strip().splitlines()[-1])
-    assert runs["0"][:2] == ["numpy", "numpy"]
-    assert runs["1"][:2] == ["compiled", "compiled"] if fe.fe_kernels.AVAILABLE else ["numpy", "numpy"]
-    assert np.allclose(runs["0"][2:], runs["1"][2:], rtol=1e-12, atol=0)
+    assert runs["0"][:3] == ["numpy", "numpy", False]
+    assert runs[None][:3] == ["auto", "numpy", False]
+    compiled = importlib.util.find_spec("numba") is not None
+    assert runs["1"][:3] == (["compiled", "compiled", True] if compiled else ["compiled", "numpy", False])
+    for flag in ("1", None):
+        assert np.allclose(runs["0"][3:], runs[flag][3:], rtol=1e-12, atol=0)
 
+
+@NEEDS_NUMBA
+def test_auto_assembly_switches_once_numba_pays_off(monkeypatch):
+    """In "auto" mode solves run numpy until the estimated savings of the compiled loops exceed the
+    cost of loading them (numba_policy.LOAD_SECONDS, lowered here), then compiled: each solve in one
+    assembly, reported in its info, with the same equilibrium to round-off."""
+    monkeypatch.setitem(numba_policy._state, "saving_us", 0.0)
+    monkeypatch.setattr(numba_policy, "LOAD_SECONDS", 1e-4)
+    with numba_policy.using("auto"):
+        first = fe.solve(RED_CELL, order=2, elements=16)[0]
+        assert first.info["assembly"] == "numpy" and numba_policy.estimated_saving() >= 1e-4
+        second = fe.solve(RED_CELL, order=2, elements=16)[0]
+    assert second.info["assembly"] == "compiled"
+    assert np.allclose(scalars(first), scalars(second), rtol=1e-12, atol=0)
+    with numba_policy.using("numpy"):
+        assert fe.solve(RED_CELL, order=2, elements=16)[0].info["assembly"] == "numpy"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -478,8 +496,6 @@ def test_lost_seal_is_located_where_the_cylinder_length_crosses_zero():
     cylinder length crosses zero before the target mu = 0.48; the FE solver stops there and names
     the crossing, which agrees with the independent shooting solver's (mu ~ 0.401, linear
     interpolation between its coarser path points) to 0.01."""
-    import re
-
     from femcapsule import InfeasibleGeometry, shooting
 
     _, lo, hi = cmc.feasible_volume_ranges(FLUID)[0]
@@ -505,7 +521,91 @@ def test_mu_derivative_matches_finite_differences():
     ev = system.evaluate(state)
     derivative = system.mu_derivative(ev)
     system.mu += 0.5
-    shifted = system.evaluate(state, jacobian=False)
+    shifted = system.evaluate(state)
     assert np.max(np.abs((shifted["field"] - ev["field"]) / 0.5 - derivative)) <= 1e-9 * np.max(np.abs(derivative))
     assert np.array_equal(shifted["scalar"], ev["scalar"])
     assert np.max(np.abs(derivative)) > 0.1   # the shear terms are there
+
+
+def test_pointwise_forms_match_an_independent_statement():
+    """femcapsule.fe.forms (the one copy of the integrands, which the assemblies and the skfem forms
+    all call) against the equations written out here from the stretches (membrane's readable law
+    in lambda_phi, not its x = lambda_phi^2 form), at random points, to 1e-13; its derivatives
+    against central differences of itself (1e-7)."""
+    from femcapsule.membrane import shear_difference
+
+    rng = np.random.default_rng(7)
+    n = 50
+    r, theta, tau = rng.uniform(0.2, 2.0, n), rng.uniform(-0.5, 3.0, n), rng.uniform(-1.0, 3.0, n)
+    r_xi, theta_xi, a_xi = rng.normal(size=n), rng.normal(size=n), rng.uniform(0.5, 20.0, n)
+    r0sq, dr0sq, mu, p = rng.uniform(0.1, 3.0, n), rng.normal(size=n), 0.7, 1.3
+    kin, normal, axial, volume = forms.weak_form(r, theta, tau, r_xi, theta_xi, a_xi, r0sq, mu, p)
+    ds_dxi = a_xi / (2 * math.pi * r)                       # ds = da / (2 pi r)
+    tau_phi = tau - shear_difference(r / np.sqrt(r0sq), mu)  # tau_m - mu (lambda_m^2 - lambda_phi^2)
+    want = (r_xi - ds_dxi * np.cos(theta),
+            tau * theta_xi + ds_dxi * (tau_phi * np.sin(theta) / r - p),
+            r * tau * np.sin(theta) - p * r**2 / 2,
+            r * np.sin(theta) * a_xi / 2)
+    for got, expected in zip((kin, normal, axial, volume), want):
+        assert np.max(np.abs(got - expected) / (1 + np.abs(expected))) <= 1e-13
+
+    names = ("k_r k_theta k_r_xi k_a_xi n_r n_theta n_tau n_theta_xi n_a n_a_xi n_p n_mu "
+             "f_r f_theta f_tau f_p v_r v_theta v_a_xi").split()
+    derivatives = dict(zip(names, forms.weak_form_derivatives(r, theta, tau, r_xi, theta_xi, a_xi, r0sq, dr0sq, mu,
+                                                              p)))
+    base = dict(r=r, theta=theta, tau=tau, r_xi=r_xi, theta_xi=theta_xi, a_xi=a_xi, r0sq=r0sq, mu=mu, p=p)
+    h = 1e-6
+    for variable in ("r", "theta", "tau", "r_xi", "theta_xi", "a_xi", "a", "mu", "p"):
+        up, down = dict(base), dict(base)
+        if variable == "a":     # a enters through r0(a)^2 only
+            up["r0sq"], down["r0sq"] = r0sq + h * dr0sq, r0sq - h * dr0sq
+        else:
+            up[variable], down[variable] = base[variable] + h, base[variable] - h
+        fd = [(u - d) / (2 * h) for u, d in zip(forms.weak_form(**up), forms.weak_form(**down))]
+        for row, prefix in enumerate("knfv"):
+            exact = derivatives.get(f"{prefix}_{variable}", 0.0)
+            assert np.max(np.abs(fd[row] - exact) / (1 + np.abs(exact))) <= 1e-7, (prefix, variable)
+
+
+def test_bordered_solve_with_extra_border_equals_the_dense_solve():
+    """bordered_solve with an extra unknown and equation (a Border, as pseudo-arclength continuation
+    adds: dR/dmu as the column, a random row) equals numpy's dense solve of the enlarged system to
+    1e-10 relative; without the border it is the Newton step of the dense Jacobian."""
+    from femcapsule.fe.bordered import Border
+
+    disc = fe.discretization(2, 6)
+    system = fe.System(RED_CELL, disc, "free", RED_CELL.mu)
+    state = fe.state_from_equilibrium(cmc.solve(FLUID)[0], disc, RED_CELL)
+    ev = system.evaluate(state)
+    jac = system.full_jacobian(ev)
+    rhs = np.concatenate([ev["field"], ev["scalar"]])
+    du, ds = fe.bordered_solve(ev)
+    assert np.allclose(np.concatenate([du, ds]), np.linalg.solve(jac, rhs), rtol=1e-10, atol=1e-12)
+
+    field_col, scalar_col = system.parameter_derivative(ev, "mu")
+    rng = np.random.default_rng(2)
+    row = rng.normal(size=system.size + 1)
+    border = Border(field_columns=field_col[:, None], scalar_columns=scalar_col[:, None],
+                    field_rows=row[None, :system.field_size], scalar_rows=row[None, system.field_size:-1],
+                    corner=row[None, -1:])
+    big = np.block([[jac, np.concatenate([field_col, scalar_col])[:, None]], [row[None, :]]])
+    big_rhs = np.concatenate([rhs, [0.3]])
+    du, ds = fe.bordered_solve(ev, ev["field"], np.concatenate([ev["scalar"], [0.3]]), border=border)
+    want = np.linalg.solve(big, big_rhs)
+    assert np.max(np.abs(np.concatenate([du, ds]) - want)) <= 1e-10 * np.max(np.abs(want))
+
+
+def test_volume_derivative_matches_finite_differences():
+    """d(residual)/d(volume target): exactly -1 on the volume row, nothing else."""
+    disc = fe.discretization(2, 4)
+    system = fe.System(RED_CELL, disc, "free", RED_CELL.mu)
+    state = fe.state_from_equilibrium(cmc.solve(FLUID)[0], disc, RED_CELL)
+    ev = system.evaluate(state)
+    field, scalar = system.parameter_derivative(ev, "volume")
+    system.volume_target += 0.25
+    shifted = system.evaluate(state)
+    assert np.array_equal(shifted["field"], ev["field"]) and not field.any()
+    assert np.allclose((shifted["scalar"] - ev["scalar"]) / 0.25, scalar, rtol=0, atol=1e-12)
+    assert scalar[-1] == -1.0
+    with pytest.raises(ValueError, match="parameter must be one of"):
+        system.parameter_derivative(ev, "suction")

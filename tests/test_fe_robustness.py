@@ -7,12 +7,12 @@ solver (femcapsule.shooting, tol 1e-11: ~1e-10) at mu > 0.
 """
 
 import dataclasses
-import re
 
 import numpy as np
 import pytest
 
 from femcapsule import cmc, fe, shooting, studies
+from femcapsule.fe import continuation, estimate
 from femcapsule.errors import InfeasibleGeometry
 from femcapsule.scene import Scene
 
@@ -116,20 +116,20 @@ def test_fused_estimate_equals_a_separate_half_mesh_solve(elements, accuracy):
     system = fe.System(DEFAULT, fe.discretization(2, elements), "free", DEFAULT.mu, free_map=e.info["free_map"])
     state = fe.state_from_equilibrium(e, system.disc, DEFAULT)
     state, _, _ = fe.newton(system, state, tol=1e-12, max_iterations=10, history=[], stage="fine")
-    half, half_state, _ = fe._resolve(system, state, fe.discretization(2, elements // 2), tol=1e-12, history=[],
-                                      label="half")
-    estimates = fe.richardson_estimate(fe._solution_quantities(system, state), fe._solution_quantities(half, half_state),
-                                       2.0, 2)
+    half, half_state, _ = estimate.resolve(system, state, fe.discretization(2, elements // 2), tol=1e-12, history=[],
+                                           label="half")
+    estimates = fe.richardson_estimate(estimate.solution_quantities(system, state),
+                                       estimate.solution_quantities(half, half_state), 2.0, 2)
     allowed = 1e-9 if accuracy is None else accuracy / 15
     for name, value in estimates.items():
         assert abs(e.info["error_estimates"][name] - value) <= allowed, (name, value, e.info["error_estimates"][name])
     # the guard on the P2/8 mesh leads to the same fine solution
-    fused_max = fe.FUSED_MAX_ELEMENTS
+    fused_max = continuation.FUSED_MAX_ELEMENTS
     try:
-        fe.FUSED_MAX_ELEMENTS = 0
+        continuation.FUSED_MAX_ELEMENTS = 0
         plain = fe.solve(DEFAULT, elements=elements, accuracy=accuracy)[0]
     finally:
-        fe.FUSED_MAX_ELEMENTS = fused_max
+        continuation.FUSED_MAX_ELEMENTS = fused_max
     assert any(s.startswith("coarse P2/8,") for s in {h["stage"] for h in plain.info["history"]}) or elements == 16
     for name in ("internal_pressure_ratio", "length", "contact_angle", "rim_tension"):
         assert getattr(plain, name) == pytest.approx(getattr(e, name), rel=1e-10), name

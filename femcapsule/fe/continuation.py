@@ -1,0 +1,271 @@
+"""Following a solution along a path in mu (and in P_c): the family continued from the fluid
+solution.
+
+The reported equilibrium is the family continued in mu from the fluid solution (docs/model.md):
+a Newton jump from the fluid shape straight to the target mu can land on another family
+(contact diameter ~ 2 Rp at mu = 0.48: P_c 1.51 instead of the continued 0.78). So the start is
+first continued in mu on a coarse mesh (:func:`coarse_continuation`: Euler-Newton, exact tangent
+predictor, steps accepted only when the corrector converges in a few undamped iterations); its
+interpolated end starts Newton on the requested mesh, and the result is accepted if it agrees
+with the coarse end (:func:`same_family`); else -- or when the coarse path fails -- the path is
+followed on the requested mesh (:func:`follow`: adaptive steps, secant predictor).
+
+Where a path ends for a physical reason (the seal lost, the tension in the pipette vanishing:
+:func:`femcapsule.families.classify_end`) the end is raised as InfeasibleGeometry, not
+NotConverged.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .. import families
+from ..errors import NotConverged
+from ..geometry import Problem
+from .bordered import bordered_solve
+from .discretization import Discretization, discretization
+from .newton import newton
+from .starts import transfer
+from .system import State, System
+
+# step halvings of Newton's line search within a continuation step: a predictor that needs more
+# damping is too far from the path, and a shorter continuation step (a better predictor) is
+# cheaper than searching along a poor direction (failed steps cost ~50 evaluations with 8)
+CONTINUATION_BACKTRACKING = 2
+# the coarse mesh of the family-following continuation (P2, elements per region), its largest
+# step in mu (absolute) and its Newton tolerance (the coarse state only has to start the fine
+# Newton in the right basin: its own discretisation error is ~1e-4)
+COARSE_ELEMENTS = 8
+COARSE_MAX_DMU = 0.5  # a step needing more than COARSE_CORRECTOR_ITERATIONS is halved
+# a short path (at most this many steps of COARSE_MAX_DMU) on a P2 mesh of up to 2 FUSED_MAX_ELEMENTS
+# elements is followed on half that mesh instead: its end is then also the error estimate's
+# comparison solution (one solve less than P2/8 path + half-mesh re-solve)
+FUSED_MAX_STEPS = 2
+FUSED_MAX_ELEMENTS = 32
+COARSE_TOL = 1e-4
+COARSE_CORRECTOR_ITERATIONS = 4
+# relative agreement of a fine solution with the coarse continuation's end (the coarse P2/8 error
+# is ~1e-4 on the red cell; distinct families differ by O(0.1 - 1))
+FAMILY_RTOL = 1e-2
+
+
+def follow(system: System, state: State, set_parameter, *, tol, max_iterations, history, describe,
+           first_step=0.25, min_step=1.0 / 256, max_step=1.0):
+    """Follow the solution along a path t in [0, 1] (state valid at t = 0) with adaptive steps.
+
+    ``set_parameter(system, t)`` puts the path point into the system, ``describe(t)`` names it in
+    the history. Each step starts Newton from a secant predictor (linear extrapolation of the last
+    two converged points); a failed step is halved, a converged one lets the next step double (up
+    to ``max_step``). The path is a path in mu (the system's ``mu`` at t); where it ends for a
+    physical reason (:func:`femcapsule.families.classify_end`: the seal lost, the tension in the
+    pipette vanishing) that end is raised as InfeasibleGeometry; NotConverged when the step falls
+    below ``min_step`` for no physical reason.
+    """
+    t, dt = 0.0, first_step
+    prev = None  # (t, u, sc) of the previous converged point
+    set_parameter(system, 1.0)
+    target = system.mu
+    set_parameter(system, 0.0)
+    points = [path_point(system, state)]     # (mu, P_c or None, Lcyl) of the path so far
+    parameter = families.shear_modulus(system.problem)
+    rp = system.problem.pipette_radius_um
+    ev = None
+    while t < 1.0:
+        t_next = min(1.0, t + dt)
+        set_parameter(system, t_next)
+        guess = state
+        if prev is not None:
+            u1, s1 = system.pack(state)
+            factor = (t_next - t) / (t - prev[0])
+            guess = system.unpack(u1 + factor * (u1 - prev[1]), s1 + factor * (s1 - prev[2]), state)
+            if system.pc_fixed is None and guess.pc < state.pc and 1.0 + guess.pc < 0.5 * (1.0 + state.pc):
+                # a secant towards P_c <= -1 (tension in the pipette < 0, where Newton cannot
+                # converge): shorten the predictor to halve 1 + P_c at most
+                factor *= 0.5 * (1.0 + state.pc) / (state.pc - guess.pc)
+                guess = system.unpack(u1 + factor * (u1 - prev[1]), s1 + factor * (s1 - prev[2]), state)
+        try:
+            new_state, ev, _ = newton(system, guess, tol=tol, max_iterations=max_iterations, history=history,
+                                      stage=describe(t_next), backtracking=CONTINUATION_BACKTRACKING)
+        except NotConverged as exc:
+            dt *= 0.5
+            if dt < min_step:
+                end = families.classify_end(points, target, parameter, stalled_at=system.mu, rp_um=rp)
+                if end is not None:
+                    raise end.error() from None
+                raise NotConverged(
+                    f"FE continuation stalled at {describe(t)} (P_c = {state.pc:.6g}; next step to "
+                    f"{describe(t_next)} failed: {exc})", history=exc.history) from None
+            continue
+        prev = (t, *system.pack(state))
+        state, t = new_state, t_next
+        points.append(path_point(system, state))
+        # the family ends where the cylinder length crosses zero (a solution exists only with
+        # Lcyl >= 0: following it through unsealed shapes costs most of an infeasible solve and
+        # reports nothing physical) or where P_c reaches -1
+        end = families.classify_end(points[-2:], target, parameter, rp_um=rp) \
+            if points[-1][2] < 0.0 or (points[-1][1] is not None and points[-1][1] <= -1.0) else None
+        if end is not None:
+            raise end.error()
+        dt = min(2.0 * dt, max_step)
+    return state, ev
+
+
+def path_point(system: System, state: State) -> tuple:
+    """(mu, P_c, Lcyl) of a state on a continuation path; P_c is None where it is prescribed
+    (the pressure-less paths), so that no rule of the tension in the pipette applies."""
+    return (system.mu, state.pc if system.pc_fixed is None else None, state.cylinder_length)
+
+
+def reach_mu(system: System, start: State, start_mu: float, target_mu: float, *, tol, max_iterations,
+             stage_iterations, history, direct):
+    """Volume-constrained (or fixed-P_c, as the system is set) solution at target_mu from start.
+
+    The reported equilibrium is the one *continued* from ``start`` (docs/model.md: the family from the
+    fluid solution). A Newton jump straight to target_mu from start can land on another family
+    (e.g. contact diameter ~ 2 Rp at mu = 0.48: P_c = 1.51 instead of the continued 0.78), so with
+    ``direct`` the path is followed cheaply on a coarse mesh (:func:`coarse_continuation`) and its
+    end state, interpolated, starts the Newton solve on ``system``'s mesh; the result is accepted if
+    it agrees with the coarse end within the coarse mesh's error (:func:`same_family`). Otherwise
+    (or when the coarse path fails) the path is followed on ``system``'s mesh itself.
+
+    Returns (state, ev, half) with ``half`` = (system, state, residual) of the coarse path's end
+    when that mesh has half of ``system``'s elements (same order: :func:`coarse_mesh`), else None.
+    It is the comparison solution of the error estimate
+    (:func:`femcapsule.fe.estimate.estimate_and_refine`), which then costs no solve of its own.
+    """
+    pc_fixed = system.pc_fixed
+    system.mu = target_mu
+    if target_mu == start_mu:
+        try:
+            return newton(system, start, tol=tol, max_iterations=max_iterations, history=history,
+                          stage=f"mu={target_mu:.6g}")[:2] + (None,)
+        except NotConverged:
+            pass
+    elif direct and system.disc.elements > COARSE_ELEMENTS:
+        coarse = coarse_continuation(system, start, start_mu, target_mu, tol=tol,
+                                     stage_iterations=stage_iterations, history=history)
+        system.mu, system.pc_fixed = target_mu, pc_fixed
+        if coarse is not None:
+            coarse_system, coarse_state, coarse_res = coarse
+            guess = transfer(coarse_system, coarse_state, system)
+            try:
+                state, ev, _ = newton(system, guess, tol=tol, max_iterations=max_iterations, history=history,
+                                      stage=f"mu={target_mu:.6g}")
+                if same_family(state, coarse_state, system.problem):
+                    half = coarse if (coarse_system.disc.order == system.disc.order
+                                      and 2 * coarse_system.disc.elements == system.disc.elements) else None
+                    return state, ev, half
+                history[-1]["note"] = "left the coarse continuation's family: continuing on this mesh"
+            except NotConverged:
+                pass
+    system.mu = start_mu
+    state, _, _ = newton(system, start, tol=tol, max_iterations=max_iterations, history=history,
+                         stage=f"mu={start_mu:.6g}")
+
+    def set_mu(sys_, t):
+        sys_.mu, sys_.pc_fixed = start_mu + t * (target_mu - start_mu), pc_fixed
+
+    # steps in mu no coarser than 1/256 of the path nor than 0.02 absolute: on long paths (strong
+    # shear, mu = 40 and more) the family can end (P_c -> -1 near mu ~ 3 on the red cell) and
+    # is followed to its end with fine steps
+    min_step = min(1.0 / 256, 0.02 / max(abs(target_mu - start_mu), 1e-300))
+    return follow(system, state, set_mu, tol=tol, max_iterations=stage_iterations, history=history,
+                  describe=lambda t: f"mu={start_mu + t * (target_mu - start_mu):.6g}",
+                  min_step=min_step) + (None,)
+
+
+def coarse_continuation(system: System, start: State, start_mu: float, target_mu: float, *, tol,
+                        stage_iterations, history):
+    """Continue ``start`` (valid at start_mu) to target_mu on the P2 mesh of COARSE_ELEMENTS
+    elements (same maps, P_c mode and volume target as ``system``): Euler-Newton, i.e. steps
+    <= COARSE_MAX_DMU in mu from the tangent predictor u + dmu du/dmu (J du/dmu = -dR/dmu, exact:
+    the residual is affine in mu), each corrected by Newton to COARSE_TOL.
+
+    Step control keeps the path on its family: a step is accepted only if its corrector converges
+    in at most COARSE_CORRECTOR_ITERATIONS full (undamped) Newton steps -- a predictor that is off
+    the path, the way a jump reaches another family, needs more or needs damping (observed: 6-9
+    iterations to the wrong family near Dc = 2 Rp, 1-2 on the path). A rejected step is halved
+    (down to 1/64 of the first), an easy one (<= 1 iteration) lets the next one double.
+
+    The mesh is :func:`coarse_mesh`'s: P2/COARSE_ELEMENTS, or half of ``system``'s mesh on short
+    paths (the end then doubles as the error estimate's comparison solution).
+
+    Returns (coarse_system, coarse_state, residual) or None when the coarse path fails (on so coarse
+    a mesh a failure is no verdict: the caller continues on its own mesh). Costs ~1-3 ms on smooth paths."""
+    span = target_mu - start_mu
+    steps_needed = max(1, math.ceil(abs(span) / COARSE_MAX_DMU))
+    order, elements = coarse_mesh(system.disc, steps_needed)
+    coarse = system.like(discretization(order, elements))
+    loose = max(tol, COARSE_TOL)
+    max_step = span / steps_needed
+    step = max_step
+    min_step = abs(max_step) / 64.0
+    label = f"coarse P{order}/{elements}"
+    try:
+        coarse.mu = start_mu
+        # the start is not corrected on its own: its Newton correction and the tangent share one
+        # factorisation, and the step's Newton corrects both
+        state = coarse.unpack(*coarse.pack(transfer(system, start, coarse)), start)
+        ev = coarse.evaluate(state)
+        corrected = False
+        mu = start_mu
+        while mu != target_mu:
+            dmu = step if abs(step) < abs(target_mu - mu) else target_mu - mu
+            u, sc = coarse.pack(state)
+            zeros = np.zeros(ev["scalar"].size)
+            if corrected:
+                du, ds = bordered_solve(ev, coarse.mu_derivative(ev), zeros)
+            else:   # Newton correction and tangent from one factorisation
+                du2, ds2 = bordered_solve(ev, np.column_stack([ev["field"], coarse.mu_derivative(ev)]),
+                                          np.column_stack([ev["scalar"], zeros]))
+                u, sc = u - du2[:, 0], sc - ds2[:, 0]
+                du, ds = du2[:, 1], ds2[:, 1]
+            coarse.mu = mu + dmu
+            stage = f"{label}, mu={mu + dmu:.6g}"
+            begin = len(history)
+            try:
+                new_state, new_ev, _ = newton(coarse, coarse.unpack(u - dmu * du, sc - dmu * ds, state), tol=loose,
+                                              max_iterations=COARSE_CORRECTOR_ITERATIONS, history=history, stage=stage,
+                                              backtracking=0)
+                steps = [h["damping"] for h in history[begin:] if h["damping"] > 0]
+                if any(d != 1.0 for d in steps):
+                    raise NotConverged(f"damped corrector at {stage}")
+            except NotConverged:
+                step *= 0.5
+                if abs(step) < min_step:
+                    return None
+                coarse.mu = mu
+                continue
+            state, ev = new_state, new_ev
+            mu += dmu
+            corrected = True
+            if coarse.pc_fixed is None and state.pc <= -1.0:
+                return None
+            if len(steps) <= 1:
+                step = max_step if abs(2.0 * step) >= abs(max_step) else 2.0 * step
+        res = history[-1]["residual"]     # the last corrector's final residual
+    except (NotConverged, RuntimeError, np.linalg.LinAlgError, ValueError):
+        return None
+    return coarse, state, res
+
+
+def coarse_mesh(disc: Discretization, steps: int) -> tuple:
+    """(order, elements) of the coarse continuation for the fine mesh ``disc`` and a path of
+    ``steps`` steps: half of ``disc`` (same order) when the path is short and that mesh small, else
+    P2/COARSE_ELEMENTS."""
+    half = disc.elements // 2
+    if (steps <= FUSED_MAX_STEPS and disc.order == 2 and disc.elements % 2 == 0
+            and COARSE_ELEMENTS <= half <= FUSED_MAX_ELEMENTS):
+        return disc.order, half
+    return 2, COARSE_ELEMENTS
+
+
+def same_family(state: State, coarse_state: State, problem: Problem) -> bool:
+    """Does the fine solution ``state`` continue the coarse one (P_c, a_cap, a_t within FAMILY_RTOL)?"""
+    scale = max(float(problem.area), 1.0)
+    return (abs(state.pc - coarse_state.pc) <= FAMILY_RTOL * (1.0 + abs(coarse_state.pc))
+            and abs(state.a_t - coarse_state.a_t) <= FAMILY_RTOL * scale
+            and abs(state.a_cap - coarse_state.a_cap) <= FAMILY_RTOL * scale)
+

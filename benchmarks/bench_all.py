@@ -12,14 +12,19 @@ a  fluid solve of the default scene, all equilibria (femcapsule.cmc) vs direct O
    (solve_ivp + brentq, ``fluid_shooting_baseline.py``); target < 20 ms.
 b  ``import femcapsule`` in a fresh interpreter (< 0.3 s) and the heavy modules it must not
    import; ``femcapsule solve scene.toml --json`` of a fluid scene as a process (< 1.5 s); the
-   default (FE) scene as a process, compiled assembly vs ``FEMCAPSULE_NUMBA=0``.
+   default (FE) scene as a process, as it runs (the numba policy: numpy for a one-off solve)
+   vs ``FEMCAPSULE_NUMBA=1`` (compiled loops, numba loaded).
 c  FE single solve with shear (default red cell, mu_dim = 6e-3 mN/m) at <= 1e-6 relative error
    vs scipy.integrate.solve_bvp (femcapsule.bvp) and the shooting solver at the same accuracy
-   (target >= 5x faster than solve_bvp; goal < 50 ms).
-d  FE cost against element count (assembly + solve), log-log plot with the fitted exponent.
+   (target >= 5x faster than solve_bvp; goal < 50 ms), with the compiled and with the numpy loops.
+d  FE cost against element count (assembly + solve, compiled loops), log-log plot with the fitted
+   exponent.
 e  40-step detachment sequence with continuation (< 2 s), fit of A and V to 10 steps with the
    fluid model (< 5 s) -- when femcapsule.analysis exists.
 f  sweep throughput: 96 fluid points serially and on 2 local processes; 400 FE points (CLI) on 1 and 2.
+g  the numba policy (femcapsule.fe.numba_policy) end to end: whole CLI processes, interleaved, of a
+   one-off FE solve, a 40-step FE sequence and a 400-point FE sweep, each as it runs ("auto")
+   against ``FEMCAPSULE_NUMBA=1`` (compiled from the start) and ``=0`` (numpy only).
 """
 
 from __future__ import annotations
@@ -214,6 +219,31 @@ def _process_time(cmd, repeats, env=None):
     return Timing(times), proc
 
 
+def interleaved_process_times(commands, repeats):
+    """Median wall times (Timing) of whole processes ``[(cmd, env or None), ...]``, run interleaved
+    (each round starts at the next command: a load change on the machine hits all of them)."""
+    samples = [[] for _ in commands]
+    for k in range(repeats):
+        for i in ((k + j) % len(commands) for j in range(len(commands))):
+            cmd, env = commands[i]
+            t = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            samples[i].append(time.perf_counter() - t)
+            if proc.returncode != 0:
+                raise RuntimeError(f"{cmd} failed: {proc.stderr.strip()}")
+    return [Timing(s) for s in samples]
+
+
+def default_scene_path() -> Path:
+    """The embedded default scene (the red cell with shear: solved by FE)."""
+    return Path(importlib.util.find_spec("femcapsule").origin).with_name("data") / "default.toml"
+
+
+def cli_command() -> list:
+    exe = Path(sys.executable).with_name("femcapsule")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "femcapsule"]
+
+
 def bench_startup(table: Table, repeats: int):
     n = max(repeats, 5)
     probes = [json.loads(subprocess.run([sys.executable, "-c", IMPORT_PROBE], capture_output=True, text=True,
@@ -226,8 +256,7 @@ def bench_startup(table: Table, repeats: int):
     t_proc, _ = _process_time([sys.executable, "-c", "import femcapsule"], n)
     table.add("b", "python -c 'import femcapsule' as a process", t_proc, None,
               note=f"a bare interpreter (python -c pass) takes {_fmt_stat(t_bare)}")
-    exe = Path(sys.executable).with_name("femcapsule")
-    cli = [str(exe)] if exe.exists() else [sys.executable, "-m", "femcapsule"]
+    cli = cli_command()
     with tempfile.TemporaryDirectory() as tmp:
         scene = Path(tmp) / "fluid.toml"
         scene.write_text(FLUID_SCENE)
@@ -243,14 +272,17 @@ def bench_startup(table: Table, repeats: int):
               note=f"{n_sol} equilibrium; {' '.join(Path(c).name for c in cli[:1])}")
     table.add("b", "same scene written in canonical numbers (no unit strings, no pint)", t_plain, "< 1.5 s",
               t_cli, "ratio = saving from skipping pint")
-    # the default scene (shear, FE) as a process: with the compiled assembly (numba import and its
-    # on-disk cache, warmed by the first run) against the numpy assembly (FEMCAPSULE_NUMBA=0)
-    default = str(Path(importlib.util.find_spec("femcapsule").origin).with_name("data") / "default.toml")
-    _process_time(cli + ["solve", default, "--json"], 1)   # compiles once if the cache is cold
-    t_fe, _ = _process_time(cli + ["solve", default, "--json"], n)
-    t_fe_numpy, _ = _process_time(cli + ["solve", default, "--json"], n, env={**os.environ, "FEMCAPSULE_NUMBA": "0"})
+    # the default scene (shear, FE) as a process: as it runs (a one-off solve: numpy loops, numba
+    # not imported) against the compiled loops from the start (numba import and its on-disk cache,
+    # warmed by a first run)
+    default = str(default_scene_path())
+    compiled_env = {**os.environ, "FEMCAPSULE_NUMBA": "1"}
+    _process_time(cli + ["solve", default, "--json"], 1, env=compiled_env)   # compiles once if the cache is cold
+    t_fe, t_fe_compiled = interleaved_process_times(
+        [(cli + ["solve", default, "--json"], None), (cli + ["solve", default, "--json"], compiled_env)], n)
     table.add("b", "femcapsule solve default.toml --json (FE with shear, process, end to end)", t_fe, None,
-              t_fe_numpy, "baseline: the same with FEMCAPSULE_NUMBA=0 (numpy assembly, no numba import)")
+              t_fe_compiled, "baseline: the same with FEMCAPSULE_NUMBA=1 (compiled loops: numba imported and its "
+              "cached loops loaded)")
 
 
 # ---- (c) FE vs solve_bvp at equal accuracy ----------------------------------------------------
@@ -272,6 +304,7 @@ def _cheapest(run, settings, reference):
 
 def bench_fe_accuracy(table: Table, repeats: int):
     from femcapsule import fe
+    from femcapsule.fe import numba_policy
 
     problem = red_cell_scene().problem()
     reference = fe.solve(problem, order=2, elements=2048)[0]
@@ -287,20 +320,20 @@ def bench_fe_accuracy(table: Table, repeats: int):
     if n_fe is None:
         table.add("c", "FE P2 at <= 1e-6", None, "< 50 ms", note=f"no element count reached 1e-6 ({err_fe})")
         return
-    contenders = [("FE P2", lambda: fe.solve(problem, order=2, elements=n_fe), f"{n_fe} elements, error {err_fe:.1e}")]
-    if fe.ASSEMBLY == "compiled":
-        # the same solve with the vectorised numpy assembly (the fallback without numba)
-        def numpy_assembly():
-            fe.ASSEMBLY = "numpy"
-            try:
-                return fe.solve(problem, order=2, elements=n_fe)
-            finally:
-                fe.ASSEMBLY = "compiled"
-        contenders.append(("FE P2, numpy assembly (no numba)", numpy_assembly, f"{n_fe} elements"))
+    def fe_solve(loops, order, elements):
+        with numba_policy.using(loops):
+            return fe.solve(problem, order=order, elements=elements)
+
+    compiled = numba_policy.compiled_available()
+    loops = "compiled" if compiled else "numpy"
+    contenders = [(f"FE P2 ({loops} loops)", lambda: fe_solve(loops, 2, n_fe), f"{n_fe} elements, error {err_fe:.1e}")]
+    if compiled:
+        # the same solve with the vectorised numpy loops (a one-off solve's, and the fallback without numba)
+        contenders.append(("FE P2, numpy assembly", lambda: fe_solve("numpy", 2, n_fe), f"{n_fe} elements"))
     n_p1, _, err_p1 = _cheapest(lambda n: fe.solve(problem, order=1, elements=n, accuracy=None)[0],
                                 (64, 128, 256, 384, 512, 768, 1024, 1536, 2048), reference)
     if n_p1:
-        contenders.append(("FE P1", lambda: fe.solve(problem, order=1, elements=n_p1),
+        contenders.append((f"FE P1 ({loops} loops)", lambda: fe_solve(loops, 1, n_p1),
                            f"{n_p1} elements, error {err_p1:.1e}"))
     # cheapest first: the baseline gets its loosest tolerance that reaches the accuracy
     tolerances = (1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 1e-8, 1e-9, 1e-10)
@@ -324,7 +357,7 @@ def bench_fe_accuracy(table: Table, repeats: int):
                   note=note + f"; {note_ref}")
     for (name, _, note), t in zip(baselines, times[len(contenders):]):
         table.add("c", f"FE P2 vs {name} at the same accuracy", t_fe, ">= 5x", t, note)
-        if fe.ASSEMBLY == "compiled":
+        if compiled:
             table.add("c", f"FE P2, numpy assembly vs {name}", times[1], ">= 5x", t, note)
 
 
@@ -333,15 +366,17 @@ def bench_fe_cost(table: Table, repeats: int, plot: Path):
     import numpy as np
 
     from femcapsule import fe
+    from femcapsule.fe import numba_policy
 
     problem = red_cell_scene().problem()
     counts = (16, 32, 64, 128, 256, 512, 1024, 2048, 4096)
     series = {}
-    for order in (1, 2):
-        fns = [lambda n=n: fe.solve(problem, order=order, elements=n, accuracy=None) for n in counts]
-        series[order] = median_times(fns, repeats=max(3, repeats // 2))
-    dofs = {order: [fe.solve(problem, order=order, elements=n, accuracy=None)[0].info.get("dofs") for n in counts]
-            for order in (1, 2)}
+    with numba_policy.using("compiled"):     # the loops of long runs (numpy without numba)
+        for order in (1, 2):
+            fns = [lambda n=n: fe.solve(problem, order=order, elements=n, accuracy=None) for n in counts]
+            series[order] = median_times(fns, repeats=max(3, repeats // 2))
+        dofs = {order: [fe.solve(problem, order=order, elements=n, accuracy=None)[0].info.get("dofs")
+                        for n in counts] for order in (1, 2)}
     for order in (1, 2):
         t = np.array(series[order])
         slope = np.polyfit(np.log(counts[-4:]), np.log(t[-4:]), 1)[0]
@@ -432,8 +467,7 @@ def bench_sweep(table: Table, repeats: int):
               note=f"{n / t_pool:.0f} points/s incl. process start-up (~1 s: spawn + scipy import)")
     # a heavier sweep: the red cell with shear (FE), 20 x 20 (V, Dc), a quarter of it infeasible
     # (those points follow the family until the seal is lost: most of the cost)
-    exe = Path(sys.executable).with_name("femcapsule")
-    cli = [str(exe)] if exe.exists() else [sys.executable, "-m", "femcapsule"]
+    cli = cli_command()
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "sweep_fe.toml"
         path.write_text(FLUID_SCENE.replace('"0 mN/m"', '"6e-3 mN/m"') + '[sweep]\noutput = "out.csv"\n'
@@ -452,11 +486,43 @@ def bench_sweep(table: Table, repeats: int):
               runs[1], note="workers run single-threaded BLAS")
 
 
+# ---- (g) the numba policy, end to end -----------------------------------------------------------
+def bench_numba_policy(table: Table, repeats: int):
+    """Whole CLI processes as the user runs them, interleaved: the policy ("auto": numpy until the
+    process's numpy work would have paid for loading numba) against FEMCAPSULE_NUMBA=1 and =0."""
+    from femcapsule.fe import numba_policy
+
+    if not numba_policy.compiled_available():
+        table.add("g", "numba policy", None, note="numba not installed (or FEMCAPSULE_NUMBA=0): nothing to compare")
+        return
+    cli = cli_command()
+    base = {k: v for k, v in os.environ.items() if k != "FEMCAPSULE_NUMBA"}
+    modes = (("auto", base), ("FEMCAPSULE_NUMBA=1", {**base, "FEMCAPSULE_NUMBA": "1"}),
+             ("FEMCAPSULE_NUMBA=0", {**base, "FEMCAPSULE_NUMBA": "0"}))
+    default = str(default_scene_path())
+    with tempfile.TemporaryDirectory() as tmp:
+        sweep = Path(tmp) / "sweep_fe.toml"
+        sweep.write_text(FLUID_SCENE.replace('"0 mN/m"', '"6e-3 mN/m"') + '[sweep]\noutput = "out.csv"\n'
+                         'grid = {volume = {start = 122, stop = 134, num = 20}, '
+                         '"contact.diameter" = {start = 2.0, stop = 3.5, num = 20}}\n')
+        commands = (("femcapsule solve default.toml --json (1 FE solve)", ["solve", default, "--json"], max(repeats, 5)),
+                    ("femcapsule sequence default.toml, 40 contact diameters (40 FE solves)",
+                     ["sequence", default, "--contact-diameters", "3.0:1.5:40", "--json"], max(3, repeats // 2)),
+                    ("femcapsule sweep, 400 FE points, 1 process",
+                     ["sweep", str(sweep), "--workers", "1", "--restart", "--no-progress"], max(2, repeats // 5)))
+        _process_time(cli + commands[0][1], 1, env=modes[1][1])      # numba's cache warm
+        for what, args, n in commands:
+            times = interleaved_process_times([(cli + args, env) for _, env in modes], n)
+            for (mode, _), t in zip(modes[1:], times[1:]):
+                table.add("g", f"{what}: as it runs (auto) vs {mode}", times[0], None, t,
+                          note="ratio > 1: the policy is faster")
+
+
 # ---- main -----------------------------------------------------------------------------------
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=15)
-    parser.add_argument("--only", default="a,b,c,d,e,f", help="comma-separated sections")
+    parser.add_argument("--only", default="a,b,c,d,e,f,g", help="comma-separated sections")
     parser.add_argument("--results", default=str(HERE / "results.md"))
     args = parser.parse_args(argv)
     sections = set(args.only.split(","))
@@ -467,7 +533,8 @@ def main(argv=None):
             ("c", lambda: bench_fe_accuracy(table, args.repeats)),
             ("d", lambda: bench_fe_cost(table, args.repeats, HERE / "fe_cost.png")),
             ("e", lambda: bench_analysis(table, args.repeats)),
-            ("f", lambda: bench_sweep(table, args.repeats)))
+            ("f", lambda: bench_sweep(table, args.repeats)),
+            ("g", lambda: bench_numba_policy(table, args.repeats)))
     for key, run in runs:
         if key not in sections:
             continue
@@ -478,7 +545,7 @@ def main(argv=None):
             table.add(key, "section failed", None, note=f"{type(exc).__name__}: {exc}")
     text = (f"# femcapsule benchmarks\n\n"
             f"Run {started:%Y-%m-%d %H:%M %Z} by `python benchmarks/bench_all.py --repeats {args.repeats}"
-            f"{'' if sections == set('abcdef') else ' --only ' + args.only}`.\n\n"
+            f"{'' if sections == set('abcdefg') else ' --only ' + args.only}`.\n\n"
             f"Machine: {machine()}.\n\n"
             f"Medians over repeats, femcapsule and its baseline measured interleaved; ratio = baseline time / "
             f"femcapsule time (> 1: femcapsule faster).\n\n" + table.markdown() + "\n")

@@ -1,11 +1,13 @@
 """Profiles (pyinstrument) of the fluid solve and of the CLI start-up: ``python benchmarks/profile_hotspots.py``.
 
-Writes text reports to ``benchmarks/profiles/`` (``fluid_solve.txt``, ``fe_solve.txt``, ``cli_startup.txt``,
-``importtime.txt``) and prints the top of each. Not a test.
+Writes text reports to ``benchmarks/profiles/`` (``fluid_solve.txt``, ``fe_solve.txt``, ``fe_solve_numpy.txt``,
+``cli_startup.txt``, ``importtime.txt``) and prints the top of each. Not a test.
 
 * fluid solve: ``femcapsule.solve`` of the default scene with mu = 0, repeated 200 times in one process (warm:
   scipy already imported), so the report shows where a solve spends its time;
-* FE solve: ``fe.solve`` of the red cell with shear at P2, 32 elements, 50 times (warm);
+* FE solve: ``fe.solve`` of the red cell with shear at P2, 32 elements, 50 times (warm), with the compiled
+  element loops (what long runs use) and with the numpy loops (what a one-off solve uses:
+  femcapsule.fe.numba_policy);
 * CLI start-up: ``femcapsule solve fluid.toml --json`` profiled in a fresh interpreter
   (``python -m pyinstrument -m femcapsule solve ...``): imports, scene parsing, solve, JSON;
 * ``python -X importtime`` of the same command, the cumulative import cost per top-level module.
@@ -43,20 +45,23 @@ def profile_fluid_solve(path: Path):
     return text
 
 
-def profile_fe_solve(path: Path):
-    """FE P2 at 32 elements (the <= 1e-6 setting of bench_all section c), red cell with shear."""
+def profile_fe_solve(path: Path, loops: str = "compiled"):
+    """FE P2 at 32 elements (the <= 1e-6 setting of bench_all section c), red cell with shear, with
+    the element loops ``loops`` ("compiled" or "numpy")."""
     from bench_all import red_cell_scene
     from pyinstrument import Profiler
 
     from femcapsule import fe
+    from femcapsule.fe import numba_policy
 
     problem = red_cell_scene().problem()
-    fe.solve(problem, order=2, elements=32)
-    profiler = Profiler(interval=0.0002)
-    profiler.start()
-    for _ in range(50):
+    with numba_policy.using(loops):
         fe.solve(problem, order=2, elements=32)
-    profiler.stop()
+        profiler = Profiler(interval=0.0002)
+        profiler.start()
+        for _ in range(50):
+            fe.solve(problem, order=2, elements=32)
+        profiler.stop()
     text = profiler.output_text(unicode=False, color=False, show_all=False)
     path.write_text(text)
     return text
@@ -96,6 +101,7 @@ def main():
         reports = {
             "fluid_solve.txt": profile_fluid_solve(OUT / "fluid_solve.txt"),
             "fe_solve.txt": profile_fe_solve(OUT / "fe_solve.txt"),
+            "fe_solve_numpy.txt": profile_fe_solve(OUT / "fe_solve_numpy.txt", loops="numpy"),
             "cli_startup.txt": profile_cli(OUT / "cli_startup.txt", scene_file),
             "importtime.txt": import_times(OUT / "importtime.txt", scene_file),
         }

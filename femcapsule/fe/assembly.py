@@ -201,10 +201,11 @@ def _numpy_jacobian(q: dict) -> dict:
 
     # dF/d(r, theta, tau) at the vertices, scaled by 1/h, at each element's left/right end
     inv_h = 1.0 / disc.h
+    f_v = np.empty((n_reg, N_FIELDS, n_el + 1))
+    f_v[:, R], f_v[:, THETA], f_v[:, TAU] = fv_r, fv_th, fv_tau
     f_ends = np.empty((n_reg, 2, N_FIELDS, n_el))
-    for field, fv in ((R, fv_r), (THETA, fv_th), (TAU, fv_tau)):
-        np.multiply(fv[:, :n_el], inv_h, out=f_ends[:, 0, field])
-        np.multiply(fv[:, 1:], inv_h, out=f_ends[:, 1, field])
+    np.multiply(f_v[:, :, :n_el], inv_h, out=f_ends[:, 0])
+    np.multiply(f_v[:, :, 1:], inv_h, out=f_ends[:, 1])
 
     # the volume: d/d(nodal r, theta) (scattered onto the trial dofs) and d/d(a1 - a0)
     dv_coef = np.empty((n_reg, 2, n_el, nq))
@@ -226,9 +227,16 @@ def _volume_scatter(order: int, elements: int, n_reg: int) -> np.ndarray:
 
 
 # ---- compiled ------------------------------------------------------------------------------
-def _compiled_residual(q: dict) -> None:
+@functools.cache
+def _compiled():
+    """The module of the compiled loops (imported on first use: it imports numba)."""
     from . import compiled
 
+    return compiled
+
+
+def _compiled_residual(q: dict) -> None:
+    compiled = _compiled()
     disc, ker, fields = q["disc"], q["ker"], q["fields"]
     n_reg = fields.shape[0]
     q["r0sq"] = np.ascontiguousarray(q["r0sq"])
@@ -241,8 +249,7 @@ def _compiled_residual(q: dict) -> None:
 
 
 def _compiled_jacobian(q: dict) -> dict:
-    from . import compiled
-
+    compiled = _compiled()
     disc, ker, fields = q["disc"], q["ker"], q["fields"]
     n_reg, n_el = fields.shape[0], disc.elements
     blocks = np.empty((n_reg, len(JACOBIAN_BLOCKS), n_el, ker.pair_value_value.shape[1]))

@@ -52,6 +52,7 @@ A0, A1, P = 0, 1, 2
 # the assemblies store them ((K, tau) vanishes: the kinematics do not involve the tension)
 JACOBIAN_BLOCKS = ((K, R), (K, THETA), (N, R), (N, THETA), (N, TAU), (F, R), (F, THETA), (F, TAU))
 KR, KTHETA, NR, NTHETA, NTAU, FR, FTHETA, FTAU = range(len(JACOBIAN_BLOCKS))
+INV_TWO_PI = 1.0 / TWO_PI
 
 
 def axial_force(r, theta, tau, p):
@@ -65,7 +66,7 @@ def axial_force(r, theta, tau, p):
 def axial_force_derivatives(r, theta, tau, p):
     """(dF/dr, dF/dtheta, dF/dtau, dF/dp) of :func:`axial_force`."""
     s = np.sin(theta)
-    return tau * s - p * r, r * tau * np.cos(theta), r * s, -0.5 * r * r
+    return tau * s - p * r, r * tau * np.cos(theta), r * s, (-0.5 * r) * r
 
 
 def weak_form(r, theta, tau, r_xi, theta_xi, a_xi, r0sq, mu, p):
@@ -92,27 +93,30 @@ def weak_form_derivatives(r, theta, tau, r_xi, theta_xi, a_xi, r0sq, dr0sq_da, m
     volume not on tau. ``k_r_xi`` is the constant 1. ``n_mu`` uses that the law is linear in mu
     (D = mu D(x; mu = 1)): the residual is affine in mu.
     """
+    # (written to need few array operations: numpy runs each one over all quadrature points)
     c, s = np.cos(theta), np.sin(theta)
     inv_r = 1.0 / r
-    s_xi_a_xi = inv_r / TWO_PI                                  # d s_xi / d a_xi
-    s_xi = a_xi * s_xi_a_xi
-    s_xi_r = -s_xi * inv_r                                      # d s_xi / dr
-    x = r * r / r0sq                                            # lambda_phi^2
+    s_xi_a_xi = inv_r * INV_TWO_PI                              # d s_xi / d a_xi
+    s_xi = a_xi * s_xi_a_xi                                     # s_xi = a_xi / (2 pi r)
+    s_xi_over_r = s_xi * inv_r                                  # = -d s_xi / dr
+    inv_r0sq = 1.0 / r0sq
+    x = r * r * inv_r0sq                                        # lambda_phi^2
     shear_unit = shear_difference_x(x, 1.0)                     # D / mu
     tau_phi = tau - mu * shear_unit
     d_dx = shear_difference_dx(x, mu)
-    tau_phi_r = -d_dx * 2.0 * r / r0sq                          # dx/dr = 2 r / r0^2
-    tau_phi_a = d_dx * x * dr0sq_da / r0sq                      # dx/da = -x (r0^2)' / r0^2
+    tau_phi_r = (d_dx * r) * (-2.0 * inv_r0sq)                  # dx/dr = 2 r / r0^2
+    tau_phi_a = (d_dx * x) * (dr0sq_da * inv_r0sq)              # dx/da = -x (r0^2)' / r0^2
     s_r = s * inv_r
     hoop = tau_phi * s_r - p                                    # normal = tau theta_xi + s_xi hoop
     s_xi_s_r = s_xi * s_r
+    half_r = 0.5 * r
     f_r, f_theta, f_tau, f_p = axial_force_derivatives(r, theta, tau, p)
     return (
-        -s_xi_r * c, s_xi * s, 1.0, -s_xi_a_xi * c,
-        s_xi_r * hoop + s_xi_s_r * (tau_phi_r - tau_phi * inv_r), s_xi * tau_phi * c * inv_r,
+        s_xi_over_r * c, s_xi * s, 1.0, -s_xi_a_xi * c,
+        s_xi_s_r * (tau_phi_r - tau_phi * inv_r) - s_xi_over_r * hoop, s_xi_over_r * tau_phi * c,
         theta_xi + s_xi_s_r, tau, s_xi_s_r * tau_phi_a, s_xi_a_xi * hoop, -s_xi, -s_xi_s_r * shear_unit,
         f_r, f_theta, f_tau, f_p,
-        0.5 * s * a_xi, 0.5 * r * c * a_xi, 0.5 * r * s,
+        (0.5 * a_xi) * s, half_r * c * a_xi, half_r * s,
     )
 
 

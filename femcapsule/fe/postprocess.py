@@ -16,6 +16,8 @@ from .maps import CAP_MAP, material_map
 from .system import State, System
 
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(8)
+_R_THETA = slice(R, THETA + 1)      # the fields r and theta (one slice: a view, no fancy indexing)
+assert THETA == R + 1
 
 
 def arc_and_height(disc: Discretization, kind: str, fields, a0, a1):
@@ -28,7 +30,7 @@ def arc_and_height(disc: Discretization, kind: str, fields, a0, a1):
     ud = disc.udofs
     nu = ud.shape[0]
     basis_t, weights, xi, nonzero, right = _arc_plan(disc.order, disc.elements)
-    vals = fields[[R, THETA]][:, ud].transpose(0, 2, 1) @ basis_t     # (2, N, n_seg * 8): r, theta
+    vals = fields[_R_THETA, ud].transpose(0, 2, 1) @ basis_t     # (2, N, n_seg * 8): r, theta
     r, th = vals[0], vals[1]
     _, ax, _, _ = material_map(kind, xi, a0, a1, cache=True)
     n_seg = weights.shape[0]

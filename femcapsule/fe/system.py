@@ -90,12 +90,17 @@ class System:
         self.pc_fixed = pc_fixed
         self.assembly = assembly or numba_policy.choose()
         self.regions = ("cap", "free") if cap == "free" else ("free",)
+        self._kinds = tuple(CAP_MAP if name == "cap" else self.free_map for name in self.regions)   # maps: fixed
         self.reference = fast_reference(problem.reference)
         self.volume_target = float(problem.volume)
         # constants of the scene read on every evaluation (Problem computes them from the contact cap)
         self._rim_area = float(problem.rim_area)
         self._indent_volume = float(problem.indent_volume)
         self._contact_radius = float(problem.contact_radius)
+        # the layout, fixed with the mesh and the cap model (the scalars also depend on the P_c mode)
+        self.field_size = N_FIELDS * disc.ndof * len(self.regions)
+        self._tangency_column = self.field_column("cap", THETA, disc.last) if cap == "free" else None
+        self._rim_column = self.field_column("free", R, disc.last)
 
     def like(self, disc: Discretization) -> "System":
         """The same problem, maps, mu, P_c mode, volume target and assembly on another mesh."""
@@ -106,13 +111,9 @@ class System:
 
     # -- layout ------------------------------------------------------------------------------
     @property
-    def scalar_names(self):
-        names = ["a_cap", "a_t"] if self.cap == "free" else ["a_t"]
-        return names + ([] if self.pc_fixed is not None else ["pc"])
-
-    @property
-    def field_size(self) -> int:
-        return N_FIELDS * self.disc.ndof * len(self.regions)
+    def scalar_names(self) -> tuple:
+        """The scalar unknowns in order: a_cap (free cap), a_t, pc (unless P_c is prescribed)."""
+        return _SCALAR_NAMES[self.cap, self.pc_fixed is None]
 
     @property
     def size(self) -> int:
@@ -150,24 +151,22 @@ class System:
         region), "A_data", "A" (sparse field block). A converged iterate never pays for the Jacobian.
         """
         disc = self.disc
-        nd, nt = disc.ndof, disc.ntest
+        n_reg = len(self.regions)
         pc = state.pc if self.pc_fixed is None else float(self.pc_fixed)
-        rim = {"cap": (0.0, state.a_cap, 2.0 * (pc + 1.0)), "free": (state.a_t, self._rim_area, 2.0 * pc)}
-        kinds = tuple(CAP_MAP if name == "cap" else self.free_map for name in self.regions)
-        a0, a1, p = zip(*(rim[name] for name in self.regions))
-        partial = assembly_loops.residual(disc, kinds, np.array([state.fields[n] for n in self.regions]), a0, a1, p,
-                                          self.mu, self.reference, self.assembly)
-        volumes = {name: float(partial["volume"][i]) for i, name in enumerate(self.regions)}
+        # material interval [a0, a1] and p (twice the pressure difference) of each region
+        if self.cap == "free":
+            a0, a1, p = (0.0, state.a_t), (state.a_cap, self._rim_area), (2.0 * (pc + 1.0), 2.0 * pc)
+        else:
+            a0, a1, p = (state.a_t,), (self._rim_area,), (2.0 * pc,)
+        fields = np.array([state.fields[name] for name in self.regions])      # (R, 3, ndof): the field unknowns
+        partial = assembly_loops.residual(disc, self._kinds, fields, a0, a1, p, self.mu, self.reference,
+                                          self.assembly)
+        volumes = dict(zip(self.regions, partial["volume"].tolist()))
 
         rf = np.empty(self.field_size)
-        for ireg, name in enumerate(self.regions):
-            f = state.fields[name]
-            off = ireg * N_FIELDS * nd
-            rf[off:off + N_EQUATIONS * nt] = partial["res"][ireg].ravel()
-            bc = off + N_EQUATIONS * nt
-            for k, cond in enumerate(BOUNDARY_CONDITIONS[name]):
-                end = disc.first if cond.end == FIRST else disc.last
-                rf[bc + k] = f[cond.field, end] - (cond.value + cond.pc_coefficient * pc)
+        rf.reshape(n_reg, -1)[:, :N_EQUATIONS * disc.ntest] = partial["res"].reshape(n_reg, -1)   # weak rows
+        boundary = _boundary_plan(disc.order, disc.elements, self.regions)
+        rf[boundary.rows] = fields.ravel()[boundary.columns] - (boundary.values + boundary.pc_coefficients * pc)
 
         rs = []
         if self.cap == "free":
@@ -181,7 +180,7 @@ class System:
             rs.append(v_cap + 0.5 * (state.a_t - a_cap) + volumes["free"] - self._indent_volume - self.volume_target)
         out = Evaluation(field=rf, scalar=np.array(rs), volumes=volumes, min_radius=float(partial["min_radius"].min()),
                          volume=sum(volumes.values()), system=self)
-        out.pending = (partial, {n: i for i, n in enumerate(self.scalar_names)})
+        out.pending = (partial, _SCALAR_INDEX[self.cap, self.pc_fixed is None])
         return out
 
     def _jacobian(self, ev) -> None:
@@ -203,20 +202,20 @@ class System:
         for ireg, name in enumerate(self.regions):
             off = ireg * N_FIELDS * nd
             bc = off + N_EQUATIONS * nt
-            conditions = BOUNDARY_CONDITIONS[name]
-            vals += [jac["blocks"][ireg].ravel(), ends[ireg].ravel(), np.ones(len(conditions))]
+            vals += [jac["blocks"][ireg].ravel(), ends[ireg].ravel(), _BOUNDARY_ENTRIES[name]]
             moving_end = "a_cap" if name == "cap" else "a_t"    # the free boundary of the region
             if moving_end in scal:
                 bmat[off:bc, scal[moving_end]] = derivs[ireg, A1 if name == "cap" else A0].ravel()
             if pc_col is not None:
                 np.multiply(derivs[ireg, P].ravel(), 2.0, out=bmat[off:bc, pc_col])   # p = 2 (P_c + 1) or 2 P_c
-                for k, cond in enumerate(conditions):
-                    bmat[bc + k, pc_col] = -cond.pc_coefficient
+        if pc_col is not None:
+            boundary = _boundary_plan(disc.order, disc.elements, self.regions)
+            bmat[boundary.rows, pc_col] = -boundary.pc_coefficients
         irow = 0
         if self.cap == "free":
-            cmat[irow, self.field_column("cap", THETA, disc.last)] = 1.0
+            cmat[irow, self._tangency_column] = 1.0
             irow += 1
-        cmat[irow, self.field_column("free", R, disc.last)] = 1.0
+        cmat[irow, self._rim_column] = 1.0
         irow += 1
         if pc_col is not None:
             cmat[irow] = jac["d_volume"].ravel()              # regions in order, (3, ndof) each
@@ -288,6 +287,40 @@ class Evaluation(dict):
         raise KeyError(key)
 
 
+# the scalar unknowns and their index, by (cap model, P_c an unknown)
+_SCALAR_NAMES = {(cap, pc_free): (("a_cap", "a_t") if cap == "free" else ("a_t",)) + (("pc",) if pc_free else ())
+                 for cap in ("free", "hemisphere") for pc_free in (True, False)}
+_SCALAR_INDEX = {key: {n: i for i, n in enumerate(names)} for key, names in _SCALAR_NAMES.items()}
+# the boundary rows' entries in the field block: d(value - target)/d(value)
+_BOUNDARY_ENTRIES = {name: np.ones(len(conditions)) for name, conditions in BOUNDARY_CONDITIONS.items()}
+
+
+@dataclass(frozen=True, eq=False)
+class _BoundaryPlan:
+    """Every boundary row of a System: its row, the unknown it constrains (column), the value and
+    the coefficient of P_c of its target (:data:`BOUNDARY_CONDITIONS`)."""
+
+    rows: np.ndarray
+    columns: np.ndarray
+    values: np.ndarray
+    pc_coefficients: np.ndarray
+
+
+@functools.lru_cache(maxsize=32)
+def _boundary_plan(order: int, elements: int, regions: tuple) -> _BoundaryPlan:
+    disc = discretization(order, elements)
+    nd, nt = disc.ndof, disc.ntest
+    rows, columns, values, pc = [], [], [], []
+    for ireg, name in enumerate(regions):
+        off = ireg * N_FIELDS * nd
+        for k, cond in enumerate(BOUNDARY_CONDITIONS[name]):
+            rows.append(off + N_EQUATIONS * nt + k)
+            columns.append(off + cond.field * nd + (disc.first if cond.end == FIRST else disc.last))
+            values.append(cond.value)
+            pc.append(cond.pc_coefficient)
+    return _BoundaryPlan(np.array(rows), np.array(columns), np.array(values), np.array(pc))
+
+
 @functools.lru_cache(maxsize=32)
 def _signed_ends(order: int, elements: int) -> np.ndarray:
     """(2, 1, nv, 1): -psi(0) and psi(1), the signs of the (F) end terms at the left/right vertex."""
@@ -314,10 +347,9 @@ def _layout(disc: Discretization, regions: tuple):
                 r_, c_ = np.broadcast_arrays(off + F * nt + vd, off + fld * nd + vert[None, :])
                 rows.append(r_.ravel())
                 cols.append(c_.ravel())
-        bc = off + N_EQUATIONS * nt
-        conditions = BOUNDARY_CONDITIONS[name]
-        rows.append(np.arange(bc, bc + len(conditions)))
-        cols.append(np.array([off + c.field * nd + (disc.first if c.end == FIRST else disc.last) for c in conditions]))
+        boundary = _boundary_plan(disc.order, disc.elements, (name,))
+        rows.append(off + boundary.rows)
+        cols.append(off + boundary.columns)
     return np.concatenate(rows), np.concatenate(cols)
 
 

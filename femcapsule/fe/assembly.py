@@ -15,6 +15,11 @@ in two: :func:`residual` (rows, volumes, smallest radius) and :func:`jacobian` (
 so that a converged Newton iterate, whose Jacobian is never used, pays for its residual only.
 Both rely on the dof numbering :func:`~femcapsule.fe.discretization.discretization` checks
 (test dofs element by element, the vertices are dofs 0..N along xi).
+
+Units: as the package (lengths / Rp, areas / Rp^2, tensions / (Pp Rp / 2)); rows are scaled by
+1/h, so residuals are pointwise-sized. Failure modes: a non-positive radius at a quadrature point
+(a failed Newton iterate) makes the rows and the volume NaN in both loops alike, and
+``min_radius`` reports it; nothing raises.
 """
 
 from __future__ import annotations

@@ -2,9 +2,9 @@
 assembly (:mod:`femcapsule.fe.forms`, njit-ed as it is), looped over regions, elements and
 quadrature points.
 
-Importing this module imports numba (~0.15-0.3 s) and the first call of each loop loads it from
-numba's on-disk cache (~0.15-0.25 s; compiling it when the cache is cold takes ~2 s, once per
-installation): :mod:`femcapsule.fe.numba_policy` decides when a process is worth that.
+Importing this module imports numba (0.12-0.2 s) and the first call of each loop loads it from
+numba's on-disk cache (0.12-0.19 s; compiling it when the cache is cold takes a few seconds, once
+per installation): :mod:`femcapsule.fe.numba_policy` decides when a process is worth that.
 
 The pointwise functions are njit-ed *copies* of :mod:`~femcapsule.fe.forms`' functions: the same
 code object, with globals in which the functions they call (membrane's shear law,

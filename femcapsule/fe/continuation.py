@@ -18,6 +18,7 @@ NotConverged.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -51,6 +52,14 @@ COARSE_CORRECTOR_ITERATIONS = 4
 FAMILY_RTOL = 1e-2
 
 
+class PathPoint(NamedTuple):
+    """An equilibrium on a continuation path, as :func:`femcapsule.families.classify_end` reads it."""
+
+    mu: float
+    pc: float | None         # None where the path prescribes P_c (no rule of the pipette tension applies)
+    cylinder_length: float
+
+
 def follow(system: System, state: State, set_parameter, *, tol, max_iterations, history, describe,
            first_step=0.25, min_step=1.0 / 256, max_step=1.0):
     """Follow the solution along a path t in [0, 1] (state valid at t = 0) with adaptive steps.
@@ -64,11 +73,11 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
     below ``min_step`` for no physical reason.
     """
     t, dt = 0.0, first_step
-    prev = None  # (t, u, sc) of the previous converged point
+    prev = None  # (t, field unknowns, scalar unknowns) of the previous converged point
     set_parameter(system, 1.0)
     target = system.mu
     set_parameter(system, 0.0)
-    points = [path_point(system, state)]     # (mu, P_c or None, Lcyl) of the path so far
+    points = [path_point(system, state)]     # the path so far
     parameter = families.shear_modulus(system.problem)
     rp = system.problem.pipette_radius_um
     ev = None
@@ -77,14 +86,15 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
         set_parameter(system, t_next)
         guess = state
         if prev is not None:
+            t0, u0, s0 = prev
             u1, s1 = system.pack(state)
-            factor = (t_next - t) / (t - prev[0])
-            guess = system.unpack(u1 + factor * (u1 - prev[1]), s1 + factor * (s1 - prev[2]), state)
+            factor = (t_next - t) / (t - t0)
+            guess = system.unpack(u1 + factor * (u1 - u0), s1 + factor * (s1 - s0), state)
             if system.pc_fixed is None and guess.pc < state.pc and 1.0 + guess.pc < 0.5 * (1.0 + state.pc):
                 # a secant towards P_c <= -1 (tension in the pipette < 0, where Newton cannot
                 # converge): shorten the predictor to halve 1 + P_c at most
                 factor *= 0.5 * (1.0 + state.pc) / (state.pc - guess.pc)
-                guess = system.unpack(u1 + factor * (u1 - prev[1]), s1 + factor * (s1 - prev[2]), state)
+                guess = system.unpack(u1 + factor * (u1 - u0), s1 + factor * (s1 - s0), state)
         try:
             new_state, ev, _ = newton(system, guess, tol=tol, max_iterations=max_iterations, history=history,
                                       stage=describe(t_next), backtracking=CONTINUATION_BACKTRACKING)
@@ -104,18 +114,19 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
         # the family ends where the cylinder length crosses zero (a solution exists only with
         # Lcyl >= 0: following it through unsealed shapes costs most of an infeasible solve and
         # reports nothing physical) or where P_c reaches -1
+        last = points[-1]
         end = families.classify_end(points[-2:], target, parameter, rp_um=rp) \
-            if points[-1][2] < 0.0 or (points[-1][1] is not None and points[-1][1] <= -1.0) else None
+            if last.cylinder_length < 0.0 or (last.pc is not None and last.pc <= -1.0) else None
         if end is not None:
             raise end.error()
         dt = min(2.0 * dt, max_step)
     return state, ev
 
 
-def path_point(system: System, state: State) -> tuple:
-    """(mu, P_c, Lcyl) of a state on a continuation path; P_c is None where it is prescribed
-    (the pressure-less paths), so that no rule of the tension in the pipette applies."""
-    return (system.mu, state.pc if system.pc_fixed is None else None, state.cylinder_length)
+def path_point(system: System, state: State) -> PathPoint:
+    """The :class:`PathPoint` of a state on a continuation path (P_c None where it is prescribed:
+    the pressure-less paths)."""
+    return PathPoint(system.mu, state.pc if system.pc_fixed is None else None, state.cylinder_length)
 
 
 def reach_mu(system: System, start: State, start_mu: float, target_mu: float, *, tol, max_iterations,

@@ -1,34 +1,43 @@
 """Which element loops a solve uses: numpy, or the numba-compiled loops once a process has done
 enough FE work to earn back the cost of loading numba.
 
-The measurement (benchmarks/bench_all.py and the numbers in docs/performance.md, 2-core machine)
-------------------------------------------------------------------------------------------------
-* Loading the compiled loops costs a process LOAD_SECONDS: ``import numba`` (0.13-0.3 s) and
-  loading the two cached loops on their first call (0.13-0.25 s); 1.8 s once per installation
-  when numba's cache is cold.
-* Per evaluation the compiled loops save, against the numpy assembly, about
-  RESIDUAL_SAVING_US + RESIDUAL_SAVING_US_PER_ELEMENT x (regions x elements) on a residual and
+The measurement (2-core shared machine, December 2026; ``benchmarks/bench_all.py --only g``
+repeats the end-to-end part)
+-----------------------------------------------------------------------------------------
+* Loading the compiled loops costs a process about LOAD_SECONDS: ``import numba`` (0.12-0.2 s)
+  and loading the two cached loops on their first call (0.12-0.19 s); whole processes of
+  ``femcapsule solve default.toml --json``: 0.91-0.93 s with numpy, 1.24-1.29 s with numba. When
+  numba's on-disk cache is cold (once per installation, or after an edit of the FE math)
+  compiling takes ~2-5 s more.
+* Per evaluation the compiled loops save, against the numpy loops, about
+  RESIDUAL_SAVING_US + RESIDUAL_SAVING_US_PER_ELEMENT x (regions x elements) on a residual
+  (P2: 45 us at 8 elements per region, 54 us at 32, 400 us at 1024) and
   JACOBIAN_SAVING_US + JACOBIAN_SAVING_US_PER_ELEMENT x (regions x elements) on a Jacobian
-  (P2: ~0.15 ms per Newton iteration at 32 elements per region, ~0.9 ms at 1024).
-* A solve of the default scene evaluates 7 residuals and 5 Jacobians (the process
-  ``femcapsule solve default.toml --json``: 0.86 s with numpy, 1.26 s with numba: numba never pays
-  off there); the hardest single solves (P_c -> -1 at mu = 40: ~1000 evaluations, 0.1 s of
-  savings) do not either; a 40-step FE sequence (~440) does not; a 400-point FE sweep (~13000:
-  ~0.9 s of savings) and the convergence and stability studies do.
+  (110 us at 8, 120 us at 32, 610-700 us at 1024).
+* So what a command does decides: a solve of the default scene evaluates 7 residuals and 5
+  Jacobians (~1 ms to save: numba never pays off); the hardest single solves (P_c -> -1 at
+  mu = 40, ~1000 evaluations) save ~0.1 s; a 40-step FE sequence (~440) ~0.04 s; a 400-point FE
+  sweep (~13000 evaluations, most of them in the infeasible points' continuations) ~1 s.
+  Whole processes, interleaved, medians (auto vs compiled from the start vs numpy only):
+  ``solve default.toml --json`` 0.93 / 1.29 / 0.91 s; ``sequence`` of 40 contact diameters
+  1.20 / 1.95 / 1.16 s; ``sweep`` of 400 FE points on 1 process (best of 6) 5.4 / 4.9 / 5.9 s
+  (the policy switches after 44 of the 400 points).
 
 The rule (rent or buy)
 ----------------------
 In "auto" mode every solve starts with numpy and the policy adds up what the compiled loops would
 have saved (:func:`account`, from the cost model above: deterministic, no clocks). Once that
 exceeds the cost of loading them, the next solve loads them and every later one uses them. So a
-process never spends more than twice the optimum on assembly overhead whatever it does (the
-classic bound of the ski-rental rule), a one-off solve never imports numba, and a long sweep
-or study switches early in its run. A solve uses one assembly throughout (the switch happens
-between solves), so the ``assembly`` reported in its info is the one that ran.
+process never spends more than about twice the optimum on assembly overhead whatever it does
+(the classic bound of the ski-rental rule), a one-off solve or a sequence never imports numba,
+and a long sweep or study switches early in its run. A solve uses one assembly throughout (the
+switch happens between solves), so the ``assembly`` reported in its info is the one that ran; the
+two agree to round-off (``tests/test_fe.py``).
 
 Modes: "auto" (default), "numpy", "compiled" (from the first solve, when numba is installed);
 the environment variable ``FEMCAPSULE_NUMBA=0`` selects "numpy", ``FEMCAPSULE_NUMBA=1``
-"compiled"; :func:`set_mode` / :func:`using` change it in a process (tests, benchmarks).
+"compiled"; :func:`set_mode` / :func:`using` change it in a process (tests, benchmarks, or a
+command that knows it will run many solves).
 """
 
 from __future__ import annotations

@@ -12,6 +12,8 @@ InfeasibleGeometry naming the end. Paths tried in turn (each can meet a fold of 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from ..errors import InfeasibleGeometry, NotConverged
@@ -21,15 +23,23 @@ from .newton import newton
 from .system import State, System
 
 
+class VolumePoint(NamedTuple):
+    """An equilibrium on the walk along the volume (dimensionless V, P_c)."""
+
+    volume: float
+    pc: float
+    state: State
+
+
 def _raise_if_volume_fold(points, v_failed, mu, rp) -> None:
     """The walk along V stalled: if the last three points show V turning back as a function of the
     cylinder length (V = V* + k (Lcyl - L*)^2, the vertex between the last point and the failed
     step), the family has a fold in V there with P_c > 0: report it as InfeasibleGeometry."""
     if len(points) < 3:
         return
-    vs = np.array([p[0] for p in points[-3:]])
-    ys = np.array([p[2].cylinder_length for p in points[-3:]])
-    pcs = np.array([p[1] for p in points[-3:]])
+    vs = np.array([p.volume for p in points[-3:]])
+    ys = np.array([p.state.cylinder_length for p in points[-3:]])
+    pcs = np.array([p.pc for p in points[-3:]])
     if np.any(np.diff(ys) == 0):
         return
     k2, k1, _ = np.polyfit(ys, vs, 2)
@@ -58,7 +68,7 @@ def along_volume(system: System, state: State, *, tol, max_iterations, history, 
     mu = system.mu
     rp = system.problem.pipette_radius_um
     v0 = system.volume_target
-    points = [(v0, state.pc, state)]
+    points = [VolumePoint(v0, state.pc, state)]
     dv = -0.01 * v0 if state.pc > 0 else 0.01 * v0
     slope_prev = None
     for _ in range(max_steps):
@@ -66,22 +76,22 @@ def along_volume(system: System, state: State, *, tol, max_iterations, history, 
         if abs(pc) <= 1e-9:
             break
         if len(points) >= 2:
-            (v_a, pc_a, _), (v_b, pc_b, _) = points[-2], points[-1]
+            (v_a, pc_a, _), (v_b, pc_b, _) = points[-2:]
             slope = (pc_b - pc_a) / (v_b - v_a)
             if slope_prev is not None and slope * slope_prev <= 0 and pc > 0:
                 raise InfeasibleGeometry(
                     f"no equilibrium: the pressure-less family from the fluid solution turns back before "
                     f"mu = {mu:.4g}: at this mu, P_c along the family (volume varied) has a minimum "
-                    f"P_c/Pp ~ {min(p for _, p, _ in points):.3g} > 0 near V = {v * rp**3:.4g} um^3, so Pc = 0 "
+                    f"P_c/Pp ~ {min(p.pc for p in points):.3g} > 0 near V = {v * rp**3:.4g} um^3, so Pc = 0 "
                     f"is not reached (more shear is needed)")
             slope_prev = slope
             dv = -pc / slope if slope != 0 else dv
         dv = float(np.clip(dv, -0.05 * v0, 0.05 * v0))
         guess = st
         if len(points) >= 2:   # secant predictor in V
-            u_a, s_a = system.pack(points[-2][2])
+            u_a, s_a = system.pack(points[-2].state)
             u_b, s_b = system.pack(st)
-            f = dv / (v - points[-2][0])
+            f = dv / (v - points[-2].volume)
             guess = system.unpack(u_b + f * (u_b - u_a), s_b + f * (s_b - s_a), st)
         dv_first = dv
         for _attempt in range(4):
@@ -102,9 +112,9 @@ def along_volume(system: System, state: State, *, tol, max_iterations, history, 
                 f"no equilibrium: the pressure-less family from the fluid solution loses its seal at mu = {mu:.4g} "
                 f"(the cylinder on the pipette wall shrinks to zero at P_c/Pp ~ {new.pc:.3g} > 0, V = "
                 f"{(v + dv) * rp**3:.4g} um^3)")
-        points.append((v + dv, new.pc, new))
+        points.append(VolumePoint(v + dv, new.pc, new))
     system.pc_fixed = 0.0
-    return newton(system, points[-1][2], tol=tol, max_iterations=max_iterations, history=history,
+    return newton(system, points[-1].state, tol=tol, max_iterations=max_iterations, history=history,
                   stage=f"mu={mu:.6g}, pc=0")[:2]
 
 

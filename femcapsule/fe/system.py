@@ -149,6 +149,7 @@ class System:
         the P_c mode do not affect them): "jacobian_values" (the field block's entries in
         :func:`_layout` order), "B", "C", "D", "jacobian_arrays", "terms" (RegionTerms per
         region), "A_data", "A" (sparse field block). A converged iterate never pays for the Jacobian.
+        Does not raise for a bad state: a non-positive radius gives non-finite rows (a failed iterate).
         """
         disc = self.disc
         n_reg = len(self.regions)

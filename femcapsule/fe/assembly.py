@@ -98,11 +98,11 @@ def residual(disc: Discretization, kinds: tuple, fields: np.ndarray, a0, a1, p, 
     ker = kernels(disc.order, disc.elements)
     n_reg = len(kinds)
     fields = np.ascontiguousarray(fields, dtype=float)
-    a0 = np.asarray(a0, dtype=float).reshape(n_reg)
-    span = np.asarray(a1, dtype=float).reshape(n_reg) - a0
-    p = np.asarray(p, dtype=float).reshape(n_reg)
+    a0 = np.array(a0, dtype=float).reshape(n_reg)
+    span = np.array(a1, dtype=float).reshape(n_reg) - a0
+    p = np.array(p, dtype=float).reshape(n_reg)
     g, gx = maps_at_quadrature(ker, tuple(kinds))
-    a = a0[:, None, None] + span[:, None, None] * g
+    a = a0.reshape(n_reg, 1, 1) + span.reshape(n_reg, 1, 1) * g
     q = dict(assembly=assembly, disc=disc, ker=ker, fields=fields, g=g, gx=gx, a=a, span=span, p=p, mu=float(mu),
              r0sq=reference.radius_squared(a), reference=reference)
     if assembly == "compiled":

@@ -157,7 +157,6 @@ def material_map(kind, xi, a0: float, a1: float, cache: bool = False):
     return a0 + (a1 - a0) * g, (a1 - a0) * gx, g, gx
 
 
-
 def maps_at_quadrature(ker, kinds: tuple):
     """(g, g_xi), each (R, N, nq), of the region maps ``kinds`` at the quadrature points of the
     :class:`~femcapsule.fe.discretization.Kernels` ``ker`` (cached per tuple of map objects: the

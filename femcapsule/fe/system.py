@@ -27,7 +27,7 @@ from ..geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, TWO_PI, Prob
 from . import assembly as assembly_loops
 from . import numba_policy
 from .discretization import Discretization, discretization, fast_reference
-from .forms import A0, A1, EQUATIONS, FIELDS, JACOBIAN_BLOCKS, TAU, THETA, F, P, R
+from .forms import A0, A1, EQUATIONS, FIELDS, JACOBIAN_BLOCKS, TAU, THETA, F, N, P, R
 from .maps import CAP_MAP, FREE_MAP
 
 N_FIELDS, N_EQUATIONS = len(FIELDS), len(EQUATIONS)
@@ -240,7 +240,7 @@ class System:
             nd, nt = self.disc.ndof, self.disc.ntest
             d_mu = ev["jacobian_arrays"]["d_mu"]
             for ireg in range(len(self.regions)):
-                start = ireg * N_FIELDS * nd + EQUATIONS.index("normal") * nt
+                start = ireg * N_FIELDS * nd + N * nt          # the normal rows of region ireg
                 field[start:start + nt] = d_mu[ireg]
         elif name == "volume":
             if self.pc_fixed is None:

@@ -36,6 +36,7 @@ from .forms import (A0, A1, FIELDS, FR, FTAU, FTHETA, JACOBIAN_BLOCKS, KR, KTHET
 from .maps import maps_at_quadrature
 
 N_FIELDS = len(FIELDS)
+assert THETA == R + 1      # the volume's derivatives are stored as one slice of (r, theta)
 # the numpy assembly multiplies the blocks before FR by value kernels, from FR on by gradient kernels
 assert JACOBIAN_BLOCKS[FR:] == ((F, R), (F, THETA), (F, TAU)) and all(eq != F for eq, _ in JACOBIAN_BLOCKS[:FR])
 
@@ -160,7 +161,7 @@ def _ends(f_v: np.ndarray, ker, h: float) -> np.ndarray:
 def _add_gradient_term(block: np.ndarray, coefficient, ker) -> None:
     """block += int c phi_i' v_j (a constant c: its element-independent kernel)."""
     if np.ndim(coefficient) == 0:
-        block += coefficient * ker.pair_grad_value_sum
+        block += ker.pair_grad_value_sum if coefficient == 1.0 else coefficient * ker.pair_grad_value_sum
     else:
         block += coefficient @ ker.pair_grad_value
 
@@ -219,14 +220,15 @@ def _numpy_jacobian(q: dict) -> dict:
     nd = disc.ndof
     d_volume = np.zeros((n_reg, N_FIELDS, nd))
     index = _volume_scatter(disc.order, disc.elements, n_reg)
-    d_volume[:, [R, THETA]] = np.bincount(index, weights=dv_loc.ravel(), minlength=2 * n_reg * nd).reshape(n_reg, 2, nd)
+    d_volume[:, R:THETA + 1] = np.bincount(index, weights=dv_loc.ravel(), minlength=2 * n_reg * nd).reshape(n_reg, 2, nd)
     dv_dax = ((v_axi * gx) @ ker.dx).sum(axis=1)
     return dict(blocks=blocks, f_ends=f_ends, derivs=derivs, d_mu=proj[:, 5], d_volume=d_volume, dv_dax=dv_dax)
 
 
 @functools.lru_cache(maxsize=64)
 def _volume_scatter(order: int, elements: int, n_reg: int) -> np.ndarray:
-    """Flat (region, field r/theta, trial dof) index of every local volume derivative (for np.bincount)."""
+    """Flat (region, field r/theta, trial dof) index of every local volume derivative (for np.bincount;
+    the volume does not depend on tau, and r, theta are adjacent fields)."""
     ker, nd = kernels(order, elements), discretization(order, elements).ndof
     return (np.arange(2 * n_reg)[:, None] * nd + ker.trial_index).ravel()
 

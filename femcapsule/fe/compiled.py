@@ -56,9 +56,10 @@ def _compiled_copy(fn, compiled: dict):
 
 
 _LAW = {name: numba.njit(**_OPTIONS)(getattr(membrane, name)) for name in ("shear_difference_x", "shear_difference_dx")}
-axial_force = _compiled_copy(forms.axial_force, {})
-axial_force_derivatives = _compiled_copy(forms.axial_force_derivatives, {})
-_POINTWISE = dict(_LAW, axial_force=axial_force, axial_force_derivatives=axial_force_derivatives)
+_AXIAL = {name: _compiled_copy(getattr(forms, name), {}) for name in ("_axial_force", "_axial_force_derivatives")}
+axial_force = _compiled_copy(forms.axial_force, _AXIAL)
+axial_force_derivatives = _compiled_copy(forms.axial_force_derivatives, _AXIAL)
+_POINTWISE = dict(_LAW, **_AXIAL)
 weak_form = _compiled_copy(forms.weak_form, _POINTWISE)
 weak_form_derivatives = _compiled_copy(forms.weak_form_derivatives, _POINTWISE)
 

@@ -60,13 +60,22 @@ def axial_force(r, theta, tau, p):
 
     (F) is its weak derivative; evaluated exactly at the element ends, F is conserved at every
     vertex to solver tolerance."""
-    return r * tau * np.sin(theta) - 0.5 * p * r * r
+    return _axial_force(r, np.sin(theta), tau, p)
 
 
 def axial_force_derivatives(r, theta, tau, p):
     """(dF/dr, dF/dtheta, dF/dtau, dF/dp) of :func:`axial_force`."""
-    s = np.sin(theta)
-    return tau * s - p * r, r * tau * np.cos(theta), r * s, (-0.5 * r) * r
+    return _axial_force_derivatives(r, np.sin(theta), np.cos(theta), tau, p)
+
+
+# the same with sin(theta), cos(theta) given (the weak form has them already: numpy then computes
+# each sine and cosine once per point)
+def _axial_force(r, sin_theta, tau, p):
+    return r * tau * sin_theta - 0.5 * p * r * r
+
+
+def _axial_force_derivatives(r, sin_theta, cos_theta, tau, p):
+    return tau * sin_theta - p * r, r * tau * cos_theta, r * sin_theta, (-0.5 * r) * r
 
 
 def weak_form(r, theta, tau, r_xi, theta_xi, a_xi, r0sq, mu, p):
@@ -77,7 +86,7 @@ def weak_form(r, theta, tau, r_xi, theta_xi, a_xi, r0sq, mu, p):
     tau_phi = tau - shear_difference_x(r * r / r0sq, mu)       # tau_phi = tau_m - D(lambda_phi^2)
     kinematics = r_xi - s_xi * c
     normal = tau * theta_xi + s_xi * (tau_phi * s / r - p)
-    return kinematics, normal, axial_force(r, theta, tau, p), 0.5 * r * s * a_xi
+    return kinematics, normal, _axial_force(r, s, tau, p), 0.5 * r * s * a_xi
 
 
 def weak_form_derivatives(r, theta, tau, r_xi, theta_xi, a_xi, r0sq, dr0sq_da, mu, p):
@@ -110,7 +119,7 @@ def weak_form_derivatives(r, theta, tau, r_xi, theta_xi, a_xi, r0sq, dr0sq_da, m
     hoop = tau_phi * s_r - p                                    # normal = tau theta_xi + s_xi hoop
     s_xi_s_r = s_xi * s_r
     half_r = 0.5 * r
-    f_r, f_theta, f_tau, f_p = axial_force_derivatives(r, theta, tau, p)
+    f_r, f_theta, f_tau, f_p = _axial_force_derivatives(r, s, c, tau, p)
     return (
         s_xi_over_r * c, s_xi * s, 1.0, -s_xi_a_xi * c,
         s_xi_s_r * (tau_phi_r - tau_phi * inv_r) - s_xi_over_r * hoop, s_xi_over_r * tau_phi * c,

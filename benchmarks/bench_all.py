@@ -505,7 +505,8 @@ def bench_numba_policy(table: Table, repeats: int):
         sweep.write_text(FLUID_SCENE.replace('"0 mN/m"', '"6e-3 mN/m"') + '[sweep]\noutput = "out.csv"\n'
                          'grid = {volume = {start = 122, stop = 134, num = 20}, '
                          '"contact.diameter" = {start = 2.0, stop = 3.5, num = 20}}\n')
-        commands = (("femcapsule solve default.toml --json (1 FE solve)", ["solve", default, "--json"], max(repeats, 5)),
+        commands = (("femcapsule solve default.toml --json (1 FE solve)", ["solve", default, "--json"],
+                     max(repeats, 5)),
                     ("femcapsule sequence default.toml, 40 contact diameters (40 FE solves)",
                      ["sequence", default, "--contact-diameters", "3.0:1.5:40", "--json"], max(3, repeats // 2)),
                     ("femcapsule sweep, 400 FE points, 1 process",

@@ -126,7 +126,8 @@ from . import numba_policy, pressureless
 from .bordered import Border, bordered_solve
 from .continuation import reach_mu
 from .discretization import Discretization, discretization, fast_reference
-from .estimate import MAX_ELEMENTS, UNUSABLE_ACCURACY_FACTOR, UNUSABLE_ESTIMATE, estimate_and_refine, richardson_estimate
+from .estimate import (MAX_ELEMENTS, UNUSABLE_ACCURACY_FACTOR, UNUSABLE_ESTIMATE, estimate_and_refine,
+                       richardson_estimate)
 from .forms import FIELDS, R, TAU, THETA, skfem_forms
 from .maps import CAP_MAP, FREE_MAP, GradedMap, graded_map_for
 from .newton import newton

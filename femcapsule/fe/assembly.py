@@ -220,7 +220,8 @@ def _numpy_jacobian(q: dict) -> dict:
     nd = disc.ndof
     d_volume = np.zeros((n_reg, N_FIELDS, nd))
     index = _volume_scatter(disc.order, disc.elements, n_reg)
-    d_volume[:, R:THETA + 1] = np.bincount(index, weights=dv_loc.ravel(), minlength=2 * n_reg * nd).reshape(n_reg, 2, nd)
+    scattered = np.bincount(index, weights=dv_loc.ravel(), minlength=2 * n_reg * nd)
+    d_volume[:, R:THETA + 1] = scattered.reshape(n_reg, 2, nd)
     dv_dax = ((v_axi * gx) @ ker.dx).sum(axis=1)
     return dict(blocks=blocks, f_ends=f_ends, derivs=derivs, d_mu=proj[:, 5], d_volume=d_volume, dv_dax=dv_dax)
 

@@ -29,7 +29,9 @@ speed; the assembly replaces r <= 0 by nan so that a failed Newton iterate has a
 residual in both assemblies alike).
 
 The scikit-fem statement of the same forms (:func:`skfem_forms`) is the readable oracle the tests
-check both assemblies against; a finite-difference Jacobian checks the derivatives.
+check both assemblies' loops against; ``tests/test_fe.py`` also states the integrands once more,
+independently (from the stretches), as the check of this file, and a finite-difference Jacobian
+checks the derivatives.
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """The discrete system of one Problem: unknowns (:class:`State`), residual and exact Jacobian
 (:class:`System`), and the sparsity pattern of its field block.
 
-Unknowns: per region (the cap, unless it is the seed's hemisphere, and the free region) the nodal
-values of the fields r, theta, tau (:data:`~femcapsule.fe.forms.FIELDS`), plus the scalars a_cap,
-a_t and P_c (P_c is prescribed in the pressure-less variant and along some continuation paths).
+Unknowns: per region (the cap, unless it is Berk & Evans' hemisphere, and the free region) the
+nodal values of the fields r, theta, tau (:data:`~femcapsule.fe.forms.FIELDS`), plus the scalars
+a_cap, a_t and P_c (P_c is prescribed in the pressure-less variant and along some continuation paths).
 Rows per region: the weak rows K, N, F (k N each) then one row per boundary condition
 (:data:`BOUNDARY_CONDITIONS`); scalar rows: the cap's tangency at the wall (free cap), the rim
 radius, the volume (unless P_c is prescribed). The Jacobian is bordered: [[A, B], [C, D]] with A

@@ -527,6 +527,22 @@ def test_mu_derivative_matches_finite_differences():
     assert np.max(np.abs(derivative)) > 0.1   # the shear terms are there
 
 
+def test_a_broken_numba_leaves_the_numpy_assembly(monkeypatch):
+    """If importing the compiled loops fails (a broken numba installation), solves run numpy and
+    the policy records why, instead of failing."""
+    def broken(name, *args, **kwargs):
+        raise ImportError(f"simulated: cannot import {name}")
+
+    monkeypatch.setitem(numba_policy._state, "loaded", None)
+    monkeypatch.setitem(numba_policy._state, "available", True)
+    monkeypatch.setattr(numba_policy, "_import", broken)
+    monkeypatch.delenv("FEMCAPSULE_NUMBA", raising=False)
+    with numba_policy.using("compiled"):
+        assert numba_policy.choose() == "numpy"
+        assert fe.solve(RED_CELL, order=2, elements=8, accuracy=None)[0].info["assembly"] == "numpy"
+    assert "simulated" in numba_policy._state["failure"]
+
+
 def test_pointwise_forms_match_an_independent_statement():
     """femcapsule.fe.forms (the one copy of the integrands, which the assemblies and the skfem forms
     all call) against the equations written out here from the stretches (membrane's readable law

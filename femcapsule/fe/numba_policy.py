@@ -43,6 +43,7 @@ command that knows it will run many solves).
 from __future__ import annotations
 
 import contextlib
+import importlib
 import importlib.util
 import os
 
@@ -58,7 +59,7 @@ def _mode_from_environment() -> str:
     return {"0": "numpy", "1": "compiled"}.get(os.environ.get("FEMCAPSULE_NUMBA", "").strip(), "auto")
 
 
-_state = {"mode": _mode_from_environment(), "saving_us": 0.0, "available": None}
+_state = {"mode": _mode_from_environment(), "saving_us": 0.0, "available": None, "loaded": None, "failure": None}
 
 
 def compiled_available() -> bool:
@@ -92,11 +93,26 @@ def using(new: str):
 
 
 def choose() -> str:
-    """The assembly of the next solve: "numpy" or "compiled" (see the module docstring)."""
+    """The assembly of the next solve: "numpy" or "compiled" (see the module docstring). Choosing
+    "compiled" the first time imports the compiled loops; if that fails (a broken numba
+    installation) the process stays with numpy (``_state["failure"]`` says why) rather than fail."""
     wanted = _state["mode"]
     if wanted == "auto":
         wanted = "compiled" if _state["saving_us"] >= 1e6 * LOAD_SECONDS else "numpy"
-    return "compiled" if wanted == "compiled" and compiled_available() else "numpy"
+    return "compiled" if wanted == "compiled" and compiled_available() and _load_compiled() else "numpy"
+
+
+_import = importlib.import_module
+
+
+def _load_compiled() -> bool:
+    if _state["loaded"] is None:
+        try:
+            _import("femcapsule.fe.compiled")
+            _state["loaded"] = True
+        except Exception as exc:  # noqa: BLE001 - any failure of numba's import leaves numpy
+            _state["loaded"], _state["failure"] = False, f"{type(exc).__name__}: {exc}"
+    return _state["loaded"]
 
 
 def account(assembly: str, region_elements: int, jacobian: bool) -> None:

@@ -2,17 +2,17 @@
 
 The baseline a user would reach for, kept as a second independent check of the shooting and
 finite-element solvers. The equations, state variables, pole series and unknowns are those of
-:mod:`femcapsule.shooting` (see its docstring; dimensionless as in :mod:`femcapsule.geometry`);
-what differs is the numerics: 4th-order Lobatto IIIA collocation with adaptive mesh refinement
-(``solve_bvp``) instead of Runge-Kutta shooting, and a vectorised right-hand side written
-separately here.
+:mod:`femcapsule.meridian` (shared with :mod:`femcapsule.shooting`; dimensionless as in
+:mod:`femcapsule.geometry`); what differs is the numerics: 4th-order Lobatto IIIA collocation
+with adaptive mesh refinement (``solve_bvp``) instead of Runge-Kutta shooting, with the
+right-hand side evaluated on all nodes at once.
 
 Formulation
 -----------
 Each region is mapped to ``t in [0, 1]`` and the regions are stacked into one system:
 
 * cap (rows 0-5, ``(r, theta, z, T, V, s)``): ``u = u0 + (sqrt(a_cap) - u0) t`` with
-  ``u = sqrt(a)`` and ``u0 = shooting.POLE_START``; at ``t = 0`` the state equals the pole series,
+  ``u = sqrt(a)`` and ``u0 = meridian.POLE_START``; at ``t = 0`` the state equals the pole series,
   at ``t = 1`` ``r = 1``, ``theta = pi/2``;
 * free region (rows 6-11, same variables): ``a = a_t + (a_rim - a_t) t``; at ``t = 0``
   ``r = 1, theta = pi/2, z = V = s = 0, T = P_c + 1``, at ``t = 1`` ``r = rc``;
@@ -39,11 +39,12 @@ from dataclasses import replace
 import numpy as np
 from scipy.integrate import solve_bvp
 
-from . import cmc, families, shooting
+from . import cmc, families
 from .errors import InfeasibleGeometry, NotConverged
 from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem
-from .membrane import shear_difference_x, stretch
-from .result import CAP, CYLINDER, FREE, Equilibrium, Profile
+from .meridian import (POLE_START, ReferenceMap, check_cap_model, distinct, equilibrium, pole_series, slopes,
+                       volume_total, wall_exit_state)
+from .result import FREE, Equilibrium
 
 METHOD = "bvp"
 INITIAL_NODES = 41
@@ -59,18 +60,9 @@ class _Timeout(Exception):
     """The wall-clock deadline passed inside a solve_bvp call (raised from the right-hand side)."""
 
 
-def _region_rhs(x, y, pressure_jump, mu, ref, use_u):
-    """d y / d x for one region, vectorised over nodes (y: (6, m)); x is u (cap) or a (free)."""
-    r, theta, big_t = y[0], y[1], y[3]
-    a = x * x if use_u else x
-    lam2 = r * r / ref.radius_squared_array(a)
-    tau_m = big_t / r
-    tau_phi = tau_m - shear_difference_x(lam2, mu)
-    sn, cs = np.sin(theta), np.cos(theta)
-    k_m = (2.0 * pressure_jump - tau_phi * sn / r) / tau_m
-    g = x / (math.pi * r) if use_u else 1.0 / (2.0 * math.pi * r)  # ds/dx
-    dv = x * r * sn if use_u else 0.5 * r * sn
-    return np.vstack([g * cs, g * k_m, g * sn, g * tau_phi * cs, dv, g])
+def _region_rhs(x, y, pressure_jump, mu, ref, in_u):
+    """d y / d x for one region on all nodes (y: (6, m)); x is u (cap) or a (free)."""
+    return np.vstack(slopes(x, y, pressure_jump, mu, ref.radius_squared_array, in_u, np.sin, np.cos))
 
 
 class _System:
@@ -82,8 +74,8 @@ class _System:
         self.cap = cap
         self.mu = mu
         self.fixed_pressure = fixed_pressure
-        self.ref = shooting.ReferenceMap(problem.reference, problem.area)
-        self.u0 = shooting.POLE_START
+        self.ref = ReferenceMap(problem.reference, problem.area)
+        self.u0 = POLE_START
         self.n_rows = 12 if cap == "free" else 6
 
     # p <-> (P_c, tau_0, a_cap, a_t)
@@ -122,17 +114,17 @@ class _System:
         p_c, pole_tension, a_cap, a_t = self.unpack(p)
         out = []
         if self.cap == "free":
-            start = shooting.pole_series(self.u0, p_c + 1.0, pole_tension, self.mu, self.ref.pole_curvature_squared)
+            start = pole_series(self.u0, p_c + 1.0, pole_tension, self.mu, self.ref.pole_curvature_squared)
             out += list(ya[0:6] - start) + [yb[0] - 1.0, yb[1] - HALF_PI]
             free_a, free_b = ya[6:12], yb[6:12]
             cap_volume = yb[4]
         else:
             free_a, free_b = ya[0:6], yb[0:6]
             cap_volume = HEMISPHERE_VOLUME
-        out += [free_a[0] - 1.0, free_a[1] - HALF_PI, free_a[2], free_a[3] - (p_c + 1.0), free_a[4], free_a[5]]
+        out += list(free_a - wall_exit_state(p_c))
         out.append(free_b[0] - self.problem.contact_radius)
         if self.fixed_pressure is None:
-            total = cap_volume + 0.5 * (a_t - a_cap) + free_b[4] - self.problem.indent_volume
+            total = volume_total(self.problem, cap_volume, a_cap, a_t, free_b[4])
             out.append((total - self.problem.volume) / self.problem.volume)
         return np.array(out)
 
@@ -255,8 +247,7 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
     NotConverged
         solve_bvp failed at every continuation step tried, or the time limit was reached.
     """
-    if cap not in shooting.CAP_MODELS:
-        raise ValueError(f"cap must be one of {shooting.CAP_MODELS}, got {cap!r}")
+    check_cap_model(cap)
     deadline = time.monotonic() + time_limit
     if problem.pressureless and problem.mu == 0.0:
         raise InfeasibleGeometry("no equilibrium: the pressure-less state (Pc = 0) needs a shear modulus mu > 0")
@@ -326,7 +317,7 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
             continue
         x = system.unpack(sol.p)
         families.check_sealed(problem, x[0], (x[3] - x[2]) / (2.0 * math.pi))
-        if any(np.allclose(x, e.info["unknowns"], rtol=1e-6, atol=1e-8) for e in equilibria):
+        if not distinct(equilibria, x, rtol=1e-6, atol=1e-8):
             continue
         equilibria.append(_equilibrium(system, sol, dict(
             iterations=calls, residual=float(np.max(sol.rms_residuals)), tolerance=tol, nodes=int(sol.x.size),
@@ -350,59 +341,21 @@ def _as_fixed_pressure(system, sol):
     return shifted
 
 
-def _region_profile(system, a, r, z, theta, s, tau_m, code):
-    lam_phi = stretch(r, system.ref.radius_squared_array(a))
-    tau_phi = tau_m - shear_difference_x(lam_phi * lam_phi, system.mu)
-    return Profile(a=a, s=s, r=r, z=z, theta=theta, tau_m=tau_m, tau_phi=tau_phi, lambda_m=1.0 / lam_phi,
-                   lambda_phi=lam_phi, region=np.full(np.shape(a), code))
-
-
 def _equilibrium(system: _System, sol, info, points) -> Equilibrium:
-    problem = system.problem
+    """The Equilibrium of a collocation solution, sampled on ``points`` nodes per region."""
     p_c, pole_tension, a_cap, a_t = system.unpack(sol.p)
     t = np.linspace(0.0, 1.0, points)
     y = sol.sol(t)
     y[:, 0], y[:, -1] = sol.y[:, 0], sol.y[:, -1]
-    parts = []
+    cap = None
     if system.cap == "free":
         u = system.u0 + (math.sqrt(a_cap) - system.u0) * t
-        cap_y = np.hstack([np.zeros((6, 1)), y[0:6]])
-        a = np.concatenate([[0.0], u * u])
-        tau_m = np.concatenate([[pole_tension], cap_y[3, 1:] / cap_y[0, 1:]])
-        prof = _region_profile(system, a, cap_y[0], cap_y[2], cap_y[1], cap_y[5], tau_m, CAP)
-        prof.lambda_phi[0] = prof.lambda_m[0] = 1.0
-        prof.tau_phi[0] = pole_tension
-        parts.append(prof)
-        end = sol.y[0:6, -1]
-        cap_volume, cap_length, s_cap = float(end[4]), float(end[2]), float(end[5])
-        free_y, free_end = y[6:12], sol.y[6:12, -1]
+        cap, free_y = (u * u, y[0:6]), y[6:12]
     else:
-        phi = np.linspace(0.0, HALF_PI, points)
-        prof = _region_profile(system, HEMISPHERE_AREA * (1.0 - np.cos(phi)), np.sin(phi), 1.0 - np.cos(phi), phi,
-                               phi, np.full(phi.shape, p_c + 1.0), CAP)
-        prof.lambda_phi[0] = prof.lambda_m[0] = 1.0
-        prof.tau_phi[0] = p_c + 1.0
-        parts.append(prof)
-        cap_volume, cap_length, s_cap = HEMISPHERE_VOLUME, 1.0, HALF_PI
-        free_y, free_end = y[0:6], sol.y[0:6, -1]
-    lcyl = (a_t - a_cap) / (2.0 * math.pi)
-    if lcyl > 0:
-        a = np.linspace(a_cap, a_t, 33)
-        zc = cap_length + (a - a_cap) / (2.0 * math.pi)
-        parts.append(_region_profile(system, a, np.ones_like(a), zc, np.full(a.shape, HALF_PI), s_cap + (zc - cap_length),
-                                     np.full(a.shape, p_c + 1.0), CYLINDER))
-    a = a_t + (problem.rim_area - a_t) * t
-    z_t, s_t = cap_length + lcyl, s_cap + lcyl
-    parts.append(_region_profile(system, a, free_y[0], z_t + free_y[2], free_y[1], s_t + free_y[5],
-                                 free_y[3] / free_y[0], FREE))
+        free_y = y[0:6]
+    a = a_t + (system.problem.rim_area - a_t) * t
     # the farthest reach: the largest z on a fine resampling of the collocation polynomial
     fine = sol.sol(np.linspace(0.0, 1.0, 20 * points + 1))[(6 if system.cap == "free" else 0) + 2]
-    free_reach = max(float(np.max(fine)), float(free_end[2]))
-    info = dict(info, pole_tension=float(pole_tension) if system.cap == "free" else None,
-                unknowns=np.array([p_c, pole_tension, a_cap, a_t], dtype=float), wall_exit=float(a_t))
-    return Equilibrium(
-        problem=problem, method=METHOD, internal_pressure_ratio=float(p_c), cap_area=float(a_cap),
-        cap_volume=cap_volume, cap_length=cap_length, free_area=float(problem.rim_area - a_t),
-        free_volume=float(free_end[4]), free_length=float(free_end[2]), free_reach=free_reach,
-        rim_angle=float(free_end[1]), rim_tension=float(free_end[3] / free_end[0]),
-        profile=Profile.concatenate(parts), info=info)
+    free_reach = max(float(np.max(fine)), float(free_y[2, -1]))
+    return equilibrium(system.problem, METHOD, system.ref, system.mu, (p_c, pole_tension, a_cap, a_t), cap,
+                       (a, free_y), free_reach, info, points)

@@ -1,67 +1,29 @@
-"""Shooting solver: the shear-membrane equilibrium ODEs integrated in the material coordinate.
+"""Shooting solver: the meridian ODE integrated region by region, Newton on the end conditions.
 
-This is an independent reference for the finite-element solver. It integrates the equations of
-``physics.md`` (dimensionless, see :mod:`femcapsule.geometry`) region by region with a
-tight-tolerance explicit Runge-Kutta method (``solve_ivp``, DOP853, relative tolerance
-``rtol = tol / 100``, 1e-12 by default) and solves for the unknown scalars with a damped Newton
-method whose Jacobian is formed by forward differences (exactly, where it is available).
+An independent reference for the finite-element solver. The equations, the state
+``(r, theta, z, T, V, s)``, the regions, the unknowns ``x = (P_c, tau_0, a_cap, a_t)`` and the
+pole series are those of :mod:`femcapsule.meridian` (shared with the collocation solver
+:mod:`femcapsule.bvp`). Here they are integrated with a tight-tolerance explicit Runge-Kutta
+method (``solve_ivp``, DOP853, relative tolerance ``rtol = tol / 100``, 1e-12 by default) and the
+unknowns solved for with a damped Newton method whose Jacobian is formed by forward differences
+(exactly, where it is available).
 
-Equations (lengths / Rp, tensions / (Pp Rp / 2), pressures / Pp)
-----------------------------------------------------------------
-State along the meridian: ``y = (r, theta, z, T, V, s)`` with ``T = r tau_m`` (regular at the
-pole), ``V`` the volume accumulated from the start of the region and ``s`` the arc length.
-With ``g = ds/da = 1 / (2 pi r)``::
-
-    dr/da = g cos(theta)       dz/da = g sin(theta)        ds/da = g
-    dtheta/da = g k_m,         k_m = (2 DeltaP - tau_phi sin(theta) / r) / tau_m   (normal balance)
-    dT/da = g tau_phi cos(theta)                                              (tangential balance)
-    dV/da = r sin(theta) / 2
-    tau_m = T / r,   lambda_phi = r / r0(a),   tau_phi = tau_m - mu (lambda_phi**-2 - lambda_phi**2)
-
-``DeltaP = P_c + 1`` in the cap and ``P_c`` in the free region. The first integrals of the axial
-force (``tau_m sin(theta) = (P_c + 1) r`` in the cap, ``r tau_m sin(theta) = P_c r**2 + 1`` in
-the free region) are *not* imposed: they are a by-product, checked by the tests.
-
-Regions and unknowns
---------------------
-* cap ``[0, a_cap]``: integrated in ``u = sqrt(a)`` (which makes ``r ~ u / sqrt(pi)`` and every
-  state component smooth at the pole) from ``u0 = 1e-3`` with the small-arc-length series below;
-  end conditions ``r = 1``, ``theta = pi / 2``.
-* cylinder ``[a_cap, a_t]``: ``r = 1``, ``theta = pi / 2``, ``tau_m = P_c + 1``; nothing to
-  integrate.
-* free region ``[a_t, a_rim]``: starts tangent to the wall (``r = 1, theta = pi / 2,
-  T = P_c + 1``) and must end at ``r = rc``.
-* volume: ``V_cap + pi Lcyl + V_free - indent_volume = V`` with ``Lcyl = (a_t - a_cap) / (2 pi)``.
-
-Unknowns ``x = (P_c, tau_0, a_cap, a_t)`` (``tau_0``: the isotropic tension at the pole);
-residuals ``(r_cap - 1, theta_cap - pi/2, r_rim - rc, (V_total - V) / V)``. With
+Residuals: ``(r_cap - 1, theta_cap - pi/2, r_rim - rc, (V_total - V) / V)``. With
 ``problem.pressureless`` ``P_c = 0`` is fixed and the volume residual dropped; with
-``cap="hemisphere"`` the cap is the hemisphere of radius 1 (``a_cap = 2 pi``) and ``tau_0`` and
-the two cap residuals are dropped (its profile reports ``tau_m = P_c + 1``, the exact axial
-balance on a hemisphere, and ``tau_phi`` from the shear law).
-
-Pole series
------------
-With ``s`` the arc length from the pole, ``k0 = (P_c + 1) / tau_0`` the pole curvature and
-``kappa`` the pole curvature of the reference shape (``r0**2 = a/pi - kappa**2 (a/pi)**2 / 4 +
-...``; ``kappa**2 = 4 pi / A`` for the sphere), the equations give::
-
-    s     = sqrt(a/pi) (1 + k0**2 a / (24 pi))
-    r     = s - k0**2 s**3 / 6
-    theta = k0 s + theta3 s**3,        theta3 = -t2 k0 / tau_0,   t2 = mu (kappa**2 - k0**2) / 4
-    z     = k0 s**2 / 2 + (theta3 - k0**3 / 6) s**4 / 4
-    tau_m = tau_0 + t2 s**2,   tau_phi = tau_0 + 3 t2 s**2,   V = pi k0 s**4 / 4
-
-truncated at ``O(s**5)`` (``~ 5e-17`` at the start ``a0 = 1e-6``).
+``cap="hemisphere"`` ``tau_0`` and ``a_cap`` and the two cap residuals are dropped (its profile
+reports ``tau_m = P_c + 1``, the exact axial balance on a hemisphere, and ``tau_phi`` from the
+shear law).
 
 Start and continuation
 ----------------------
 The fluid solution (:mod:`femcapsule.cmc`, exact for ``mu = 0``) gives ``x``; the Newton method
 is tried directly at the target ``mu`` and, if that fails, the solution is continued from
-``mu = 0`` with an adaptive step (halved on failure, doubled on success, secant predictor).
-When the fluid problem has no sealed equilibrium but ``mu > 0``, the volume is continued too,
-from the nearest fluid-feasible volume. The pressure-less variant is reached from the
-volume-constrained solution by continuing the fixed ``P_c`` to 0.
+``mu = 0`` by pseudo-arclength continuation (through folds, which are reported). When the fluid
+problem has no sealed equilibrium but ``mu > 0``, the volume is continued too, from the nearest
+fluid-feasible volume. The pressure-less variant is reached from the volume-constrained solution
+by continuing the fixed ``P_c`` to 0. Each fluid start is one *family*; the families share the
+time limit (:class:`femcapsule.meridian.FamilyClock`): one that runs out of time is reported in
+the warnings of the equilibria the others found.
 """
 
 from __future__ import annotations
@@ -71,19 +33,17 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
-from numpy.polynomial import chebyshev as cheb
 from scipy.integrate import solve_ivp
 
 from . import cmc, families
 from .errors import InfeasibleGeometry, NotConverged
-from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem, SphereReference
-from .membrane import shear_difference_x, stretch
-from .result import CAP, CYLINDER, FREE, Equilibrium, Profile
+from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem
+from .meridian import (POLE_START, ReferenceMap, check_cap_model, distinct, equilibrium, pole_series,
+                       slopes, volume_total, wall_exit_state)
+from .result import Equilibrium
 
 METHOD = "shooting"
-POLE_START = 1e-3  # u0 = sqrt(a0): the cap integration starts at a0 = 1e-6 (series error ~ 5e-17)
 MIN_RADIUS = 1e-3  # a free meridian pinching below this radius is a failed trial, not a solution
-CAP_MODELS = ("free", "hemisphere")
 RUNAWAY_STEPS = 10  # accepted steps with t stalled (< 1e-3) but the unknowns moving: an asymptote
 STEPS_AFTER_FOLD = 10  # a family that turned back is followed this far for a second turn, no further
 NEWTON_ITERATIONS = 30  # per Newton solve (one continuation step); max_iterations bounds the total
@@ -95,7 +55,7 @@ class _TrialFailed(Exception):
 
 
 class _Timeout(Exception):
-    pass
+    """The family's deadline passed (checked before every integration)."""
 
 
 class _BudgetExhausted(Exception):
@@ -103,107 +63,8 @@ class _BudgetExhausted(Exception):
 
 
 # --------------------------------------------------------------------------------------------
-# the reference shape, as a fast scalar function
+# right-hand sides: the shared equations, with a bound on the work of one integration
 # --------------------------------------------------------------------------------------------
-class ReferenceMap:
-    """``r0(a)**2`` of the stress-free shape as a cheap scalar function, and its pole curvature.
-
-    The sphere is exact: ``r0**2 = a (A - a) / (pi A)``. Any other reference is represented by a
-    piecewise polynomial (64 equal pieces of ``[0, A]``, degree 12, interpolated at Chebyshev
-    points and evaluated by Horner's rule in plain floats, which is ~100 times faster than a
-    global Chebyshev series in a scalar ODE right-hand side) of the smooth ratio
-    ``h(a) = r0(a)**2 / (a (A - a))``; this keeps the *relative* accuracy of ``r0**2`` (about
-    1e-13) uniform up to the poles, where the stretch ``r / r0`` is a ratio of small numbers.
-
-    Attributes
-    ----------
-    pole_curvature_squared : float
-        ``kappa**2`` with ``r0**2 = a/pi - kappa**2 (a/pi)**2 / 4 + O(a**3)`` at ``a = 0``.
-    """
-
-    PIECES = 64
-    DEGREE = 12
-
-    def __init__(self, reference, area: float):
-        self.area = float(area)
-        if isinstance(reference, SphereReference):
-            self._h0 = 1.0 / (math.pi * self.area)
-            self._pieces = None
-            c2 = -self._h0
-        else:
-            area_ = self.area
-
-            def ratio(a):
-                return reference.radius_squared(a) / (a * (area_ - a))
-
-            self._edges = np.linspace(0.0, area_, self.PIECES + 1)
-            self._pieces = []
-            for lo, hi in zip(self._edges[:-1], self._edges[1:]):
-                series = cheb.Chebyshev.interpolate(ratio, self.DEGREE, domain=[lo, hi])
-                if lo == 0.0:
-                    h0, dh0 = float(series(0.0)), float(series.deriv()(0.0))
-                # monomials in the local variable t in [-1, 1], highest power first (Horner)
-                self._pieces.append((float(lo), float(hi), [float(c) for c in cheb.cheb2poly(series.coef)[::-1]]))
-            self._coef_table = np.array([coef for _, _, coef in self._pieces])
-            self._h0 = h0
-            c2 = area_ * dh0 - h0
-        self.pole_curvature_squared = -4.0 * math.pi**2 * c2
-
-    def radius_squared(self, a: float) -> float:
-        """``r0(a)**2`` for a scalar ``a`` in ``[0, A]``."""
-        if self._pieces is None:
-            return a * (self.area - a) * self._h0
-        i = min(max(int(a / self.area * self.PIECES), 0), self.PIECES - 1)
-        lo, hi, coef = self._pieces[i]
-        t = (2.0 * a - lo - hi) / (hi - lo)
-        acc = 0.0
-        for c in coef:
-            acc = acc * t + c
-        return a * (self.area - a) * acc
-
-    def radius_squared_array(self, a):
-        """``r0(a)**2`` for an array ``a``."""
-        a = np.asarray(a, dtype=float)
-        if self._pieces is None:
-            return a * (self.area - a) * self._h0
-        piece = np.clip((a / self.area * self.PIECES).astype(int), 0, self.PIECES - 1)
-        lo, hi = self._edges[piece], self._edges[piece + 1]
-        t = (2.0 * a - lo - hi) / (hi - lo)
-        coef = self._coef_table[piece]
-        acc = np.zeros_like(a)
-        for k in range(coef.shape[-1]):
-            acc = acc * t + coef[..., k]
-        return a * (self.area - a) * acc
-
-
-def pole_series(u: float, pressure_jump: float, pole_tension: float, mu: float, kappa2: float) -> np.ndarray:
-    """State ``(r, theta, z, T, V, s)`` of the cap at ``a = u**2`` from the pole series.
-
-    See the module docstring; truncation error ``O(s**5)``. ``pressure_jump`` is ``P_c + 1``.
-    """
-    k0 = pressure_jump / pole_tension
-    t2 = mu * (kappa2 - k0 * k0) / 4.0
-    theta3 = -t2 * k0 / pole_tension
-    a = u * u
-    s = math.sqrt(a / math.pi) * (1.0 + k0 * k0 * a / (24.0 * math.pi))
-    r = s - k0 * k0 * s**3 / 6.0
-    theta = k0 * s + theta3 * s**3
-    z = 0.5 * k0 * s * s + 0.25 * (theta3 - k0**3 / 6.0) * s**4
-    tension = pole_tension + t2 * s * s
-    volume = 0.25 * math.pi * k0 * s**4
-    return np.array([r, theta, z, r * tension, volume, s])
-
-
-# --------------------------------------------------------------------------------------------
-# right-hand sides (scalar math: solve_ivp calls them one point at a time)
-# --------------------------------------------------------------------------------------------
-def _tensions(a, r, theta, big_t, mu, ref):
-    lam2 = r * r / ref.radius_squared(a)  # lambda_phi**2
-    tau_m = big_t / r
-    tau_phi = tau_m - shear_difference_x(lam2, mu)
-    return tau_m, tau_phi
-
-
 def _spend(budget):
     # a trial far from a solution can make the integrator crawl: bound its work
     budget[0] -= 1
@@ -214,23 +75,13 @@ def _spend(budget):
 def _cap_rhs(u, y, pressure_jump, mu, ref, budget):
     """d y / d u in the cap, u = sqrt(a)."""
     _spend(budget)
-    r, theta, _, big_t, _, _ = y
-    sn, cs = math.sin(theta), math.cos(theta)
-    tau_m, tau_phi = _tensions(u * u, r, theta, big_t, mu, ref)
-    k_m = (2.0 * pressure_jump - tau_phi * sn / r) / tau_m
-    g = u / (math.pi * r)  # ds/du = (da/du) (ds/da) = 2u / (2 pi r)
-    return [g * cs, g * k_m, g * sn, g * tau_phi * cs, u * r * sn, g]
+    return slopes(u, y, pressure_jump, mu, ref.radius_squared, True)
 
 
 def _free_rhs(a, y, pressure_jump, mu, ref, budget):
     """d y / d a in the free region."""
     _spend(budget)
-    r, theta, _, big_t, _, _ = y
-    sn, cs = math.sin(theta), math.cos(theta)
-    tau_m, tau_phi = _tensions(a, r, theta, big_t, mu, ref)
-    k_m = (2.0 * pressure_jump - tau_phi * sn / r) / tau_m
-    g = 1.0 / (2.0 * math.pi * r)
-    return [g * cs, g * k_m, g * sn, g * tau_phi * cs, 0.5 * r * sn, g]
+    return slopes(a, y, pressure_jump, mu, ref.radius_squared, False)
 
 
 def _pinch(_, y, *args):
@@ -278,12 +129,12 @@ class Shooter:
         Relative tolerance of the integrator (absolute tolerance ``1e-3 rtol``; all state
         components are O(1) away from the pole).
     deadline : float
-        ``time.monotonic()`` value after which any evaluation raises :class:`NotConverged`.
+        ``time.monotonic()`` value after which any integration raises ``_Timeout`` (the solver
+        sets it per family).
     """
 
     def __init__(self, problem: Problem, cap: str = "free", rtol: float = 1e-12, deadline: float = math.inf):
-        if cap not in CAP_MODELS:
-            raise ValueError(f"cap must be one of {CAP_MODELS}, got {cap!r}")
+        check_cap_model(cap)
         self.problem = problem
         self.cap = cap
         self.rtol = rtol
@@ -327,8 +178,7 @@ class Shooter:
         a_rim = self.problem.rim_area
         if not (p_c > -1.0 and a_t < a_rim):
             raise _TrialFailed("free-region parameters out of range")
-        y0 = np.array([1.0, HALF_PI, 0.0, p_c + 1.0, 0.0, 0.0])
-        sol = solve_ivp(_free_rhs, (a_t, a_rim), y0, method="DOP853", rtol=self.rtol, atol=self.atol,
+        sol = solve_ivp(_free_rhs, (a_t, a_rim), wall_exit_state(p_c), method="DOP853", rtol=self.rtol, atol=self.atol,
                         args=(p_c, mu, self.ref, [MAX_EVALUATIONS]), events=(_pinch, _slack, _turn), dense_output=dense)
         self.evaluations += 1
         if sol.status != 0:
@@ -354,7 +204,7 @@ class Shooter:
             cap_volume, a_cap = HEMISPHERE_VOLUME, HEMISPHERE_AREA
         out.append(free_end[0] - self.problem.contact_radius)
         if self.params.fixed_pressure is None:
-            total = cap_volume + 0.5 * (x[3] - a_cap) + free_end[4] - self.problem.indent_volume
+            total = volume_total(self.problem, cap_volume, a_cap, x[3], free_end[4])
             out.append((total - self.params.volume) / self.params.volume)
         return np.array(out)
 
@@ -658,8 +508,7 @@ def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterat
     NotConverged
         Newton or continuation failed, or the time limit was reached (``history``: residuals).
     """
-    if cap not in CAP_MODELS:
-        raise ValueError(f"cap must be one of {CAP_MODELS}, got {cap!r}")
+    check_cap_model(cap)
     if profile_points < 3:
         raise ValueError("profile_points must be >= 3")
     rtol = min(max(tol / 100.0, 3e-14), 1e-6)
@@ -681,7 +530,7 @@ def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterat
     equilibria = []
     for x, norm, its, steps, history, branch in found:
         families.check_sealed(problem, x[0], (x[3] - x[2]) / (2.0 * math.pi))
-        if any(np.allclose(x, e.info["unknowns"], rtol=1e-7, atol=1e-9) for e in equilibria):
+        if not distinct(equilibria, x, rtol=1e-7, atol=1e-9):
             continue
         shooter.params = _Parameters(problem.mu, problem.volume, 0.0 if problem.pressureless else None)
         equilibria.append(_equilibrium(shooter, x, dict(
@@ -813,61 +662,21 @@ def _from_fluid_starts(problem: Problem, shooter: Shooter, tol, max_iterations):
 # --------------------------------------------------------------------------------------------
 # the returned equilibrium
 # --------------------------------------------------------------------------------------------
-def _region_profile(problem, ref, mu, a, r, z, theta, s, tau_m, code):
-    lam_phi = stretch(r, ref.radius_squared_array(a))
-    tau_phi = tau_m - shear_difference_x(lam_phi * lam_phi, mu)
-    return Profile(a=a, s=s, r=r, z=z, theta=theta, tau_m=tau_m, tau_phi=tau_phi, lambda_m=1.0 / lam_phi,
-                   lambda_phi=lam_phi, region=np.full(a.shape, code))
-
-
 def _equilibrium(shooter: Shooter, x, info, points) -> Equilibrium:
-    problem, ref, mu = shooter.problem, shooter.ref, shooter.params.mu
+    """The Equilibrium of the solution ``x``: both regions re-integrated with dense output."""
+    problem = shooter.problem
     p_c, pole_tension, a_cap, a_t = x
-    _, ends = shooter.residual(x)
-    parts = []
+    cap = None
     if shooter.cap == "free":
         cap_sol = shooter.integrate_cap(p_c, pole_tension, a_cap, dense=True)
         u = np.linspace(POLE_START, math.sqrt(a_cap), points - 1)
         y = cap_sol.sol(u)
         y[:, -1] = cap_sol.y[:, -1]
-        pole = np.array([[0.0], [0.0], [0.0], [0.0], [0.0], [0.0]])
-        y = np.hstack([pole, y])
-        a = np.concatenate([[0.0], u * u])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tau_m = np.where(y[0] > 0, y[3] / np.where(y[0] > 0, y[0], 1.0), pole_tension)
-        cap_profile = _region_profile(problem, ref, mu, a, y[0], y[2], y[1], y[5], tau_m, CAP)
-        cap_profile.lambda_phi[0] = cap_profile.lambda_m[0] = 1.0  # pole: isotropic, unstretched
-        cap_profile.tau_phi[0] = pole_tension
-        parts.append(cap_profile)
-        cap_volume, cap_length, s_cap = float(cap_sol.y[4, -1]), float(cap_sol.y[2, -1]), float(cap_sol.y[5, -1])
-    else:
-        phi = np.linspace(0.0, HALF_PI, points)
-        a = HEMISPHERE_AREA * (1.0 - np.cos(phi))
-        parts.append(_region_profile(problem, ref, mu, a, np.sin(phi), 1.0 - np.cos(phi), phi, phi,
-                                     np.full(phi.shape, p_c + 1.0), CAP))
-        parts[-1].lambda_phi[0] = parts[-1].lambda_m[0] = 1.0
-        parts[-1].tau_phi[0] = p_c + 1.0
-        cap_volume, cap_length, s_cap = HEMISPHERE_VOLUME, 1.0, HALF_PI
-    lcyl = (a_t - a_cap) / (2.0 * math.pi)
-    if lcyl > 0:
-        a = np.linspace(a_cap, a_t, 33)
-        zc = cap_length + (a - a_cap) / (2.0 * math.pi)
-        parts.append(_region_profile(problem, ref, mu, a, np.ones_like(a), zc, np.full(a.shape, HALF_PI),
-                                     s_cap + (zc - cap_length), np.full(a.shape, p_c + 1.0), CYLINDER))
+        cap = (u * u, y)
     free_sol = shooter.integrate_free(p_c, a_t, dense=True)
     a = np.linspace(a_t, problem.rim_area, points)
     y = free_sol.sol(a)
     y[:, 0], y[:, -1] = free_sol.y[:, 0], free_sol.y[:, -1]
-    z_t, s_t = cap_length + lcyl, s_cap + lcyl
-    parts.append(_region_profile(problem, ref, mu, a, y[0], z_t + y[2], y[1], s_t + y[5], y[3] / y[0], FREE))
-    rim = free_sol.y[:, -1]
-    turning = free_sol.y_events[2]
-    free_reach = max(float(np.max(y[2])), float(rim[2]), *(float(e[2]) for e in turning))
-    info = dict(info, pole_tension=float(pole_tension) if shooter.cap == "free" else None,
-                unknowns=np.array(x, dtype=float), wall_exit=float(a_t))
-    return Equilibrium(
-        problem=problem, method=METHOD, internal_pressure_ratio=float(p_c), cap_area=float(a_cap),
-        cap_volume=cap_volume, cap_length=cap_length, free_area=float(problem.rim_area - a_t),
-        free_volume=float(rim[4]), free_length=float(rim[2]), free_reach=free_reach,
-        rim_angle=float(rim[1]), rim_tension=float(rim[3] / rim[0]), profile=Profile.concatenate(parts),
-        info=info)
+    # the farthest reach: the samples, the rim and every point where the meridian turns back
+    free_reach = max(float(np.max(y[2])), float(free_sol.y[2, -1]), *(float(e[2]) for e in free_sol.y_events[2]))
+    return equilibrium(problem, METHOD, shooter.ref, shooter.params.mu, x, cap, (a, y), free_reach, info, points)

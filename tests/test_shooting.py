@@ -1,9 +1,9 @@
 """Tests of the shooting solver against independent references.
 
-References: the exact fluid solution (cmc, ~1e-13), the reference shapes of geometry.py, the
-axial-force first integrals (not imposed by the solver: it integrates the tangential balance),
+References: the exact fluid solution (cmc, ~1e-13), the axial-force first integrals (not imposed by the solver: it integrates the tangential balance),
 quadratures of the returned profile, and self-convergence in the integrator tolerance. The
-agreement with the collocation solver is tested in test_bvp.py.
+agreement with the collocation solver is tested in test_bvp.py, the shared equations (reference
+map, pole series) in test_meridian.py.
 """
 
 import math
@@ -11,7 +11,7 @@ import re
 
 import numpy as np
 import pytest
-from scipy.integrate import simpson, solve_ivp
+from scipy.integrate import simpson
 
 from femcapsule import cmc, shooting
 from femcapsule.errors import InfeasibleGeometry, NotConverged
@@ -36,54 +36,6 @@ def unknowns_of(eq):
 def red_cell():
     problem = Problem(mu=RED_CELL_MU, **RED_CELL)
     return problem, shooting.solve(problem)
-
-
-# ---- building blocks -------------------------------------------------------------------------
-@pytest.mark.parametrize("kind", ["sphere", "biconcave"])
-def test_reference_map_matches_reference_shape(kind):
-    problem = Problem(mu=0.0, reference_kind=kind, **RED_CELL)
-    ref = shooting.ReferenceMap(problem.reference, problem.area)
-    # a in [1e-3, 0.95 A]: near the poles the reference's own r0^2 loses relative digits (sphere:
-    # cancellation in 1 - a/A; disc: absolute accuracy of its a(t) series), so there the map is
-    # checked against the two-term pole expansion instead
-    a = np.linspace(1e-3, 0.95 * problem.area, 997)
-    exact = problem.reference.radius_squared(a)
-    assert np.max(np.abs(ref.radius_squared_array(a) / exact - 1.0)) < 1e-12
-    small = np.array([1e-10, 1e-8, 1e-6])
-    expansion = small / math.pi * (1 - ref.pole_curvature_squared * small / (4 * math.pi))
-    np.testing.assert_allclose(ref.radius_squared_array(small), expansion, rtol=1e-12)
-    assert abs(ref.radius_squared(3.3) / problem.reference.radius_squared(3.3) - 1.0) < 1e-12
-    # pole curvature from the reference's exact slope d(r0^2)/da = 1/pi - kappa^2 a / (2 pi^2) + O(a^2)
-    h = 1e-4
-    d1, d2 = problem.reference.d_radius_squared(np.array([h, 2 * h]))
-    slope = (4 * (d1 - 1 / math.pi) - (d2 - 1 / math.pi)) / (2 * h)  # Richardson, O(h^2)
-    assert ref.pole_curvature_squared == pytest.approx(-2 * math.pi**2 * slope, rel=1e-5)
-    if kind == "sphere":
-        assert ref.pole_curvature_squared == pytest.approx(4 * math.pi / problem.area, rel=1e-14)
-
-
-@pytest.mark.parametrize("mu", [0.0, 0.48, 3.0])
-def test_pole_series_has_fifth_order_error(mu):
-    """The series at u1 vs integrating the ODE (rtol 1e-13) from u0 = 1e-4 up to u1.
-
-    r, theta, T are exact to O(s^5) (z to O(s^6)): halving s must cut their error ~32 times; a
-    wrong s^3 coefficient would cut it only 8 times and give errors ~1e-6 instead of ~1e-10.
-    """
-    problem = Problem(mu=mu, reference_kind="biconcave", **RED_CELL)
-    ref = shooting.ReferenceMap(problem.reference, problem.area)
-    jump, pole_tension, u0 = 2.3, 1.7, 1e-4
-    y0 = shooting.pole_series(u0, jump, pole_tension, mu, ref.pole_curvature_squared)
-    errors = []
-    for u1 in (0.06, 0.03):
-        sol = solve_ivp(shooting._cap_rhs, (u0, u1), y0, method="DOP853", rtol=1e-13, atol=1e-18,
-                        args=(jump, mu, ref, [10**6]))
-        series = shooting.pole_series(u1, jump, pole_tension, mu, ref.pole_curvature_squared)
-        errors.append(np.abs(sol.y[:, -1] - series))
-        assert abs(sol.y[4, -1] / series[4] - 1) < 4 * u1**2  # volume: leading term, O(s^2) relative
-    coarse, fine = errors
-    rows = [0, 1, 3, 5]  # r, theta, T, s
-    assert np.all(coarse[rows] < 3e-7) and np.all(fine[rows] < 1e-8)
-    assert np.all(coarse[rows] / fine[rows] > 20)
 
 
 # ---- mu = 0: the exact fluid solution ----------------------------------------------------------

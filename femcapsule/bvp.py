@@ -42,7 +42,7 @@ from scipy.integrate import solve_bvp
 from . import cmc, families
 from .errors import InfeasibleGeometry, NotConverged
 from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem
-from .meridian import (POLE_START, ReferenceMap, check_cap_model, distinct, equilibrium, pole_series, slopes,
+from .meridian import (POLE_START, FamilyClock, ReferenceMap, check_cap_model, distinct, equilibrium, pole_series, slopes,
                        volume_total, wall_exit_state)
 from .result import FREE, Equilibrium
 
@@ -229,7 +229,9 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
     max_nodes : int
         Mesh size limit of ``solve_bvp``.
     time_limit : float
-        Wall-clock seconds for the whole call (NotConverged when exceeded).
+        Wall-clock seconds for the whole call, shared by the fluid starts as in
+        :func:`femcapsule.shooting.solve`: equilibria found are returned with a warning naming a
+        family that was not finished; NotConverged only when nothing was found.
     profile_points : int
         Samples of the cap and of the free region in the returned profile.
 
@@ -238,96 +240,126 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
     list of Equilibrium
         One per fluid equilibrium it could be continued from, distinct, ordered by free area.
         ``info``: iterations (solve_bvp calls), residual (max rms collocation residual), tolerance,
-        nodes, history, cap_model, pole_tension, branch.
+        nodes, history, cap_model, pole_tension, branch (index of the fluid start), warnings.
 
     Raises
     ------
     InfeasibleGeometry
-        No fluid start (mu = 0 without a sealed equilibrium), Lcyl < 0 or P_c <= -1 at the solution.
+        No fluid start (mu = 0 without a sealed equilibrium), or every family ended without an
+        equilibrium at the target (Lcyl < 0, P_c <= -1; ``family_end``, ``family_ends``).
     NotConverged
-        solve_bvp failed at every continuation step tried, or the time limit was reached.
+        Nothing found and solve_bvp failed on a family, or a family was not finished within the
+        time limit.
     """
     check_cap_model(cap)
-    deadline = time.monotonic() + time_limit
+    end = time.monotonic() + time_limit
     if problem.pressureless and problem.mu == 0.0:
         raise InfeasibleGeometry("no equilibrium: the pressure-less state (Pc = 0) needs a shear modulus mu > 0")
     fluid = replace(problem, mu=0.0, pressureless=False, reference=problem.reference)
     starts = cmc.solve(fluid)  # InfeasibleGeometry propagates: no fluid start
-    equilibria, failures, infeasible = [], [], []
-    mu_parameter = families.shear_modulus(problem)
-    for branch, fluid_eq in enumerate(starts):
-        history: list[float] = []
-        trace: list = []  # (s, P_c, Lcyl) along the shear continuation, s = mu / problem.mu
-        system = _System(problem, cap, problem.mu, None, deadline)
-        stage = "direct"
+    found, failures, infeasible = {}, {}, {}
+    clock = FamilyClock(len(starts), time_limit, end)
+    for branch, deadline in clock.families():
         try:
-            mesh, y, p = _fluid_guess(system, fluid_eq, INITIAL_NODES)
-            # the direct attempt may fail by mesh growth: cap it so that failing is cheap
-            sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
-            calls = 1
-            if not ok:
-                system.mu = 0.0
-                sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
-                if not ok:
-                    raise NotConverged(f"bvp: no convergence even at mu = 0 ({sol.message})", history)
-
-                def set_mu(s):
-                    system.mu = s * problem.mu
-
-                def physical_end(path):
-                    # stop where the family visibly ends: the seal lost, or P_c + 1 < 0.1 and falling to -1
-                    return families.classify_end([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in path],
-                                                 problem.mu, mu_parameter, tension_end=EARLY_TENSION_END,
-                                                 rp_um=problem.pipette_radius_um)
-
-                stage = "shear"
-                sol = _continue(system, set_mu, sol, tol, max_nodes, deadline, history,
-                                first_step=0.5, trace=trace, stop=physical_end)
-            if problem.pressureless:
-                stage = "pressure"
-                p_c, pole_tension, a_cap, a_t = system.unpack(sol.p)
-                start_pressure = p_c
-                system.fixed_pressure = p_c
-                sol = _as_fixed_pressure(system, sol)
-
-                def set_pressure(s):
-                    system.fixed_pressure = (1.0 - s) * start_pressure
-
-                sol = _continue(system, set_pressure, sol, tol, max_nodes, deadline, history)
-            calls += len(history)
-        except InfeasibleGeometry as exc:
-            end = getattr(exc, "family_end", None) or families.FamilyEnd(families.FOLD, None, str(exc))
-            infeasible.append(families.labelled(end, f"family from fluid branch {branch}"))
+            kind, outcome = _follow(problem, cap, starts[branch], branch, tol, max_nodes, deadline)
+        except _Timeout as exc:
+            clock.timed_out(branch, str(exc))
             continue
-        except (NotConverged, _Timeout) as exc:
-            # the physics of the path followed so far (the same verdict as the shooting solver's)
-            physics = families.classify_end([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in trace], problem.mu,
-                                            mu_parameter, rp_um=problem.pipette_radius_um) if stage == "shear" else None
-            if physics is not None:
-                infeasible.append(families.labelled(physics, f"family from fluid branch {branch}"))
-            elif isinstance(exc, _Timeout):
-                failures.append(NotConverged(
-                    f"bvp: time limit of {time_limit:g} s reached ({stage} stage, family from fluid branch {branch}"
-                    + (f", followed to {mu_parameter.show(trace[-1][0] * problem.mu, False)}" if trace else "")
-                    + ")", history))
-            else:
-                failures.append(exc)
-            if time.monotonic() > deadline:
-                break
-            continue
+        failures.pop(branch, None)
+        infeasible.pop(branch, None)
+        {"ok": found, "infeasible": infeasible, "failed": failures}[kind][branch] = outcome
+    equilibria, unsealed = [], []
+    for branch in sorted(found):
+        system, sol, calls, history = found[branch]
         x = system.unpack(sol.p)
-        families.check_sealed(problem, x[0], (x[3] - x[2]) / (2.0 * math.pi))
+        try:
+            families.check_sealed(problem, x[0], (x[3] - x[2]) / (2.0 * math.pi))
+        except InfeasibleGeometry as exc:
+            unsealed.append(exc)  # outside the model; the other families' equilibria still count
+            continue
         if not distinct(equilibria, x, rtol=1e-6, atol=1e-8):
             continue
         equilibria.append(_equilibrium(system, sol, dict(
             iterations=calls, residual=float(np.max(sol.rms_residuals)), tolerance=tol, nodes=int(sol.x.size),
-            history=history, cap_model=cap, branch=branch), profile_points))
+            history=history, cap_model=cap, branch=branch, warnings=clock.warnings()), profile_points))
     if not equilibria:
-        if infeasible:
-            raise families.combined_error(infeasible)
-        raise NotConverged(str(failures[0]), failures[0].history)
+        ends = [infeasible[k] for k in sorted(infeasible)]
+        if clock.unfinished:
+            raise clock.not_converged(METHOD, [e.message for e in ends])
+        if ends:
+            raise families.combined_error(ends)
+        if unsealed:
+            raise unsealed[0]
+        exc = failures[min(failures)]
+        raise NotConverged(str(exc), exc.history)
     equilibria.sort(key=lambda e: e.free_area)
     return equilibria
+
+
+def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, branch: int, tol, max_nodes, deadline):
+    """The family from the fluid equilibrium ``fluid_eq`` (fluid start ``branch``) at the target.
+
+    A direct solve at the target shear modulus from the interpolated fluid shape; if that fails,
+    mu continued from 0, stopping where the family visibly ends; then, for the pressure-less
+    variant, P_c lowered to 0. Returns ``("ok", (system, sol, solve_bvp calls, history))``,
+    ``("infeasible", FamilyEnd)`` or ``("failed", NotConverged)``; raises ``_Timeout`` when the
+    deadline passed before the family showed how it ends.
+    """
+    history: list[float] = []
+    trace: list = []  # (s, P_c, Lcyl) along the shear continuation, s = mu / problem.mu
+    mu_parameter = families.shear_modulus(problem)
+    origin = f"family from fluid start {branch}"
+    system = _System(problem, cap, problem.mu, None, deadline)
+    stage = "direct"
+    try:
+        mesh, y, p = _fluid_guess(system, fluid_eq, INITIAL_NODES)
+        # the direct attempt may fail by mesh growth: cap it so that failing is cheap
+        sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
+        calls = 1
+        if not ok:
+            system.mu = 0.0
+            sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
+            if not ok:
+                raise NotConverged(f"bvp: no convergence even at mu = 0 ({sol.message})", history)
+
+            def set_mu(s):
+                system.mu = s * problem.mu
+
+            def physical_end(path):
+                # stop where the family visibly ends: the seal lost, or P_c + 1 < 0.1 and falling to -1
+                return families.classify_end([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in path],
+                                             problem.mu, mu_parameter, tension_end=EARLY_TENSION_END,
+                                             rp_um=problem.pipette_radius_um)
+
+            stage = "shear"
+            sol = _continue(system, set_mu, sol, tol, max_nodes, deadline, history,
+                            first_step=0.5, trace=trace, stop=physical_end)
+        if problem.pressureless:
+            stage = "pressure"
+            start_pressure = system.unpack(sol.p)[0]
+            system.fixed_pressure = start_pressure
+            sol = _as_fixed_pressure(system, sol)
+
+            def set_pressure(s):
+                system.fixed_pressure = (1.0 - s) * start_pressure
+
+            sol = _continue(system, set_pressure, sol, tol, max_nodes, deadline, history)
+        calls += len(history)
+    except InfeasibleGeometry as exc:
+        end = getattr(exc, "family_end", None) or families.FamilyEnd(families.FOLD, None, str(exc))
+        return "infeasible", families.labelled(end, origin)
+    except (NotConverged, _Timeout) as exc:
+        # the physics of the path followed so far (the same verdict as the shooting solver's)
+        physics = families.classify_end([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in trace], problem.mu,
+                                        mu_parameter, rp_um=problem.pipette_radius_um) if stage == "shear" else None
+        if physics is not None:
+            return "infeasible", families.labelled(physics, origin)
+        if isinstance(exc, _Timeout):
+            reached = f"followed to {mu_parameter.show(trace[-1][0] * problem.mu, False)}" if trace else "not started"
+            raise _Timeout(f"{stage} stage, {reached}") from None
+        return "failed", exc
+    system.deadline = math.inf  # the solution is found: sampling its profile is not timed
+    return "ok", (system, sol, calls, history)
 
 
 def _as_fixed_pressure(system, sol):

@@ -55,10 +55,12 @@ truncated at ``O(s**5)`` (``~ 5e-17`` at the start ``a0 = POLE_START**2 = 1e-6``
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 from numpy.polynomial import chebyshev as cheb
 
+from .errors import NotConverged
 from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem, SphereReference
 from .membrane import shear_difference_x, stretch
 from .result import CAP, CYLINDER, FREE, Equilibrium, Profile
@@ -279,3 +281,63 @@ def equilibrium(problem: Problem, method: str, ref: ReferenceMap, mu: float, unk
 def distinct(equilibria, unknowns, rtol: float, atol: float) -> bool:
     """Whether ``unknowns`` differ from those of every equilibrium in ``equilibria``."""
     return not any(np.allclose(unknowns, e.info["unknowns"], rtol=rtol, atol=atol) for e in equilibria)
+
+
+# --------------------------------------------------------------------------------------------
+# several families within one time limit
+# --------------------------------------------------------------------------------------------
+class FamilyClock:
+    """Deadlines for the families (one per fluid start) of one solve that share a time limit.
+
+    A family that takes all the time must not cost the equilibria of the others (issue 15), so
+    each family gets an equal share of the time left when it starts: ``n`` families, the first
+    ``1/n`` of the limit, the last all that is left. A family stopped by its share while later
+    families still had time reserved is tried again at the end, from the start, with the time
+    then left (shared equally among such families); one stopped by the limit itself is
+    *unfinished*: :meth:`warnings` names it in every equilibrium the other families found, and
+    when none was found the solve is NotConverged, never "no equilibrium".
+
+    Usage: ``for k, deadline in clock.families(): ...``, calling :meth:`timed_out` (k) when
+    family k stopped at its deadline (the generator reads it before the next family).
+    """
+
+    def __init__(self, n: int, time_limit: float, end: float | None = None):
+        self.n = n
+        self.time_limit = time_limit
+        self.end = time.monotonic() + time_limit if end is None else end
+        self.unfinished: list[int] = []
+        self._retry: list[int] = []
+        self._can_retry = False
+        self._detail: dict[int, str] = {}
+
+    def families(self):
+        """Yields ``(k, deadline)`` (``time.monotonic()`` values) for every family to run."""
+        for k in range(self.n):
+            left = max(self.end - time.monotonic(), 0.0)
+            self._can_retry = k < self.n - 1
+            yield k, time.monotonic() + left / (self.n - k)
+        retry, self._retry = self._retry, []
+        self._can_retry = False
+        for i, k in enumerate(retry):
+            left = self.end - time.monotonic()
+            if left <= 0.0:
+                self.unfinished += retry[i:]
+                break
+            yield k, time.monotonic() + left / (len(retry) - i)
+        self.unfinished.sort()
+
+    def timed_out(self, k: int, detail: str = "") -> None:
+        """Family ``k`` stopped at the deadline it was given (``detail``: how far it got)."""
+        (self._retry if self._can_retry else self.unfinished).append(k)
+        self._detail[k] = detail
+
+    def warnings(self) -> list[str]:
+        """One warning per unfinished family (for the equilibria of the others)."""
+        return [f"the family from fluid start {k} was not finished within the time limit of {self.time_limit:g} s"
+                + (f" ({self._detail[k]})" if self._detail.get(k) else "") for k in self.unfinished]
+
+    def not_converged(self, method: str, others=()) -> NotConverged:
+        """The NotConverged of a solve that found nothing and left families unfinished; ``others``:
+        the messages of how the finished families ended."""
+        told = "; ".join([*self.warnings(), *others])
+        return NotConverged(f"{method}: time limit of {self.time_limit:g} s reached: {told}")

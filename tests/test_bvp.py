@@ -3,7 +3,6 @@ solver, which integrates the same equations with a different method (Runge-Kutta
 and Newton on the end conditions vs. 4th-order collocation on an adaptive mesh)."""
 
 import math
-import re
 
 import numpy as np
 import pytest
@@ -109,3 +108,27 @@ def test_lost_seal_is_cannot_seal():
     with pytest.raises(InfeasibleGeometry, match="cannot seal") as reference:
         shooting.solve(problem)
     assert end == pytest.approx(reference.value.family_end.at, abs=0.02)
+
+
+# ---- several families within one time limit (issue 15, item 5) ---------------------------------
+def test_a_family_out_of_time_keeps_the_others():
+    """The two-family biconcave cell of test_shooting.py: the first family (turning back in mu,
+    which solve_bvp cannot follow) takes all the time it gets; the second is found in ~0.3 s
+    and agrees with FE (2.61266420, P2 256 elements) and shooting; the warning names the first."""
+    from test_shooting import FE_PRESSURE, two_families
+
+    eqs = bvp.solve(two_families(), time_limit=4.0)
+    assert [e.info["branch"] for e in eqs] == [1]
+    assert eqs[0].internal_pressure_ratio == pytest.approx(FE_PRESSURE, rel=1e-6)
+    assert eqs[0].warnings() and all(w.startswith("the family from fluid start 0 was not finished within the time "
+                                                  "limit of 4 s (") for w in eqs[0].warnings())
+
+
+def test_every_family_out_of_time_is_not_converged(monkeypatch):
+    def out_of_time(*args):
+        raise bvp._Timeout("shear stage, not started")
+
+    monkeypatch.setattr(bvp, "_follow", out_of_time)
+    with pytest.raises(NotConverged, match=r"bvp: time limit of 15 s reached: the family from fluid start 0 was "
+                                           r"not finished within the time limit of 15 s \(shear stage, not started\)"):
+        bvp.solve(Problem(mu=RED_CELL_MU, **RED_CELL))

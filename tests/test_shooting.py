@@ -7,7 +7,6 @@ map, pole series) in test_meridian.py.
 """
 
 import math
-import re
 
 import numpy as np
 import pytest
@@ -212,3 +211,76 @@ def test_thin_neck_fluid_matches_cmc(rc, where):
     assert len(found) == len(exact)
     for eq, ref in zip(found, exact):
         np.testing.assert_allclose(scalars(eq), scalars(ref), rtol=1e-9)
+
+
+# ---- several families within one time limit (issue 15, item 5) ---------------------------------
+# A biconcave cell with two fluid starts: the first family turns back in mu (at mu ~ 0.153 of the
+# target 0.178) and takes most of the time and Newton iterations; the second reaches the target.
+# FE (P2, 256 elements, estimated error 1e-10) finds Pc/Pp = 2.61266420; the issue quotes 2.6126632
+# for the unrounded scene.
+TWO_FAMILIES = dict(area=144.0754, volume=119.4286, shear_modulus=0.0037753, pipette_radius=1.8914, suction=22.4785,
+                    sphere_diameter=6.4813, contact_diameter=1.2372, reference="biconcave")
+FE_PRESSURE = 2.6126642
+
+
+def two_families():
+    from femcapsule import Scene
+
+    return Scene(**TWO_FAMILIES).problem()
+
+
+def test_a_family_out_of_time_keeps_the_others(monkeypatch):
+    """The first family stopped by the time limit: the second family's equilibrium is returned
+    with a warning naming the unfinished family; with every family stopped, NotConverged."""
+    from femcapsule.shooter import DeadlinePassed
+
+    real = shooting._follow
+
+    def first_out_of_time(problem, shooter, eq, branch, *args):
+        if branch == 0:
+            raise DeadlinePassed("followed to mu = 0.1")
+        return real(problem, shooter, eq, branch, *args)
+
+    monkeypatch.setattr(shooting, "_follow", first_out_of_time)
+    problem = two_families()
+    eqs = shooting.solve(problem)
+    assert len(eqs) == 1 and eqs[0].internal_pressure_ratio == pytest.approx(FE_PRESSURE, rel=1e-6)
+    assert eqs[0].info["branch"] == 1
+    assert eqs[0].warnings() == ["the family from fluid start 0 was not finished within the time limit of 15 s "
+                                 "(followed to mu = 0.1)"]
+
+    def all_out_of_time(problem, shooter, eq, branch, *args):
+        raise DeadlinePassed("")
+
+    monkeypatch.setattr(shooting, "_follow", all_out_of_time)
+    with pytest.raises(NotConverged, match=r"time limit of 15 s reached: the family from fluid start 0 was not "
+                                           r"finished .*; the family from fluid start 1 was not finished"):
+        shooting.solve(problem)
+
+
+def test_time_limit_shared_by_the_families():
+    """A real time limit shorter than the first family needs (~4 s alone): it gets half, the
+    second family the rest, and the first is retried with what is left."""
+    eqs = shooting.solve(two_families(), time_limit=6.0)
+    assert [e.info["branch"] for e in eqs] == [1]
+    assert eqs[0].internal_pressure_ratio == pytest.approx(FE_PRESSURE, rel=1e-6)
+    assert all("fluid start 0 was not finished within the time limit of 6 s" in w for w in eqs[0].warnings())
+
+
+def test_iterations_running_out_after_a_fold_is_the_fold(monkeypatch):
+    """The first family turns back at mu ~ 0.153 and is then searched for a second turn; when its
+    Newton iterations run out in that search the family ends at its fold (as after
+    STEPS_AFTER_FOLD steps), never "NotConverged at residual 3e-9" (the residual of an interrupted
+    corrector step): the issue's report. The fold is where the full search puts it."""
+    real = shooting._follow
+
+    def first_only(problem, shooter, eq, branch, *args):
+        if branch == 1:
+            return "failed", NotConverged("not tried")
+        return real(problem, shooter, eq, branch, *args)
+
+    monkeypatch.setattr(shooting, "_follow", first_only)
+    with pytest.raises(InfeasibleGeometry, match="fold: the family turns back") as info:
+        shooting.solve(two_families(), max_iterations=45)
+    end = info.value.family_end
+    assert end.kind == "fold" and end.at == pytest.approx(0.153182, abs=2e-6)

@@ -1,29 +1,59 @@
-"""The fully pressurized (fluid, mu = 0) capsule: the analytic unduloid solution.
+"""The fully pressurized (fluid, mu = 0) capsule: the analytic unduloid solution, all equilibria.
 
 With a fluid membrane the tension is uniform, tau = P_c + 1 (units of Pp Rp / 2), the cap in the
-pipette is a hemisphere of radius Rp and the free region is a Delaunay unduloid (seed Eq. 12)
+pipette is a hemisphere of radius Rp and the free region is a Delaunay unduloid (Berk & Evans
+1991, Eq. 12)
 
     sin(theta) = (P_c r^2 + 1) / (r (P_c + 1)),        r in [1/P_c, 1]   (lengths / Rp).
 
-With q = 1/P_c, m = 1 - q^2 and the parameter psi defined by r = sqrt(1 - m sin^2 psi), the whole
-meridian from the wall (psi = 0) through every neck (psi = pi/2, 3 pi/2, ...) is in closed form
-in incomplete elliptic integrals E = E(psi|m), F = F(psi|m) and Delta = r:
+With q = 1/P_c, m = 1 - q^2 and the parameter psi defined by r = Delta = sqrt(1 - m sin^2 psi),
+the whole meridian from the wall (psi = 0) through every neck (psi = pi/2, 3 pi/2, ...) is in
+closed form in incomplete elliptic integrals E = E(psi|m), F = F(psi|m):
 
     arc length     s     = (1 + q) psi
     axial position z     = E + q F
     area           A_f   = 2 pi (1 + q) E
     volume         V_f   = pi [ (2 (2 - m) E - (1 - m) F) / 3 + (m / 3) sin psi cos psi Delta + q E ]
 
-The perimeter r = rc is met at psi_0 = arcsin(sqrt((1 - rc^2) / m)) and again at
+The perimeter r = rc is met at psi_0 (cos psi_0 = c = sqrt((rc^2 - q^2) / m)) and again at
 k pi +- psi_0: branch j = 0 has the rim on the first descending part (theta_rim > pi/2), j = 1
-just past the first neck, and so on. Eliminating the cylinder length with the area constraint,
-the volume constraint is one equation G_j(q) = 0 per branch; all its roots with Lcyl >= 0 are
-found by bracketing on a fine grid in q and refining with Brent's method to machine precision.
+just past the first neck, and so on; branches 2k and 2k + 1 meet at q = rc (c = 0).
+
+The root count
+--------------
+Eliminating the cylinder length with the area constraint, the volume constraint is one equation
+G_j(q) = C per branch, and the seal Lcyl >= 0 is A_f <= A - 2 pi - A_contact, with
+
+    G_j = V_f - A_f / 2 = -pi m J,   J = int_0^psi sin^2 Delta = (q^2 D + E - sin psi cos psi rc) / 3,
+    D = int_0^psi sin^2 / Delta = (F - E) / m   (Carlson's R_D: no cancellation).
+
+On each branch both are smooth in the coordinates used here -- log q for q <= rc / 2, and c
+above, where q -> rc is a square-root point in q -- and their slopes are in closed form:
+
+    dG/dq (psi fixed) = pi q (3 J - D),        dG/dpsi = -pi (1 - rc^2) rc,
+    dA_f/dq (psi fixed) = 2 pi (E + (1 + q) q D),   dA_f/dpsi = 2 pi (1 + q) rc.
+
+The zeros of a slope (the extrema of G_j; on odd branches those of A_f too -- on even branches
+A_f grows with q, every term of its slope being positive) are found by Brent's method on the
+sign changes of the slope sampled on a grid, each grid cell first certified to hold no zero or
+exactly one: with M an estimate of |slope''| on the cell (SAFETY times the largest second
+divided difference of its neighbourhood), a cell of width h whose end values have one sign and
+exceed M h^2 / 8 in size has no zero, and one across which the slope changes sign by more than
+M h^2 / 2 is monotone; any other cell is subdivided (SUBCELLS pieces, up to REFINE_LEVELS
+times: a cell still uncertified then is 1/8^6 of a grid cell wide, its sign change is taken as
+the zero and a slope touching zero without a sign change is an inflection, no extremum). Between consecutive *breakpoints* -- the branch ends, the extrema of G_j and the points
+where Lcyl = 0 -- G_j is monotone and the seal holds throughout or nowhere, so such a piece holds
+exactly one equilibrium when G_j - C changes sign across it and it is sealed, and none
+otherwise: Brent to machine precision. The feasible volume ranges are the min and max of V over
+the breakpoints of the sealed pieces, from the same breakpoints, so an error message's ranges
+always agree with its verdict. The branch ends are q = Q_MIN rc (P_c = 1e12 / rc: no physical
+pressure comes near; the branch beyond is not searched) and q = rc.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import brentq
@@ -35,20 +65,25 @@ from .membrane import stretch
 from .result import CAP, CYLINDER, FREE, Equilibrium, Profile, SolverInfo
 
 MAX_BRANCHES = 400  # more necks than this would need a free area > 400 pi Rp^2: never physical
-
-
-def _q_grid(rc: float) -> np.ndarray:
-    """Sample points of q = 1/P_c in (0, rc]: logarithmic towards 0, dense near rc."""
-    tail = np.geomspace(1e-12 * rc, 0.05 * rc, 120)[:-1]
-    body = rc * (0.05 + 0.95 * np.sin(np.linspace(0.0, 0.5 * np.pi, 400)))
-    return np.concatenate([tail, body])
+Q_MIN = 1e-12  # lower end of every branch: q = Q_MIN rc
+SPLIT = 0.5  # q <= SPLIT rc: coordinate log q; above: c = cos(psi_0)
+LOWER_POINTS, UPPER_POINTS = 60, 100  # grid points of the two coordinates on each branch
+SAFETY = 4.0  # |slope''| on a cell <= SAFETY x the second divided differences around it
+SUBCELLS, REFINE_LEVELS = 8, 6  # an uncertified cell: split in 8, at most 6 times (8^6 ~ 2.6e5)
+LOWER, UPPER = 0, 1  # the two coordinates of a branch
+XTOL = 4.0 * np.finfo(float).eps
 
 
 def rim_parameter(q, rc: float, branch: int):
-    """psi at the j-th crossing of r = rc (array over q; q <= rc)."""
+    """psi at the j-th crossing of r = rc (array over q; q <= rc).
+
+    psi_0 = atan2(sin psi_0, cos psi_0) with cos^2 = (rc^2 - q^2) / m and sin^2 = (1 - rc^2) / m,
+    both free of cancellation, so psi is accurate to rounding up to q = rc (an arcsin of a
+    number near 1 would lose half the digits there).
+    """
     q = np.asarray(q, dtype=float)
-    m = 1.0 - q * q
-    psi0 = np.arcsin(np.sqrt(np.clip((1.0 - rc * rc) / m, 0.0, 1.0)))
+    m = (1.0 - q) * (1.0 + q)
+    psi0 = np.arctan2(np.sqrt((1.0 - rc) * (1.0 + rc) / m), np.sqrt(np.maximum((rc - q) * (rc + q), 0.0) / m))
     k, odd = divmod(branch, 2)
     return (k + 1) * math.pi - psi0 if odd else k * math.pi + psi0
 
@@ -101,12 +136,6 @@ def unduloid(q, psi):
     }
 
 
-def _branch_functions(problem: Problem, q, branch: int):
-    """Free area A_f and the volume excess G = V_f - A_f / 2 on one branch (arrays over q)."""
-    und = unduloid(q, rim_parameter(q, problem.contact_radius, branch))
-    return und["area"], und["volume"] - 0.5 * und["area"]
-
-
 def _available_area(problem: Problem) -> float:
     """Area for cylinder plus free region: A - cap - contact."""
     return problem.rim_area - HEMISPHERE_AREA
@@ -117,55 +146,272 @@ def _volume_target(problem: Problem) -> float:
     return problem.volume - HEMISPHERE_VOLUME - 0.5 * _available_area(problem) + problem.indent_volume
 
 
-def volume_of(problem: Problem, q, branch: int):
-    """Capsule volume V(q) on a branch if the cylinder takes the remaining area (any sign)."""
-    area, excess = _branch_functions(problem, q, branch)
+def _volume_from_excess(problem: Problem, excess):
     return HEMISPHERE_VOLUME + 0.5 * _available_area(problem) + excess - problem.indent_volume
 
 
-def _branches(problem: Problem, grid: np.ndarray):
-    """(branch, A_f, G) on the grid for each branch whose free area fits the available area somewhere."""
+def volume_of(problem: Problem, q, branch: int):
+    """Capsule volume V(q) on a branch if the cylinder takes the remaining area (any sign)."""
+    und = unduloid(q, rim_parameter(q, problem.contact_radius, branch))
+    return _volume_from_excess(problem, und["volume"] - 0.5 * und["area"])
+
+
+# --------------------------------------------------------------------------------------------
+# one branch: G_j and A_f with their slopes, the breakpoints, the roots
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Point:
+    """A point of a branch in its coordinate (``coord`` LOWER: x = log q; UPPER: x = c)."""
+
+    coord: int
+    x: float
+    q: float
+
+
+class _Branch:
+    """Branch ``j`` of ``problem``: G_j, A_f and their slopes in either coordinate (module docstring)."""
+
+    def __init__(self, problem: Problem, branch: int):
+        self.problem, self.branch = problem, branch
+        rc = self.rc = problem.contact_radius
+        self.k, odd = divmod(branch, 2)
+        self.sign = -1.0 if odd else 1.0  # psi = k pi + psi_0 (even), (k + 1) pi - psi_0 (odd)
+        self.one_minus_rc2 = (1.0 - rc) * (1.0 + rc)
+        self.available, self.target = _available_area(problem), _volume_target(problem)
+        q_split = SPLIT * rc
+        self.c_split = math.sqrt((rc - q_split) * (rc + q_split) / ((1.0 - q_split) * (1.0 + q_split)))
+        self.ranges = {LOWER: (math.log(Q_MIN * rc), math.log(q_split)), UPPER: (0.0, self.c_split)}
+        self._breakpoints = self._extrema = None
+
+    # ---- evaluation -----------------------------------------------------------------------
+    def evaluate(self, coord: int, x):
+        """(q, G, A_f, G slope, A_f slope, psi) at coordinate values ``x`` (arrays).
+
+        The slopes are d/dx times a positive factor, which keeps their zeros and makes them vary
+        slowly (the bounds of the module docstring then certify grid cells at once): in the lower
+        coordinate x = log q they are dG/dq / q and dA_f/dq (d/dx alone decays like q^2 and q
+        towards q = 0), in the upper one x = c they are d/dc.
+        """
+        rc, b = self.rc, self.one_minus_rc2
+        x = np.asarray(x, dtype=float)
+        if coord == LOWER:
+            q = np.exp(x)
+            m = (1.0 - q) * (1.0 + q)
+            c = np.sqrt((rc - q) * (rc + q) / m)
+            s0 = np.sqrt(b / m)
+        else:
+            c = x
+            one_c2 = (1.0 - c) * (1.0 + c)
+            q = np.sqrt((rc - c) * (rc + c) / one_c2)
+            m = (1.0 - q) * (1.0 + q)
+            s0 = np.sqrt(one_c2)
+        # psi = n pi + phi with sin(phi) = sign s0, cos(phi) = c exactly, and Delta(phi) = rc
+        n = self.k + (self.sign < 0)
+        sn = self.sign * s0
+        q2 = q * q
+        rf, rd = elliprf(c * c, rc * rc, 1.0), elliprd(c * c, rc * rc, 1.0)
+        f = 2.0 * n * elliprf(0.0, q2, 1.0) + sn * rf
+        d = (2.0 * n * elliprd(0.0, q2, 1.0) + sn**3 * rd) / 3.0
+        e = f - m * d
+        j = (q2 * d + e - sn * c * rc) / 3.0
+        g = -math.pi * m * j
+        area = 2.0 * math.pi * (1.0 + q) * e
+        if coord == LOWER:
+            dpsi_dq_over_q = self.sign * b / (s0 * c * m * m)  # psi'(q) / q, from cos psi_0 = c(q)
+            dg = math.pi * (3.0 * j - d) - math.pi * b * rc * dpsi_dq_over_q  # dG/dq / q
+            da = 2.0 * math.pi * (e + (1.0 + q) * q * d + (1.0 + q) * rc * q * dpsi_dq_over_q)  # dA_f/dq
+        else:
+            dq = -c * b / (q * one_c2 * one_c2)
+            dpsi = -self.sign / s0
+            dg = math.pi * q * (3.0 * j - d) * dq - math.pi * b * rc * dpsi
+            da = 2.0 * math.pi * ((e + (1.0 + q) * q * d) * dq + (1.0 + q) * rc * dpsi)
+        psi = n * math.pi + self.sign * np.arctan2(s0, c)
+        return q, g, area, dg, da, psi
+
+    def _value(self, which: int, coord: int, x: float, shift: float = 0.0) -> float:
+        """Component ``which`` of :meth:`evaluate` (1: G, 2: A_f, 3: dG/dx, 4: dA_f/dx) minus ``shift``."""
+        return float(self.evaluate(coord, x)[which]) - shift
+
+    def _root(self, which: int, coord: int, a: float, b: float, shift: float = 0.0) -> float:
+        """The root in [a, b] (a sign change) of component ``which`` minus ``shift``, to rounding."""
+        return brentq(lambda x: self._value(which, coord, x, shift), a, b, xtol=1e-300, rtol=XTOL, maxiter=500)
+
+    def point(self, coord: int, x: float) -> _Point:
+        return _Point(coord, float(x), float(self.evaluate(coord, x)[0]))
+
+    # ---- zeros of a slope, certified cell by cell ---------------------------------------------
+    def _slope_zeros(self, which: int, coord: int) -> list[float]:
+        """Zeros of the slope ``which`` (3: dG/dx, 4: dA_f/dx) in coordinate ``coord``."""
+        lo, hi = self.ranges[coord]
+        x = np.linspace(lo, hi, LOWER_POINTS if coord == LOWER else UPPER_POINTS)
+        zeros: list[float] = []
+        self._zeros_on(which, coord, x, self.evaluate(coord, x)[which], 0, x.size - 1, 0, zeros)
+        return sorted(set(zeros))
+
+    def _zeros_on(self, which, coord, x, s, first, last, level, zeros):
+        """Append the zeros of the slope in cells ``first`` .. ``last - 1`` of the samples ``(x, s)``.
+
+        A cell is certified by the bounds of the module docstring, with M from the second divided
+        differences at its ends and at the neighbouring samples (the samples may extend one cell
+        beyond the cells examined, for exactly that); an uncertified cell is subdivided.
+        """
+        h, ds = np.diff(x), np.diff(s)
+        curvature = np.zeros(x.size)  # |second divided difference| ~ |slope''| / 2 at each sample
+        if x.size > 2:
+            curvature[1:-1] = np.abs(np.diff(ds / h) / (x[2:] - x[:-2]))
+            curvature[0], curvature[-1] = curvature[1], curvature[-2]
+        near = np.maximum(curvature[:-1], curvature[1:])
+        near[1:] = np.maximum(near[1:], curvature[:-2])
+        near[:-1] = np.maximum(near[:-1], curvature[2:])
+        bound = SAFETY * 2.0 * near * h * h  # M h^2
+        cells = np.arange(first, last)
+        lo_s, hi_s = s[cells], s[cells + 1]
+        clear = (lo_s * hi_s > 0.0) & (np.minimum(np.abs(lo_s), np.abs(hi_s)) > bound[cells] / 8.0)
+        zeros += [float(v) for v in x[first:last + 1][s[first:last + 1] == 0.0]]
+        for i in cells[~clear]:
+            if s[i] * s[i + 1] < 0.0 and (abs(ds[i]) > bound[i] / 2.0 or level == REFINE_LEVELS):
+                zeros.append(self._root(which, coord, x[i], x[i + 1]))  # one zero: monotone on the cell
+            elif level < REFINE_LEVELS:
+                self._refine(which, coord, x[i], x[i + 1], level + 1, zeros)
+
+    def _refine(self, which, coord, a, b, level, zeros):
+        lo, hi = self.ranges[coord]
+        step = (b - a) / SUBCELLS
+        inner = a + step * np.arange(SUBCELLS + 1)
+        inner[-1] = b
+        left = [a - step] if a - step >= lo else []
+        right = [b + step] if b + step <= hi else []
+        x = np.concatenate([left, inner, right])
+        found: list[float] = []
+        self._zeros_on(which, coord, x, self.evaluate(coord, x)[which], len(left), len(left) + SUBCELLS, level, found)
+        zeros += [z for z in found if a <= z <= b]
+
+    # ---- breakpoints and roots ----------------------------------------------------------------
+    def _ends(self) -> list[_Point]:
+        # the junction of the coordinates in both (the same q: the pair is a piece of length 0)
+        lower_end = self.point(LOWER, self.ranges[LOWER][1])
+        return [self.point(LOWER, self.ranges[LOWER][0]), lower_end, _Point(UPPER, self.c_split, lower_end.q),
+                self.point(UPPER, 0.0)]
+
+    def breakpoints(self) -> list[_Point]:
+        """The branch's ends, the junction of its coordinates, the extrema of G_j and the points
+        where Lcyl = 0, ordered by q: between two consecutive ones G_j is monotone and the seal
+        holds throughout or nowhere."""
+        if self._breakpoints is None:
+            ends = self._ends()
+            extrema = self.extrema()
+            area_turns = [] if self.sign > 0 else [self.point(c, z) for c in (LOWER, UPPER) for z in self._slope_zeros(4, c)]
+            seal_ends = [self.point(p.coord, x) for p, x in self._roots_between(_ordered(ends + area_turns), 2, self.available)]
+            self._breakpoints = _ordered(ends + extrema + seal_ends)
+        return self._breakpoints
+
+    def extrema(self) -> list[_Point]:
+        """The interior extrema of G_j (zeros of its slope), ordered by q."""
+        if self._extrema is None:
+            self._extrema = _ordered([self.point(c, z) for c in (LOWER, UPPER) for z in self._slope_zeros(3, c)])
+        return self._extrema
+
+    def _roots_between(self, points, which, level):
+        """(point, x) of every root of quantity ``which`` (1: G_j, 2: A_f) minus ``level`` on the pieces
+        between consecutive ``points``, on which it is monotone: one per sign change."""
+        out = []
+        values = [self._value(which, p.coord, p.x, level) for p in points]
+        for p0, p1, v0, v1 in zip(points[:-1], points[1:], values[:-1], values[1:]):
+            if v0 == 0.0:
+                out.append((p0, p0.x))
+            elif v0 * v1 < 0.0:
+                if p0.coord != p1.coord:  # the junction pair: the root is the junction (to rounding)
+                    out.append((p0, p0.x))
+                    continue
+                out.append((p0, self._root(which, p0.coord, p0.x, p1.x, level)))
+        if values and values[-1] == 0.0:
+            out.append((points[-1], points[-1].x))
+        return out
+
+    def pieces(self):
+        """(p0, p1, sealed) for consecutive breakpoints in one coordinate (sealed: Lcyl >= 0 on it)."""
+        points = self.breakpoints()
+        return [(p0, p1, self._value(2, p0.coord, 0.5 * (p0.x + p1.x)) <= self.available)
+                for p0, p1 in zip(points[:-1], points[1:]) if p0.coord == p1.coord and p0.x != p1.x]
+
+    def volume(self, point: _Point) -> float:
+        return float(_volume_from_excess(self.problem, self._value(1, point.coord, point.x)))
+
+    def roots(self) -> list[tuple[float, float, float]]:
+        """(free area, q, psi_rim) of every equilibrium on the branch (Lcyl >= 0 to rounding)."""
+        out = {}
+        for p, x in self._roots_between(self.breakpoints(), 1, self.target):
+            if self.sign < 0 and p.coord == UPPER and x == 0.0:
+                continue  # q = rc belongs to the even branch of the pair as well: counted there
+            q, _, area, _, _, psi = (float(v) for v in self.evaluate(p.coord, x))
+            # Lcyl = 0 exactly is an equilibrium; the root is accurate to ~1e-14 relative
+            if area <= self.available * (1.0 + 1e-12):
+                out.setdefault(q, (area, q, psi))
+        return list(out.values())
+
+
+def _ordered(points):
+    """Points sorted by q (the lower coordinate first at the junction), duplicates dropped."""
+    out = []
+    for p in sorted(points, key=lambda p: (p.q, p.coord, p.x)):
+        if not out or (p.q, p.coord) != (out[-1].q, out[-1].coord):
+            out.append(p)
+    return out
+
+
+def _branches(problem: Problem):
+    """The branches that are sealed somewhere. A_f grows with psi, and psi with the branch index at
+    every q, so the first branch sealed nowhere ends the list; a cheap lower bound of A_f skips it:
+    on even branches A_f grows with q (its least value is at the lower end), and an odd branch
+    2k + 1 lies beyond psi = (k + 1/2) pi, where A_f = 2 pi (1 + q) (2k + 1) E(m) also grows with q."""
     available = _available_area(problem)
+    q_lo = Q_MIN * problem.contact_radius
+    e_complete = float(elliprf(0.0, q_lo * q_lo, 1.0) - (1.0 - q_lo * q_lo) / 3.0 * elliprd(0.0, q_lo * q_lo, 1.0))
     for branch in range(MAX_BRANCHES):
-        area, excess = _branch_functions(problem, grid, branch)
-        if np.min(area) > available:
+        b = _Branch(problem, branch)
+        floor = b._value(2, LOWER, b.ranges[LOWER][0]) if b.sign > 0 else 2 * math.pi * (1 + q_lo) * branch * e_complete
+        if floor > available or all(b._value(2, p.coord, p.x) > available for p in b.breakpoints()):
             return
-        yield branch, area, excess
+        yield b
+
+
+# --------------------------------------------------------------------------------------------
+# public: extrema, feasible ranges, the equilibria, the folds in the contact diameter
+# --------------------------------------------------------------------------------------------
+def volume_extrema(problem: Problem, branch: int) -> list[tuple[float, float]]:
+    """(q, V) at the interior extrema of the volume along ``branch`` (zeros of dV/dq), by q.
+
+    ``V`` is the capsule volume when the cylinder takes the remaining area (dimensionless; any
+    sign of Lcyl: see :func:`feasible_volume_ranges` for the sealed part). Located by Brent's
+    method on the closed-form slope to machine precision (module docstring).
+    """
+    b = _Branch(problem, branch)
+    return [(p.q, b.volume(p)) for p in b.extrema()]
 
 
 def feasible_volume_ranges(problem: Problem) -> list[tuple[int, float, float]]:
-    """(branch, Vmin, Vmax) of volumes that admit a sealed equilibrium (Lcyl >= 0), dimensionless.
+    """(branch, Vmin, Vmax) of the volumes that admit a sealed equilibrium (Lcyl >= 0), dimensionless.
 
-    Found on the sampling grid refined by bounded minimisation of V on each branch; accurate to
-    about 1e-9 relative, which is enough for an error message.
+    One entry per connected sealed stretch of a branch (one per branch, but for a branch whose
+    seal is lost and regained); Vmin and Vmax are the least and largest volume over its
+    breakpoints (ends, extrema of V, Lcyl = 0 points), exact to rounding: every volume in
+    [Vmin, Vmax] has an equilibrium on that branch and no volume outside any range has one.
     """
-    from scipy.optimize import minimize_scalar
+    return _ranges(list(_branches(problem)))
 
-    rc = problem.contact_radius
-    grid = _q_grid(rc)
-    available = _available_area(problem)
-    ranges = []
-    for branch, area, _ in _branches(problem, grid):
-        ok = area <= available
-        vol = volume_of(problem, grid, branch)
-        lo, hi = vol[ok].min(), vol[ok].max()
-        for sign in (1.0, -1.0):
-            i = int(np.argmin(sign * np.where(ok, vol, sign * np.inf)))
-            a, b = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
-            res = minimize_scalar(lambda x: sign * volume_of(problem, x, branch), bounds=(a, b),
-                                  method="bounded", options={"xatol": 1e-14})
-            if _branch_functions(problem, res.x, branch)[0] <= available:
-                v = float(volume_of(problem, res.x, branch))
-                lo, hi = (min(lo, v), hi) if sign > 0 else (lo, max(hi, v))
-        # the Lcyl = 0 ends of the branch: where the free area equals the available area
-        gap = area - available
-        for i in np.flatnonzero(np.sign(gap[:-1]) * np.sign(gap[1:]) < 0):
-            q_end = brentq(lambda x: float(_branch_functions(problem, x, branch)[0] - available),
-                           grid[i], grid[i + 1], xtol=1e-300, rtol=4 * np.finfo(float).eps)
-            v = float(volume_of(problem, q_end, branch))
-            lo, hi = min(lo, v), max(hi, v)
-        ranges.append((branch, float(lo), float(hi)))
-    return ranges
+
+def _ranges(branches) -> list[tuple[int, float, float]]:
+    out = []
+    for b in branches:
+        stretch_volumes = None
+        for p0, p1, sealed in b.pieces() + [(None, None, False)]:
+            if sealed:
+                volumes = [b.volume(p0), b.volume(p1)]
+                stretch_volumes = volumes if stretch_volumes is None else stretch_volumes + volumes
+            elif stretch_volumes is not None:
+                out.append((b.branch, min(stretch_volumes), max(stretch_volumes)))
+                stretch_volumes = None
+    return out
 
 
 def solve(problem: Problem, profile_points: int = 201) -> list[Equilibrium]:
@@ -183,90 +429,134 @@ def solve(problem: Problem, profile_points: int = 201) -> list[Equilibrium]:
     Returns
     -------
     list of Equilibrium
-        Accurate to machine precision in P_c (Brent's method to |dq| <= 4 eps q), and hence in
-        all derived quantities.
+        Every equilibrium (the count is exact: module docstring), accurate to machine precision
+        in P_c (Brent's method to |dq| <= 4 eps q), and hence in all derived quantities.
 
     Raises
     ------
     InfeasibleGeometry
-        When no equilibrium exists; the message gives the feasible volume range for this contact.
+        When no equilibrium exists; the message gives the feasible volume ranges for this
+        contact (consistent with the verdict: "outside" only when the volume is outside them).
     """
     rc = problem.contact_radius
     if not 0.0 < rc < 1.0:
         raise InfeasibleGeometry(f"contact radius rc/Rp = {rc:.6g} must lie in (0, 1) for a fluid capsule")
-    grid = _q_grid(rc)
-    target = _volume_target(problem)
-    available = _available_area(problem)
-    roots = []
-    for branch, _, excess in _branches(problem, grid):
-        g = excess - target
-        for i in np.flatnonzero(np.sign(g[:-1]) * np.sign(g[1:]) <= 0):
-            if g[i + 1] == 0.0:
-                continue  # a root on a grid point is taken from the interval it starts
-            if g[i] == 0.0:
-                q = float(grid[i])
-            else:
-                q = brentq(lambda x: float(_branch_functions(problem, x, branch)[1] - target),
-                           grid[i], grid[i + 1], xtol=1e-300, rtol=4 * np.finfo(float).eps, maxiter=500)
-            area = float(_branch_functions(problem, q, branch)[0])
-            # Lcyl = 0 exactly is an equilibrium; the root is accurate to ~1e-14 relative
-            if area <= available * (1.0 + 1e-12):
-                roots.append((area, branch, q))
-    unique = sorted(roots)
-    if not unique:
-        raise _NoSealedEquilibrium(problem)
-    return [_equilibrium(problem, q, branch, profile_points) for _, branch, q in unique]
+    branches = list(_branches(problem))
+    roots = sorted((area, b.branch, q, psi) for b in branches for area, q, psi in b.roots())
+    if not roots:
+        raise InfeasibleGeometry(_explain_infeasible(problem, branches))
+    return [_equilibrium(problem, q, branch, profile_points, psi) for _, branch, q, psi in roots]
 
 
-class _NoSealedEquilibrium(InfeasibleGeometry):
-    """InfeasibleGeometry whose message (with the feasible volume range, two thirds of the cost
-    of an infeasible solve) is built on first use: continuation and fitting probe many
-    infeasible scenes and never read it. Pickles as a plain InfeasibleGeometry."""
-
-    def __init__(self, problem: Problem):
-        super().__init__("no equilibrium: the capsule cannot seal in the pipette")
-        self._problem = problem
-        self._message = None
-
-    def __str__(self):
-        if self._message is None:
-            self._message = _explain_infeasible(self._problem)
-        return self._message
-
-    def __reduce__(self):
-        return InfeasibleGeometry, (str(self),)
+def _shown(value: float, bounds) -> str:
+    """``value`` with enough decimals (4 to 12) to differ visibly from each of ``bounds``."""
+    for digits in range(4, 13):
+        if all(f"{value:.{digits}f}" != f"{b:.{digits}f}" for b in bounds if b != value):
+            break
+    return f"{value:.{digits}f}"
 
 
-def _explain_infeasible(problem: Problem) -> str:
+def _explain_infeasible(problem: Problem, branches) -> str:
     rp = problem.pipette_radius_um
     dc = 2 * problem.contact_radius * rp
-    ranges = feasible_volume_ranges(problem)
+    head = f"no equilibrium: the capsule cannot seal in the pipette at contact diameter {dc:.4g} um: "
+    exact = "; the count of fluid equilibria is exact"
+    ranges = _ranges(branches)
     if not ranges:
-        smallest = min(float(np.min(_branch_functions(problem, _q_grid(problem.contact_radius), 0)[0])), np.inf)
-        return (
-            f"no equilibrium: the capsule cannot seal in the pipette at contact diameter {dc:.4g} um: "
-            f"the free region needs at least {smallest * rp**2:.4g} um^2 but only "
-            f"{_available_area(problem) * rp**2:.4g} um^2 of membrane is left outside cap and contact"
-        )
-    vmin = min(lo for _, lo, _ in ranges) * rp**3
-    vmax = max(hi for _, _, hi in ranges) * rp**3
+        first = _Branch(problem, 0)  # A_f grows with q on branch 0 and is least there of all branches
+        smallest = first._value(2, LOWER, first.ranges[LOWER][0])
+        return (f"{head}the free region needs at least {smallest * rp**2:.4g} um^2 but only "
+                f"{_available_area(problem) * rp**2:.4g} um^2 of membrane is left outside cap and contact{exact}")
     v = problem.volume * rp**3
-    where = "above" if v > vmax else "below" if v < vmin else "between"
-    detail = ""
-    if where == "between":
-        detail = " (in a gap between branches: " + ", ".join(
-            f"[{lo * rp**3:.4f}, {hi * rp**3:.4f}]" for _, lo, hi in ranges) + ")"
-    return (
-        f"no equilibrium: the capsule cannot seal in the pipette at contact diameter {dc:.4g} um: "
-        f"volume {v:.4f} um^3 is outside the feasible range [{vmin:.4f}, {vmax:.4f}] um^3 for this "
-        f"contact{detail}"
-    )
+    bounds = [(lo * rp**3, hi * rp**3) for _, lo, hi in ranges]
+    vmin, vmax = min(lo for lo, _ in bounds), max(hi for _, hi in bounds)
+    ends = [x for pair in bounds for x in pair]
+    listed = ", ".join(f"[{_shown(lo, [v])}, {_shown(hi, [v])}]" for lo, hi in sorted(bounds))
+    if v < vmin or v > vmax:
+        where = f"is outside the feasible range [{_shown(vmin, [v])}, {_shown(vmax, [v])}] um^3 for this contact"
+        if len(bounds) > 1:
+            where += f" ({listed})"
+    elif not any(lo <= v <= hi for lo, hi in bounds):
+        where = f"is in a gap between the feasible ranges {listed} um^3 for this contact"
+    else:  # at the very end of a range, below rounding
+        where = f"is at the end of the feasible range {listed} um^3 for this contact (within rounding)"
+    return f"{head}volume {_shown(v, ends)} um^3 {where}{exact}"
 
 
-def _equilibrium(problem: Problem, q: float, branch: int, points: int) -> Equilibrium:
+@dataclass(frozen=True)
+class ContactFold:
+    """A fold of the sealed fluid family in the contact diameter at fixed volume: the family
+    turns back at ``contact_radius`` (rc = Dc / (2 Rp)) on ``branch``, where the volume equals
+    an extremum of V along the branch (q = 1 / P_c there)."""
+
+    contact_radius: float
+    branch: int
+    q: float
+
+    @property
+    def internal_pressure_ratio(self) -> float:
+        return 1.0 / self.q
+
+
+def contact_folds(problem: Problem, rc_lo: float, rc_hi: float, samples: int = 48) -> list[ContactFold]:
+    """The folds of the sealed fluid family in the contact radius on [rc_lo, rc_hi] at the volume
+    of ``problem``: where the volume equals an extremum of V along a branch (the family of
+    equilibria at fixed V turns back in rc there), with Lcyl >= 0.
+
+    The k-th extremum of each branch is followed over ``samples`` contact radii and its volume
+    minus the target bracketed by sign changes, refined by Brent's method in rc to rounding
+    (each evaluation locates the extremum afresh). Where the number of extrema of a branch
+    changes between two samples (extrema are born in pairs there), the interval is bisected
+    until the counts agree on each part or it is narrower than 1e-12.
+    """
+    grid = list(np.linspace(rc_lo, rc_hi, samples))
+    at = {rc: replace(problem, contact_radius=float(rc)) for rc in grid}
+    numbers = sorted({b.branch for p in at.values() for b in _branches(p)})  # sealed somewhere
+    folds = []
+
+    def extrema(rc):
+        p = at.get(rc) or replace(problem, contact_radius=float(rc))
+        return {j: [(pt.q, b.volume(pt)) for pt in b.extrema()] for j in numbers for b in [_Branch(p, j)]}
+
+    def cells(a, b, ea, eb, depth=0):
+        for branch in ea:
+            xa, xb = ea[branch], eb[branch]
+            if len(xa) != len(xb):
+                if depth < 40 and b - a > 1e-12 * b:
+                    mid = 0.5 * (a + b)
+                    em = extrema(mid)
+                    cells(a, mid, {branch: xa}, {branch: em[branch]}, depth + 1)
+                    cells(mid, b, {branch: em[branch]}, {branch: xb}, depth + 1)
+                continue
+            for k, ((_, va), (_, vb)) in enumerate(zip(xa, xb)):
+                if (va - problem.volume) * (vb - problem.volume) < 0.0:
+                    fold(branch, k, a, b)
+
+    def offset(rc, branch, k):
+        return extrema(rc)[branch][k][1] - problem.volume
+
+    def fold(branch, k, a, b):
+        try:
+            rc = brentq(offset, a, b, args=(branch, k), xtol=1e-300, rtol=XTOL)
+        except IndexError:  # a pair of extrema born and gone again inside the cell: not followed
+            return
+        p = replace(problem, contact_radius=float(rc))
+        q = extrema(rc)[branch][k][0]
+        if float(unduloid(q, rim_parameter(q, rc, branch))["area"]) <= _available_area(p) * (1.0 + 1e-12):
+            folds.append(ContactFold(float(rc), branch, float(q)))
+
+    previous = extrema(grid[0])
+    for a, b in zip(grid[:-1], grid[1:]):
+        current = extrema(b)
+        cells(a, b, previous, current)
+        previous = current
+    return sorted(folds, key=lambda f: (f.contact_radius, f.branch))
+
+
+def _equilibrium(problem: Problem, q: float, branch: int, points: int, psi_rim: float) -> Equilibrium:
+    """The Equilibrium of the root ``q`` on ``branch`` (rim at ``psi_rim``), profile in closed form."""
     p_c = 1.0 / q
     tension = p_c + 1.0
-    psi_rim = float(rim_parameter(q, problem.contact_radius, branch))
     rim = unduloid(q, psi_rim)
     free_area = float(rim["area"])
     equilibrium_scalars = dict(

@@ -8,6 +8,7 @@ References used here, none of which shares code with femcapsule.cmc:
 * area and volume bookkeeping, and a 20000-point scan for the multiplicity of equilibria.
 """
 
+import dataclasses
 import math
 
 import mpmath as mp
@@ -215,3 +216,183 @@ def test_solve_through_scene_api():
     assert d["fracture_energy_mJ_per_m2"] == pytest.approx(
         d["tension_rim_mN_per_m"] * (1 - math.cos(math.radians(d["contact_angle_deg"]))), rel=1e-13)
     assert d["warnings"] == []
+
+
+# ---- the root count is exact (issue 15, item 6) ------------------------------------------------
+# Two equilibria 0.2 % apart near a fold, 1e-7 um^3 inside it: a fixed grid in q missed both and
+# called the volume "outside [98.3896, 124.0133]", a range containing it.
+NEAR_FOLD = (135.0, 101.87333212821122, 2.3, 6.0, 3.5)
+
+
+def test_pair_near_a_fold_is_found():
+    """Both equilibria, each to 1e-10 against the 30-digit mpmath reference (root finder of its own)."""
+    prob = problem(*NEAR_FOLD)
+    sols = cmc.solve(prob)
+    assert len(sols) == 2
+    assert sorted(s.internal_pressure_ratio for s in sols) == pytest.approx([2.55514384, 2.56076934], rel=1e-8)
+    for eq in sols:
+        ref = mp_reference(prob, eq.info["branch"], 1 / eq.internal_pressure_ratio)
+        assert eq.internal_pressure_ratio == pytest.approx(ref["p_c"], rel=1e-10)
+        assert eq.length == pytest.approx(ref["length"], rel=1e-10)
+        assert eq.total_volume == pytest.approx(prob.volume, rel=1e-12)
+        assert eq.cylinder_length > 0
+
+
+def dense_extrema(prob, branch, points=400001):
+    """Extrema of V along a branch from a dense sampling of the closed form (volume_of), each
+    refined by the parabola through its three samples: (q, V), independent of cmc's search."""
+    rc = prob.contact_radius
+    # below q ~ 1e-3 rc, V is flat to rounding over a sampling step (V - V(0) ~ q^2)
+    q = np.concatenate([np.geomspace(1e-3 * rc, 0.05 * rc, 4000)[:-1],
+                        rc * (0.05 + 0.95 * np.sin(np.linspace(0.0, 0.5 * np.pi, points)))])
+    v = cmc.volume_of(prob, q, branch)
+    dv = np.diff(v)
+    out = []
+    for i in np.flatnonzero(dv[:-1] * dv[1:] < 0) + 1:
+        x, y = q[i - 1:i + 2], v[i - 1:i + 2]
+        a, b, c = np.polyfit(x - x[1], y, 2)
+        out.append((x[1] - b / (2 * a), c - b * b / (4 * a)))
+    return out
+
+
+@pytest.mark.parametrize("case", [NEAR_FOLD, CASES[1], CASES[3], (135.0, 120.0, 2.5, 6.0, 1.6)])
+def test_extrema_agree_with_a_dense_evaluation(case):
+    """Every extremum of V on every branch that is sealed somewhere: the same count, q to 1e-7
+    and V to 1e-12 relative (the dense parabola's own accuracy)."""
+    prob = problem(*case)
+    branches = {b for b, _, _ in cmc.feasible_volume_ranges(prob)}
+    assert branches
+    for branch in branches:
+        found, dense = cmc.volume_extrema(prob, branch), dense_extrema(prob, branch)
+        assert all(q > 1e-3 * prob.contact_radius for q, _ in found)
+        assert len(found) == len(dense)
+        for (q, v), (q_ref, v_ref) in zip(found, dense):
+            assert q == pytest.approx(q_ref, rel=1e-7) and v == pytest.approx(v_ref, rel=1e-12)
+            assert v == pytest.approx(float(cmc.volume_of(prob, q, branch)), rel=1e-13)
+
+
+@pytest.mark.parametrize("case", [NEAR_FOLD, CASES[1], CASES[3]])
+@pytest.mark.parametrize("distance", [1e-7, 1e-9, 1e-11, 1e-12])
+def test_planted_pairs_next_to_a_fold(case, distance):
+    """A volume `distance` (relative) inside each sealed extremum of V: two equilibria on that
+    branch on either side of the extremum, each satisfying the volume constraint to rounding;
+    the same distance outside: none there."""
+    base = problem(*case)
+    planted = 0
+    available = base.rim_area - 2 * math.pi
+    for branch in {b for b, _, _ in cmc.feasible_volume_ranges(base)}:
+        for q_fold, v_fold in cmc.volume_extrema(base, branch):
+            area = float(cmc.unduloid(q_fold, cmc.rim_parameter(q_fold, base.contact_radius, branch))["area"])
+            if area > available * (1 - 1e-6):
+                continue  # the fold lies on the unsealed part of the branch
+            side = -1.0 if float(cmc.volume_of(base, q_fold * (1 + 1e-3), branch)) < v_fold else 1.0  # max: -1
+            for inside, expected in ((1.0, 2), (-1.0, 0)):
+                prob = dataclasses.replace(base, volume=v_fold * (1 + side * inside * distance))
+                try:
+                    sols = cmc.solve(prob)
+                except InfeasibleGeometry:
+                    sols = []
+                # the pair lies ~ sqrt(distance) x 30 from the fold in q here: 3e-2 at 1e-7
+                near = [s for s in sols if s.info["branch"] == branch
+                        and abs(1 / s.internal_pressure_ratio / q_fold - 1) < 0.05]
+                assert len(near) == expected, (branch, q_fold, inside)
+                if expected:
+                    qs = sorted(1 / s.internal_pressure_ratio for s in near)
+                    assert qs[0] < q_fold < qs[1]
+                    for s in near:
+                        assert s.total_volume == pytest.approx(prob.volume, rel=1e-13)
+            planted += 1
+    assert planted >= 1
+
+
+def sealed_stretches(prob, branch, points=200001):
+    """(Vmin, Vmax) of each sealed stretch of a branch from a dense sampling with the exact ends:
+    the branch ends, the Lcyl = 0 points (Brent on the sampled sign changes of the area) and the
+    extrema of V (cmc.volume_extrema) -- independent of cmc's breakpoints and pieces."""
+    from scipy.optimize import brentq
+
+    rc = prob.contact_radius
+    available = prob.rim_area - 2 * math.pi
+    q = np.concatenate([np.geomspace(1e-12 * rc, 0.05 * rc, 2000)[:-1],
+                        rc * (0.05 + 0.95 * np.sin(np.linspace(0.0, 0.5 * np.pi, points)))])
+
+    def area(x):
+        return cmc.unduloid(x, cmc.rim_parameter(x, rc, branch))["area"] - available
+
+    gap = area(q)
+    ends = [brentq(lambda x: float(area(x)), q[i], q[i + 1], xtol=1e-300)
+            for i in np.flatnonzero(gap[:-1] * gap[1:] < 0)]
+    special = np.array(sorted([q[0], q[-1], *ends, *(x for x, _ in cmc.volume_extrema(prob, branch))]))
+    out = []
+    for lo, hi in zip(special[:-1], special[1:]):
+        mid = 0.5 * (lo + hi)
+        if float(area(mid)) <= 0:
+            v = [float(cmc.volume_of(prob, lo, branch)), float(cmc.volume_of(prob, hi, branch))]
+            if out and out[-1][2] == lo:
+                out[-1] = (min(out[-1][0], *v), max(out[-1][1], *v), hi)
+            else:
+                out.append((min(v), max(v), hi))
+    return [(a, b) for a, b, _ in out]
+
+
+@pytest.mark.parametrize("case", [NEAR_FOLD, CASES[0], CASES[1], CASES[3], (135.0, 110.0, 2.5, 6.0, 3.0)])
+def test_feasible_ranges_are_the_extrema_and_ends(case):
+    """Each range is the min and max of V over the extrema and ends of a sealed stretch (to
+    1e-12); the near-fold geometry's branch 1 loses its seal between V 105.81 and 113.02 um^3
+    and regains it: two ranges for one branch."""
+    prob = problem(*case)
+    ranges = cmc.feasible_volume_ranges(prob)
+    for branch in {b for b, _, _ in ranges}:
+        mine = [(lo, hi) for b, lo, hi in ranges if b == branch]
+        np.testing.assert_allclose(mine, sealed_stretches(prob, branch), rtol=1e-12)
+    if case == NEAR_FOLD:
+        rp3 = 2.3**3
+        assert [(b, round(lo * rp3, 4), round(hi * rp3, 4)) for b, lo, hi in ranges if b == 1] == [
+            (1, 101.8733, 105.8081), (1, 113.0207, 117.0676)]
+
+
+def test_messages_agree_with_the_verdict():
+    """Along a volume sweep of the near-fold geometry: a volume inside a reported range has an
+    equilibrium; "outside [a, b]" is said only when V < a or V > b, "in a gap" otherwise, and
+    every message says the count is exact."""
+    import re
+
+    base = problem(*NEAR_FOLD)
+    rp3 = 2.3**3
+    ranges = [(lo * rp3, hi * rp3) for _, lo, hi in cmc.feasible_volume_ranges(base)]
+    for v in np.linspace(95.0, 127.0, 321):
+        inside = any(lo <= v <= hi for lo, hi in ranges)
+        try:
+            cmc.solve(dataclasses.replace(base, volume=v / rp3))
+            assert inside, v
+        except InfeasibleGeometry as exc:
+            message = str(exc)
+            assert not inside and message.endswith("the count of fluid equilibria is exact")
+            outside = re.search(r"outside the feasible range \[([\d.]+), ([\d.]+)\]", message)
+            if outside:
+                lo, hi = map(float, outside.groups())
+                assert v < lo or v > hi
+            else:
+                assert "in a gap between the feasible ranges" in message
+                assert min(lo for lo, _ in ranges) < v < max(hi for _, hi in ranges)
+
+
+def test_folds_in_the_contact_diameter():
+    """At the near-fold volume the family at fixed V turns back in Dc next to 3.5 um: there the
+    volume equals the branch's extremum (1e-12), two equilibria on one side, none on the other."""
+    base = problem(*NEAR_FOLD)
+    rc0 = base.contact_radius
+    folds = [f for f in cmc.contact_folds(base, rc0 * 0.99, rc0 * 1.01) if f.branch == 1]
+    assert len(folds) == 1
+    fold = folds[0]
+    assert fold.contact_radius == pytest.approx(rc0, rel=1e-5)
+    at = dataclasses.replace(base, contact_radius=fold.contact_radius)
+    (q, v), = cmc.volume_extrema(at, 1)
+    assert v == pytest.approx(base.volume, rel=1e-12) and q == pytest.approx(fold.q, rel=1e-12)
+    counts = []
+    for rc in (fold.contact_radius * (1 - 1e-6), fold.contact_radius * (1 + 1e-6)):
+        try:
+            counts.append(sum(s.info["branch"] == 1 for s in cmc.solve(dataclasses.replace(base, contact_radius=rc))))
+        except InfeasibleGeometry:
+            counts.append(0)
+    assert sorted(counts) == [0, 2]

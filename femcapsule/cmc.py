@@ -193,18 +193,21 @@ class _Branch:
         towards q = 0), in the upper one x = c they are d/dc.
         """
         rc, b = self.rc, self.one_minus_rc2
-        x = np.asarray(x, dtype=float)
+        if np.ndim(x) == 0:  # Brent's iterations: plain floats are ~10 times faster than 0-d arrays
+            x, sqrt, exp, atan2 = float(x), math.sqrt, math.exp, math.atan2
+        else:
+            x, sqrt, exp, atan2 = np.asarray(x, dtype=float), np.sqrt, np.exp, np.arctan2
         if coord == LOWER:
-            q = np.exp(x)
+            q = exp(x)
             m = (1.0 - q) * (1.0 + q)
-            c = np.sqrt((rc - q) * (rc + q) / m)
-            s0 = np.sqrt(b / m)
+            c = sqrt((rc - q) * (rc + q) / m)
+            s0 = sqrt(b / m)
         else:
             c = x
             one_c2 = (1.0 - c) * (1.0 + c)
-            q = np.sqrt((rc - c) * (rc + c) / one_c2)
+            q = sqrt((rc - c) * (rc + c) / one_c2)
             m = (1.0 - q) * (1.0 + q)
-            s0 = np.sqrt(one_c2)
+            s0 = sqrt(one_c2)
         # psi = n pi + phi with sin(phi) = sign s0, cos(phi) = c exactly, and Delta(phi) = rc
         n = self.k + (self.sign < 0)
         sn = self.sign * s0
@@ -225,7 +228,7 @@ class _Branch:
             dpsi = -self.sign / s0
             dg = math.pi * q * (3.0 * j - d) * dq - math.pi * b * rc * dpsi
             da = 2.0 * math.pi * ((e + (1.0 + q) * q * d) * dq + (1.0 + q) * rc * dpsi)
-        psi = n * math.pi + self.sign * np.arctan2(s0, c)
+        psi = n * math.pi + self.sign * atan2(s0, c)
         return q, g, area, dg, da, psi
 
     def _value(self, which: int, coord: int, x: float, shift: float = 0.0) -> float:

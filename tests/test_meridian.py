@@ -62,3 +62,42 @@ def test_pole_series_has_fifth_order_error(mu):
     rows = [0, 1, 3, 5]  # r, theta, T, s
     assert np.all(coarse[rows] < 3e-7) and np.all(fine[rows] < 1e-8)
     assert np.all(coarse[rows] / fine[rows] > 20)
+
+
+def test_family_clock_shares_and_retries(monkeypatch):
+    """Equal shares of the time left; a family stopped by its share is retried at the end with
+    what is left; one stopped in the retry (or as the last family) is unfinished."""
+    now = [0.0]
+    monkeypatch.setattr(meridian.time, "monotonic", lambda: now[0])
+    clock = meridian.FamilyClock(3, 12.0)
+    given = []
+    for k, deadline in clock.families():
+        given.append((k, deadline - now[0]))
+        if k == 0 and len(given) == 1:  # the first family uses its whole share and stops
+            now[0] = deadline
+            clock.timed_out(0, "followed to mu = 0.1")
+        elif k == 1:  # the second finishes in 1 s
+            now[0] += 1.0
+        elif k == 2:  # the last one is given all that is left and stops too
+            now[0] = deadline
+            clock.timed_out(2)
+    assert given == [(0, 4.0), (1, 4.0), (2, 7.0)]  # no time left for a retry of family 0
+    assert clock.unfinished == [0, 2]
+    assert clock.warnings() == [
+        "the family from fluid start 0 was not finished within the time limit of 12 s (followed to mu = 0.1)",
+        "the family from fluid start 2 was not finished within the time limit of 12 s"]
+    message = str(clock.not_converged("bvp", ["family 1: cannot seal"]))
+    assert message.startswith("bvp: time limit of 12 s reached: the family from fluid start 0")
+    assert message.endswith("; family 1: cannot seal")
+
+    now[0] = 0.0
+    clock = meridian.FamilyClock(2, 10.0)
+    given = []
+    for k, deadline in clock.families():
+        given.append((k, deadline - now[0]))
+        if len(given) == 1:
+            now[0] = deadline
+            clock.timed_out(0)
+        else:
+            now[0] += 1.0  # family 1, then the retry of family 0, finish in 1 s each
+    assert given == [(0, 5.0), (1, 5.0), (0, 4.0)] and clock.unfinished == []

@@ -432,8 +432,10 @@ def solve(problem: Problem, profile_points: int = 201) -> list[Equilibrium]:
     Returns
     -------
     list of Equilibrium
-        Every equilibrium (the count is exact: module docstring), accurate to machine precision
-        in P_c (Brent's method to |dq| <= 4 eps q), and hence in all derived quantities.
+        Every equilibrium (the count is exact: module docstring), accurate to rounding in P_c
+        (Brent's method in log q or c to 4 eps: a few eps relative in q), and hence in all derived
+        quantities; next to a fold the volume itself fixes q less well (about eps / sqrt(d)
+        relative at a relative distance d of V from the fold's volume: the problem's conditioning).
 
     Raises
     ------

@@ -332,11 +332,13 @@ def follow_path(shooter: Shooter, x_start, path, tol, max_iterations, history, m
     ``tangent . (X - X_predicted) = 0``, step halved on failure and grown after easy steps, and
     a final Newton solve at t = 1 from the interpolated point once the predictor passes t = 1.
     A family that turns back (the t component of the tangent changes sign) and returns below
-    t = 0, or does not turn again within ``STEPS_AFTER_FOLD`` steps, raises :class:`TurnsBack`
-    (so a target beyond a second fold of an S-shaped family is not reached).
+    t = 0, or does not turn again within ``STEPS_AFTER_FOLD`` steps or before the family's Newton
+    iterations run out, raises :class:`TurnsBack` at its fold (so a target beyond a second fold
+    of an S-shaped family is not reached).
 
     Every solution found on the way is appended to ``shooter.trace`` as ``(t, x)`` (``x`` the
-    full unknown vector), for :func:`path_verdict` to read the physics of a path that fails.
+    full unknown vector), for the caller to read the physics of a path that fails
+    (:func:`femcapsule.families.classify_end`).
 
     Returns (x, residual norm, Newton iterations, continuation steps).
     """

@@ -2,17 +2,17 @@
 
 The baseline a user would reach for, kept as a second independent check of the shooting and
 finite-element solvers. The equations, state variables, pole series and unknowns are those of
-:mod:`femcapsule.shooting` (see its docstring; dimensionless as in :mod:`femcapsule.geometry`);
-what differs is the numerics: 4th-order Lobatto IIIA collocation with adaptive mesh refinement
-(``solve_bvp``) instead of Runge-Kutta shooting, and a vectorised right-hand side written
-separately here.
+:mod:`femcapsule.meridian` (shared with :mod:`femcapsule.shooting`; dimensionless as in
+:mod:`femcapsule.geometry`); what differs is the numerics: 4th-order Lobatto IIIA collocation
+with adaptive mesh refinement (``solve_bvp``) instead of Runge-Kutta shooting, with the
+right-hand side evaluated on all nodes at once.
 
 Formulation
 -----------
 Each region is mapped to ``t in [0, 1]`` and the regions are stacked into one system:
 
 * cap (rows 0-5, ``(r, theta, z, T, V, s)``): ``u = u0 + (sqrt(a_cap) - u0) t`` with
-  ``u = sqrt(a)`` and ``u0 = shooting.POLE_START``; at ``t = 0`` the state equals the pole series,
+  ``u = sqrt(a)`` and ``u0 = meridian.POLE_START``; at ``t = 0`` the state equals the pole series,
   at ``t = 1`` ``r = 1``, ``theta = pi/2``;
 * free region (rows 6-11, same variables): ``a = a_t + (a_rim - a_t) t``; at ``t = 0``
   ``r = 1, theta = pi/2, z = V = s = 0, T = P_c + 1``, at ``t = 1`` ``r = rc``;
@@ -39,11 +39,12 @@ from dataclasses import replace
 import numpy as np
 from scipy.integrate import solve_bvp
 
-from . import cmc, families, shooting
+from . import cmc, families
 from .errors import InfeasibleGeometry, NotConverged
 from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem
-from .membrane import shear_difference_x, stretch
-from .result import CAP, CYLINDER, FREE, Equilibrium, Profile
+from .meridian import (POLE_START, FamilyClock, ReferenceMap, check_cap_model, distinct, equilibrium, pole_series, slopes,
+                       volume_total, wall_exit_state)
+from .result import FREE, Equilibrium
 
 METHOD = "bvp"
 INITIAL_NODES = 41
@@ -59,18 +60,9 @@ class _Timeout(Exception):
     """The wall-clock deadline passed inside a solve_bvp call (raised from the right-hand side)."""
 
 
-def _region_rhs(x, y, pressure_jump, mu, ref, use_u):
-    """d y / d x for one region, vectorised over nodes (y: (6, m)); x is u (cap) or a (free)."""
-    r, theta, big_t = y[0], y[1], y[3]
-    a = x * x if use_u else x
-    lam2 = r * r / ref.radius_squared_array(a)
-    tau_m = big_t / r
-    tau_phi = tau_m - shear_difference_x(lam2, mu)
-    sn, cs = np.sin(theta), np.cos(theta)
-    k_m = (2.0 * pressure_jump - tau_phi * sn / r) / tau_m
-    g = x / (math.pi * r) if use_u else 1.0 / (2.0 * math.pi * r)  # ds/dx
-    dv = x * r * sn if use_u else 0.5 * r * sn
-    return np.vstack([g * cs, g * k_m, g * sn, g * tau_phi * cs, dv, g])
+def _region_rhs(x, y, pressure_jump, mu, ref, in_u):
+    """d y / d x for one region on all nodes (y: (6, m)); x is u (cap) or a (free)."""
+    return np.vstack(slopes(x, y, pressure_jump, mu, ref.radius_squared_array, in_u, np.sin, np.cos))
 
 
 class _System:
@@ -82,8 +74,8 @@ class _System:
         self.cap = cap
         self.mu = mu
         self.fixed_pressure = fixed_pressure
-        self.ref = shooting.ReferenceMap(problem.reference, problem.area)
-        self.u0 = shooting.POLE_START
+        self.ref = ReferenceMap(problem.reference, problem.area)
+        self.u0 = POLE_START
         self.n_rows = 12 if cap == "free" else 6
 
     # p <-> (P_c, tau_0, a_cap, a_t)
@@ -122,17 +114,17 @@ class _System:
         p_c, pole_tension, a_cap, a_t = self.unpack(p)
         out = []
         if self.cap == "free":
-            start = shooting.pole_series(self.u0, p_c + 1.0, pole_tension, self.mu, self.ref.pole_curvature_squared)
+            start = pole_series(self.u0, p_c + 1.0, pole_tension, self.mu, self.ref.pole_curvature_squared)
             out += list(ya[0:6] - start) + [yb[0] - 1.0, yb[1] - HALF_PI]
             free_a, free_b = ya[6:12], yb[6:12]
             cap_volume = yb[4]
         else:
             free_a, free_b = ya[0:6], yb[0:6]
             cap_volume = HEMISPHERE_VOLUME
-        out += [free_a[0] - 1.0, free_a[1] - HALF_PI, free_a[2], free_a[3] - (p_c + 1.0), free_a[4], free_a[5]]
+        out += list(free_a - wall_exit_state(p_c))
         out.append(free_b[0] - self.problem.contact_radius)
         if self.fixed_pressure is None:
-            total = cap_volume + 0.5 * (a_t - a_cap) + free_b[4] - self.problem.indent_volume
+            total = volume_total(self.problem, cap_volume, a_cap, a_t, free_b[4])
             out.append((total - self.problem.volume) / self.problem.volume)
         return np.array(out)
 
@@ -237,7 +229,9 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
     max_nodes : int
         Mesh size limit of ``solve_bvp``.
     time_limit : float
-        Wall-clock seconds for the whole call (NotConverged when exceeded).
+        Wall-clock seconds for the whole call, shared by the fluid starts as in
+        :func:`femcapsule.shooting.solve`: equilibria found are returned with a warning naming a
+        family that was not finished; NotConverged only when nothing was found.
     profile_points : int
         Samples of the cap and of the free region in the returned profile.
 
@@ -246,97 +240,126 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
     list of Equilibrium
         One per fluid equilibrium it could be continued from, distinct, ordered by free area.
         ``info``: iterations (solve_bvp calls), residual (max rms collocation residual), tolerance,
-        nodes, history, cap_model, pole_tension, branch.
+        nodes, history, cap_model, pole_tension, branch (index of the fluid start), warnings.
 
     Raises
     ------
     InfeasibleGeometry
-        No fluid start (mu = 0 without a sealed equilibrium), Lcyl < 0 or P_c <= -1 at the solution.
+        No fluid start (mu = 0 without a sealed equilibrium), or every family ended without an
+        equilibrium at the target (Lcyl < 0, P_c <= -1; ``family_end``, ``family_ends``).
     NotConverged
-        solve_bvp failed at every continuation step tried, or the time limit was reached.
+        Nothing found and solve_bvp failed on a family, or a family was not finished within the
+        time limit.
     """
-    if cap not in shooting.CAP_MODELS:
-        raise ValueError(f"cap must be one of {shooting.CAP_MODELS}, got {cap!r}")
-    deadline = time.monotonic() + time_limit
+    check_cap_model(cap)
+    end = time.monotonic() + time_limit
     if problem.pressureless and problem.mu == 0.0:
         raise InfeasibleGeometry("no equilibrium: the pressure-less state (Pc = 0) needs a shear modulus mu > 0")
     fluid = replace(problem, mu=0.0, pressureless=False, reference=problem.reference)
     starts = cmc.solve(fluid)  # InfeasibleGeometry propagates: no fluid start
-    equilibria, failures, infeasible = [], [], []
-    mu_parameter = families.shear_modulus(problem)
-    for branch, fluid_eq in enumerate(starts):
-        history: list[float] = []
-        trace: list = []  # (s, P_c, Lcyl) along the shear continuation, s = mu / problem.mu
-        system = _System(problem, cap, problem.mu, None, deadline)
-        stage = "direct"
+    found, failures, infeasible = {}, {}, {}
+    clock = FamilyClock(len(starts), time_limit, end)
+    for branch, deadline in clock.families():
         try:
-            mesh, y, p = _fluid_guess(system, fluid_eq, INITIAL_NODES)
-            # the direct attempt may fail by mesh growth: cap it so that failing is cheap
-            sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
-            calls = 1
-            if not ok:
-                system.mu = 0.0
-                sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
-                if not ok:
-                    raise NotConverged(f"bvp: no convergence even at mu = 0 ({sol.message})", history)
-
-                def set_mu(s):
-                    system.mu = s * problem.mu
-
-                def physical_end(path):
-                    # stop where the family visibly ends: the seal lost, or P_c + 1 < 0.1 and falling to -1
-                    return families.classify_end([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in path],
-                                                 problem.mu, mu_parameter, tension_end=EARLY_TENSION_END,
-                                                 rp_um=problem.pipette_radius_um)
-
-                stage = "shear"
-                sol = _continue(system, set_mu, sol, tol, max_nodes, deadline, history,
-                                first_step=0.5, trace=trace, stop=physical_end)
-            if problem.pressureless:
-                stage = "pressure"
-                p_c, pole_tension, a_cap, a_t = system.unpack(sol.p)
-                start_pressure = p_c
-                system.fixed_pressure = p_c
-                sol = _as_fixed_pressure(system, sol)
-
-                def set_pressure(s):
-                    system.fixed_pressure = (1.0 - s) * start_pressure
-
-                sol = _continue(system, set_pressure, sol, tol, max_nodes, deadline, history)
-            calls += len(history)
-        except InfeasibleGeometry as exc:
-            end = getattr(exc, "family_end", None) or families.FamilyEnd(families.FOLD, None, str(exc))
-            infeasible.append(families.labelled(end, f"family from fluid branch {branch}"))
+            kind, outcome = _follow(problem, cap, starts[branch], branch, tol, max_nodes, deadline)
+        except _Timeout as exc:
+            clock.timed_out(branch, str(exc))
             continue
-        except (NotConverged, _Timeout) as exc:
-            # the physics of the path followed so far (the same verdict as the shooting solver's)
-            physics = families.classify_end([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in trace], problem.mu,
-                                            mu_parameter, rp_um=problem.pipette_radius_um) if stage == "shear" else None
-            if physics is not None:
-                infeasible.append(families.labelled(physics, f"family from fluid branch {branch}"))
-            elif isinstance(exc, _Timeout):
-                failures.append(NotConverged(
-                    f"bvp: time limit of {time_limit:g} s reached ({stage} stage, family from fluid branch {branch}"
-                    + (f", followed to {mu_parameter.show(trace[-1][0] * problem.mu, False)}" if trace else "")
-                    + ")", history))
-            else:
-                failures.append(exc)
-            if time.monotonic() > deadline:
-                break
-            continue
+        failures.pop(branch, None)
+        infeasible.pop(branch, None)
+        {"ok": found, "infeasible": infeasible, "failed": failures}[kind][branch] = outcome
+    equilibria, unsealed = [], []
+    for branch in sorted(found):
+        system, sol, calls, history = found[branch]
         x = system.unpack(sol.p)
-        families.check_sealed(problem, x[0], (x[3] - x[2]) / (2.0 * math.pi))
-        if any(np.allclose(x, e.info["unknowns"], rtol=1e-6, atol=1e-8) for e in equilibria):
+        try:
+            families.check_sealed(problem, x[0], (x[3] - x[2]) / (2.0 * math.pi))
+        except InfeasibleGeometry as exc:
+            unsealed.append(exc)  # outside the model; the other families' equilibria still count
+            continue
+        if not distinct(equilibria, x, rtol=1e-6, atol=1e-8):
             continue
         equilibria.append(_equilibrium(system, sol, dict(
             iterations=calls, residual=float(np.max(sol.rms_residuals)), tolerance=tol, nodes=int(sol.x.size),
-            history=history, cap_model=cap, branch=branch), profile_points))
+            history=history, cap_model=cap, branch=branch, warnings=clock.warnings()), profile_points))
     if not equilibria:
-        if infeasible:
-            raise families.combined_error(infeasible)
-        raise NotConverged(str(failures[0]), failures[0].history)
+        ends = [infeasible[k] for k in sorted(infeasible)]
+        if clock.unfinished:
+            raise clock.not_converged(METHOD, [e.message for e in ends])
+        if ends:
+            raise families.combined_error(ends)
+        if unsealed:
+            raise unsealed[0]
+        exc = failures[min(failures)]
+        raise NotConverged(str(exc), exc.history)
     equilibria.sort(key=lambda e: e.free_area)
     return equilibria
+
+
+def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, branch: int, tol, max_nodes, deadline):
+    """The family from the fluid equilibrium ``fluid_eq`` (fluid start ``branch``) at the target.
+
+    A direct solve at the target shear modulus from the interpolated fluid shape; if that fails,
+    mu continued from 0, stopping where the family visibly ends; then, for the pressure-less
+    variant, P_c lowered to 0. Returns ``("ok", (system, sol, solve_bvp calls, history))``,
+    ``("infeasible", FamilyEnd)`` or ``("failed", NotConverged)``; raises ``_Timeout`` when the
+    deadline passed before the family showed how it ends.
+    """
+    history: list[float] = []
+    trace: list = []  # (s, P_c, Lcyl) along the shear continuation, s = mu / problem.mu
+    mu_parameter = families.shear_modulus(problem)
+    origin = f"family from fluid start {branch}"
+    system = _System(problem, cap, problem.mu, None, deadline)
+    stage = "direct"
+    try:
+        mesh, y, p = _fluid_guess(system, fluid_eq, INITIAL_NODES)
+        # the direct attempt may fail by mesh growth: cap it so that failing is cheap
+        sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
+        calls = 1
+        if not ok:
+            system.mu = 0.0
+            sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
+            if not ok:
+                raise NotConverged(f"bvp: no convergence even at mu = 0 ({sol.message})", history)
+
+            def set_mu(s):
+                system.mu = s * problem.mu
+
+            def physical_end(path):
+                # stop where the family visibly ends: the seal lost, or P_c + 1 < 0.1 and falling to -1
+                return families.classify_end([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in path],
+                                             problem.mu, mu_parameter, tension_end=EARLY_TENSION_END,
+                                             rp_um=problem.pipette_radius_um)
+
+            stage = "shear"
+            sol = _continue(system, set_mu, sol, tol, max_nodes, deadline, history,
+                            first_step=0.5, trace=trace, stop=physical_end)
+        if problem.pressureless:
+            stage = "pressure"
+            start_pressure = system.unpack(sol.p)[0]
+            system.fixed_pressure = start_pressure
+            sol = _as_fixed_pressure(system, sol)
+
+            def set_pressure(s):
+                system.fixed_pressure = (1.0 - s) * start_pressure
+
+            sol = _continue(system, set_pressure, sol, tol, max_nodes, deadline, history)
+        calls += len(history)
+    except InfeasibleGeometry as exc:
+        end = getattr(exc, "family_end", None) or families.FamilyEnd(families.FOLD, None, str(exc))
+        return "infeasible", families.labelled(end, origin)
+    except (NotConverged, _Timeout) as exc:
+        # the physics of the path followed so far (the same verdict as the shooting solver's)
+        physics = families.classify_end([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in trace], problem.mu,
+                                        mu_parameter, rp_um=problem.pipette_radius_um) if stage == "shear" else None
+        if physics is not None:
+            return "infeasible", families.labelled(physics, origin)
+        if isinstance(exc, _Timeout):
+            reached = f"followed to {mu_parameter.show(trace[-1][0] * problem.mu, False)}" if trace else "not started"
+            raise _Timeout(f"{stage} stage, {reached}") from None
+        return "failed", exc
+    system.deadline = math.inf  # the solution is found: sampling its profile is not timed
+    return "ok", (system, sol, calls, history)
 
 
 def _as_fixed_pressure(system, sol):
@@ -350,59 +373,21 @@ def _as_fixed_pressure(system, sol):
     return shifted
 
 
-def _region_profile(system, a, r, z, theta, s, tau_m, code):
-    lam_phi = stretch(r, system.ref.radius_squared_array(a))
-    tau_phi = tau_m - shear_difference_x(lam_phi * lam_phi, system.mu)
-    return Profile(a=a, s=s, r=r, z=z, theta=theta, tau_m=tau_m, tau_phi=tau_phi, lambda_m=1.0 / lam_phi,
-                   lambda_phi=lam_phi, region=np.full(np.shape(a), code))
-
-
 def _equilibrium(system: _System, sol, info, points) -> Equilibrium:
-    problem = system.problem
+    """The Equilibrium of a collocation solution, sampled on ``points`` nodes per region."""
     p_c, pole_tension, a_cap, a_t = system.unpack(sol.p)
     t = np.linspace(0.0, 1.0, points)
     y = sol.sol(t)
     y[:, 0], y[:, -1] = sol.y[:, 0], sol.y[:, -1]
-    parts = []
+    cap = None
     if system.cap == "free":
         u = system.u0 + (math.sqrt(a_cap) - system.u0) * t
-        cap_y = np.hstack([np.zeros((6, 1)), y[0:6]])
-        a = np.concatenate([[0.0], u * u])
-        tau_m = np.concatenate([[pole_tension], cap_y[3, 1:] / cap_y[0, 1:]])
-        prof = _region_profile(system, a, cap_y[0], cap_y[2], cap_y[1], cap_y[5], tau_m, CAP)
-        prof.lambda_phi[0] = prof.lambda_m[0] = 1.0
-        prof.tau_phi[0] = pole_tension
-        parts.append(prof)
-        end = sol.y[0:6, -1]
-        cap_volume, cap_length, s_cap = float(end[4]), float(end[2]), float(end[5])
-        free_y, free_end = y[6:12], sol.y[6:12, -1]
+        cap, free_y = (u * u, y[0:6]), y[6:12]
     else:
-        phi = np.linspace(0.0, HALF_PI, points)
-        prof = _region_profile(system, HEMISPHERE_AREA * (1.0 - np.cos(phi)), np.sin(phi), 1.0 - np.cos(phi), phi,
-                               phi, np.full(phi.shape, p_c + 1.0), CAP)
-        prof.lambda_phi[0] = prof.lambda_m[0] = 1.0
-        prof.tau_phi[0] = p_c + 1.0
-        parts.append(prof)
-        cap_volume, cap_length, s_cap = HEMISPHERE_VOLUME, 1.0, HALF_PI
-        free_y, free_end = y[0:6], sol.y[0:6, -1]
-    lcyl = (a_t - a_cap) / (2.0 * math.pi)
-    if lcyl > 0:
-        a = np.linspace(a_cap, a_t, 33)
-        zc = cap_length + (a - a_cap) / (2.0 * math.pi)
-        parts.append(_region_profile(system, a, np.ones_like(a), zc, np.full(a.shape, HALF_PI), s_cap + (zc - cap_length),
-                                     np.full(a.shape, p_c + 1.0), CYLINDER))
-    a = a_t + (problem.rim_area - a_t) * t
-    z_t, s_t = cap_length + lcyl, s_cap + lcyl
-    parts.append(_region_profile(system, a, free_y[0], z_t + free_y[2], free_y[1], s_t + free_y[5],
-                                 free_y[3] / free_y[0], FREE))
+        free_y = y[0:6]
+    a = a_t + (system.problem.rim_area - a_t) * t
     # the farthest reach: the largest z on a fine resampling of the collocation polynomial
     fine = sol.sol(np.linspace(0.0, 1.0, 20 * points + 1))[(6 if system.cap == "free" else 0) + 2]
-    free_reach = max(float(np.max(fine)), float(free_end[2]))
-    info = dict(info, pole_tension=float(pole_tension) if system.cap == "free" else None,
-                unknowns=np.array([p_c, pole_tension, a_cap, a_t], dtype=float), wall_exit=float(a_t))
-    return Equilibrium(
-        problem=problem, method=METHOD, internal_pressure_ratio=float(p_c), cap_area=float(a_cap),
-        cap_volume=cap_volume, cap_length=cap_length, free_area=float(problem.rim_area - a_t),
-        free_volume=float(free_end[4]), free_length=float(free_end[2]), free_reach=free_reach,
-        rim_angle=float(free_end[1]), rim_tension=float(free_end[3] / free_end[0]),
-        profile=Profile.concatenate(parts), info=info)
+    free_reach = max(float(np.max(fine)), float(free_y[2, -1]))
+    return equilibrium(system.problem, METHOD, system.ref, system.mu, (p_c, pole_tension, a_cap, a_t), cap,
+                       (a, free_y), free_reach, info, points)

@@ -1,17 +1,16 @@
 """Tests of the shooting solver against independent references.
 
-References: the exact fluid solution (cmc, ~1e-13), the reference shapes of geometry.py, the
-axial-force first integrals (not imposed by the solver: it integrates the tangential balance),
+References: the exact fluid solution (cmc, ~1e-13), the axial-force first integrals (not imposed by the solver: it integrates the tangential balance),
 quadratures of the returned profile, and self-convergence in the integrator tolerance. The
-agreement with the collocation solver is tested in test_bvp.py.
+agreement with the collocation solver is tested in test_bvp.py, the shared equations (reference
+map, pole series) in test_meridian.py.
 """
 
 import math
-import re
 
 import numpy as np
 import pytest
-from scipy.integrate import simpson, solve_ivp
+from scipy.integrate import simpson
 
 from femcapsule import cmc, shooting
 from femcapsule.errors import InfeasibleGeometry, NotConverged
@@ -36,54 +35,6 @@ def unknowns_of(eq):
 def red_cell():
     problem = Problem(mu=RED_CELL_MU, **RED_CELL)
     return problem, shooting.solve(problem)
-
-
-# ---- building blocks -------------------------------------------------------------------------
-@pytest.mark.parametrize("kind", ["sphere", "biconcave"])
-def test_reference_map_matches_reference_shape(kind):
-    problem = Problem(mu=0.0, reference_kind=kind, **RED_CELL)
-    ref = shooting.ReferenceMap(problem.reference, problem.area)
-    # a in [1e-3, 0.95 A]: near the poles the reference's own r0^2 loses relative digits (sphere:
-    # cancellation in 1 - a/A; disc: absolute accuracy of its a(t) series), so there the map is
-    # checked against the two-term pole expansion instead
-    a = np.linspace(1e-3, 0.95 * problem.area, 997)
-    exact = problem.reference.radius_squared(a)
-    assert np.max(np.abs(ref.radius_squared_array(a) / exact - 1.0)) < 1e-12
-    small = np.array([1e-10, 1e-8, 1e-6])
-    expansion = small / math.pi * (1 - ref.pole_curvature_squared * small / (4 * math.pi))
-    np.testing.assert_allclose(ref.radius_squared_array(small), expansion, rtol=1e-12)
-    assert abs(ref.radius_squared(3.3) / problem.reference.radius_squared(3.3) - 1.0) < 1e-12
-    # pole curvature from the reference's exact slope d(r0^2)/da = 1/pi - kappa^2 a / (2 pi^2) + O(a^2)
-    h = 1e-4
-    d1, d2 = problem.reference.d_radius_squared(np.array([h, 2 * h]))
-    slope = (4 * (d1 - 1 / math.pi) - (d2 - 1 / math.pi)) / (2 * h)  # Richardson, O(h^2)
-    assert ref.pole_curvature_squared == pytest.approx(-2 * math.pi**2 * slope, rel=1e-5)
-    if kind == "sphere":
-        assert ref.pole_curvature_squared == pytest.approx(4 * math.pi / problem.area, rel=1e-14)
-
-
-@pytest.mark.parametrize("mu", [0.0, 0.48, 3.0])
-def test_pole_series_has_fifth_order_error(mu):
-    """The series at u1 vs integrating the ODE (rtol 1e-13) from u0 = 1e-4 up to u1.
-
-    r, theta, T are exact to O(s^5) (z to O(s^6)): halving s must cut their error ~32 times; a
-    wrong s^3 coefficient would cut it only 8 times and give errors ~1e-6 instead of ~1e-10.
-    """
-    problem = Problem(mu=mu, reference_kind="biconcave", **RED_CELL)
-    ref = shooting.ReferenceMap(problem.reference, problem.area)
-    jump, pole_tension, u0 = 2.3, 1.7, 1e-4
-    y0 = shooting.pole_series(u0, jump, pole_tension, mu, ref.pole_curvature_squared)
-    errors = []
-    for u1 in (0.06, 0.03):
-        sol = solve_ivp(shooting._cap_rhs, (u0, u1), y0, method="DOP853", rtol=1e-13, atol=1e-18,
-                        args=(jump, mu, ref, [10**6]))
-        series = shooting.pole_series(u1, jump, pole_tension, mu, ref.pole_curvature_squared)
-        errors.append(np.abs(sol.y[:, -1] - series))
-        assert abs(sol.y[4, -1] / series[4] - 1) < 4 * u1**2  # volume: leading term, O(s^2) relative
-    coarse, fine = errors
-    rows = [0, 1, 3, 5]  # r, theta, T, s
-    assert np.all(coarse[rows] < 3e-7) and np.all(fine[rows] < 1e-8)
-    assert np.all(coarse[rows] / fine[rows] > 20)
 
 
 # ---- mu = 0: the exact fluid solution ----------------------------------------------------------
@@ -260,3 +211,76 @@ def test_thin_neck_fluid_matches_cmc(rc, where):
     assert len(found) == len(exact)
     for eq, ref in zip(found, exact):
         np.testing.assert_allclose(scalars(eq), scalars(ref), rtol=1e-9)
+
+
+# ---- several families within one time limit (issue 15, item 5) ---------------------------------
+# A biconcave cell with two fluid starts: the first family turns back in mu (at mu ~ 0.153 of the
+# target 0.178) and takes most of the time and Newton iterations; the second reaches the target.
+# FE (P2, 256 elements, estimated error 1e-10) finds Pc/Pp = 2.61266420; the issue quotes 2.6126632
+# for the unrounded scene.
+TWO_FAMILIES = dict(area=144.0754, volume=119.4286, shear_modulus=0.0037753, pipette_radius=1.8914, suction=22.4785,
+                    sphere_diameter=6.4813, contact_diameter=1.2372, reference="biconcave")
+FE_PRESSURE = 2.6126642
+
+
+def two_families():
+    from femcapsule import Scene
+
+    return Scene(**TWO_FAMILIES).problem()
+
+
+def test_a_family_out_of_time_keeps_the_others(monkeypatch):
+    """The first family stopped by the time limit: the second family's equilibrium is returned
+    with a warning naming the unfinished family; with every family stopped, NotConverged."""
+    from femcapsule.shooter import DeadlinePassed
+
+    real = shooting._follow
+
+    def first_out_of_time(problem, shooter, eq, branch, *args):
+        if branch == 0:
+            raise DeadlinePassed("followed to mu = 0.1")
+        return real(problem, shooter, eq, branch, *args)
+
+    monkeypatch.setattr(shooting, "_follow", first_out_of_time)
+    problem = two_families()
+    eqs = shooting.solve(problem)
+    assert len(eqs) == 1 and eqs[0].internal_pressure_ratio == pytest.approx(FE_PRESSURE, rel=1e-6)
+    assert eqs[0].info["branch"] == 1
+    assert eqs[0].warnings() == ["the family from fluid start 0 was not finished within the time limit of 15 s "
+                                 "(followed to mu = 0.1)"]
+
+    def all_out_of_time(problem, shooter, eq, branch, *args):
+        raise DeadlinePassed("")
+
+    monkeypatch.setattr(shooting, "_follow", all_out_of_time)
+    with pytest.raises(NotConverged, match=r"time limit of 15 s reached: the family from fluid start 0 was not "
+                                           r"finished .*; the family from fluid start 1 was not finished"):
+        shooting.solve(problem)
+
+
+def test_time_limit_shared_by_the_families():
+    """A real time limit shorter than the first family needs (~4 s alone): it gets half, the
+    second family the rest, and the first is retried with what is left."""
+    eqs = shooting.solve(two_families(), time_limit=6.0)
+    assert [e.info["branch"] for e in eqs] == [1]
+    assert eqs[0].internal_pressure_ratio == pytest.approx(FE_PRESSURE, rel=1e-6)
+    assert all("fluid start 0 was not finished within the time limit of 6 s" in w for w in eqs[0].warnings())
+
+
+def test_iterations_running_out_after_a_fold_is_the_fold(monkeypatch):
+    """The first family turns back at mu ~ 0.153 and is then searched for a second turn; when its
+    Newton iterations run out in that search the family ends at its fold (as after
+    STEPS_AFTER_FOLD steps), never "NotConverged at residual 3e-9" (the residual of an interrupted
+    corrector step): the issue's report. The fold is where the full search puts it."""
+    real = shooting._follow
+
+    def first_only(problem, shooter, eq, branch, *args):
+        if branch == 1:
+            return "failed", NotConverged("not tried")
+        return real(problem, shooter, eq, branch, *args)
+
+    monkeypatch.setattr(shooting, "_follow", first_only)
+    with pytest.raises(InfeasibleGeometry, match="fold: the family turns back") as info:
+        shooting.solve(two_families(), max_iterations=45)
+    end = info.value.family_end
+    assert end.kind == "fold" and end.at == pytest.approx(0.153182, abs=2e-6)

@@ -36,6 +36,9 @@ from .result import FREE, Equilibrium
 MARGINAL = 1e-7
 DEGREES = (24, 48, 96)         # Ritz polynomial degrees tried per region (more for thin necks)
 CONTACT_STEP = 1e-6            # relative step in rc of the envelope derivative
+# a polished Ritz equilibrium with a larger KKT residual than this is no answer: its energy and
+# inertia are not reported (the equilibrium is, with a warning)
+RESIDUAL_LIMIT = 1e-6
 
 
 @dataclass(frozen=True)
@@ -101,6 +104,11 @@ def analyse(eq: Equilibrium) -> Analysis:
     smallest eigenvalue, relative to the largest, is below MARGINAL in magnitude. Axisymmetric
     perturbations only (the model's).
     """
+    with np.errstate(all="ignore"):   # a failed trial is non-finite, and told by the checks below
+        return _analyse(eq)
+
+
+def _analyse(eq: Equilibrium) -> Analysis:
     best = None
     for degree in DEGREES:
         problem = _ritz(eq, degree)
@@ -110,6 +118,10 @@ def analyse(eq: Equilibrium) -> Analysis:
         if residual <= ritz.STATIONARITY_TOL:
             break
     problem, u, lam, eigenvalues, residual = best
+    if not (math.isfinite(residual) and np.all(np.isfinite(eigenvalues))):
+        raise ValueError(f"the Ritz problem has no finite solution near this equilibrium (residual {residual:.3g})")
+    if residual > RESIDUAL_LIMIT:
+        raise ValueError(f"the Ritz equilibrium does not converge (KKT residual {residual:.2g} > {RESIDUAL_LIMIT:g})")
     p = eq.problem
     # G: the envelope derivative of the Lagrangian in rc at the fixed Ritz state and multipliers
     rc = p.contact_radius
@@ -127,8 +139,10 @@ def analyse(eq: Equilibrium) -> Analysis:
     stability = Stability(stable=None if abs(smallest) < MARGINAL else index == 0, index=index, smallest=smallest,
                           pressure=pressure, pressure_error=abs(pressure - pc) / (1.0 + abs(pc)),
                           degree=problem.basis.m, residual=residual)
-    return Analysis(energy=_lagrangian(problem, u, lam), release_rate=(values[0] - values[1]) / (areas[0] - areas[1]),
-                    stability=stability)
+    energy, rate = _lagrangian(problem, u, lam), (values[0] - values[1]) / (areas[0] - areas[1])
+    if not (math.isfinite(energy) and math.isfinite(rate)):
+        raise ValueError("the energy of the Ritz equilibrium is not finite")
+    return Analysis(energy=energy, release_rate=rate, stability=stability)
 
 
 def annotate(eq: Equilibrium) -> Equilibrium:

@@ -115,7 +115,7 @@ def test_a_family_out_of_time_keeps_the_others():
     """The two-family biconcave cell of test_shooting.py: the first family (turning back in mu,
     which solve_bvp cannot follow) takes all the time it gets; the second is found in ~0.3 s
     and agrees with FE (2.61266420, P2 256 elements) and shooting; the warning names the first."""
-    from test_shooting import FE_PRESSURE, two_families
+    from .test_shooting import FE_PRESSURE, two_families
 
     eqs = bvp.solve(two_families(), time_limit=4.0)
     assert [e.info["branch"] for e in eqs] == [1]

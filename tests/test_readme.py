@@ -222,8 +222,9 @@ def test_json_keys_are_the_contract(snippet):
     solution = namespace["eq"].to_dict()
     assert namespace["result"].method == "fe"
     assert documented == set(solution)
-    assert '`{"method", "scene", "solutions"}`' in body
-    assert set(namespace["result"].to_dict()) == {"method", "scene", "solutions"}
+    top = {"method", "scene", "primary_rule", "solutions"}
+    assert set(re.findall(r'"([a-z_]+)"', re.search(r'`\{([^`]*)\}`', body).group(1))) == top
+    assert set(namespace["result"].to_dict()) == top
 
 
 # ---- install ------------------------------------------------------------------------------------

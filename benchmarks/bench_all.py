@@ -3,8 +3,10 @@
 Not tests (no assertions on time; machines are noisy): every number is the median over
 ``--repeats`` runs, measured interleaved with its baseline where there is one (so a load change
 on the machine hits both), and reported with its target and the ratio baseline / femcapsule.
-Results go to ``benchmarks/results.md`` (markdown table, machine, date) and the FE cost plot to
-``benchmarks/fe_cost.png``.
+Results (``results.md``: markdown table, machine, date) and the FE cost plot (``fe_cost.png``)
+go to ``--out`` (default ``bench-out/`` in the current directory); the tracked
+``benchmarks/results.md`` and ``benchmarks/fe_cost.png`` are replaced only with
+``--update-tracked``.
 
 Sections (``--only a,b,...``):
 
@@ -523,18 +525,27 @@ def bench_numba_policy(table: Table, repeats: int):
 
 # ---- main -----------------------------------------------------------------------------------
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=15)
-    parser.add_argument("--only", default="a,b,c,d,e,f,g", help="comma-separated sections")
-    parser.add_argument("--results", default=str(HERE / "results.md"))
+    parser = argparse.ArgumentParser(prog="python benchmarks/bench_all.py", description=__doc__.splitlines()[0],
+                                     epilog="Writes results.md and fe_cost.png into --out; the tracked files in "
+                                     "benchmarks/ only with --update-tracked.")
+    parser.add_argument("--repeats", type=int, default=15, help="runs per measurement (default: %(default)s)")
+    parser.add_argument("--only", default="a,b,c,d,e,f,g", help="comma-separated sections (default: all)")
+    parser.add_argument("--out", default="bench-out", help="directory for results.md and fe_cost.png "
+                        "(default: ./bench-out)")
+    parser.add_argument("--update-tracked", action="store_true",
+                        help="write benchmarks/results.md and benchmarks/fe_cost.png (the tracked results) instead")
+    parser.add_argument("--results", help="results file (default: results.md in the output directory)")
     args = parser.parse_args(argv)
+    out_dir = HERE if args.update_tracked else Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    args.results = args.results or str(out_dir / "results.md")
     sections = set(args.only.split(","))
     table = Table()
     started = datetime.datetime.now().astimezone()
     runs = (("a", lambda: bench_fluid(table, args.repeats)),
             ("b", lambda: bench_startup(table, args.repeats)),
             ("c", lambda: bench_fe_accuracy(table, args.repeats)),
-            ("d", lambda: bench_fe_cost(table, args.repeats, HERE / "fe_cost.png")),
+            ("d", lambda: bench_fe_cost(table, args.repeats, out_dir / "fe_cost.png")),
             ("e", lambda: bench_analysis(table, args.repeats)),
             ("f", lambda: bench_sweep(table, args.repeats)),
             ("g", lambda: bench_numba_policy(table, args.repeats)))

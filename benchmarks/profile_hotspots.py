@@ -1,7 +1,9 @@
 """Profiles (pyinstrument) of the fluid solve and of the CLI start-up: ``python benchmarks/profile_hotspots.py``.
 
-Writes text reports to ``benchmarks/profiles/`` (``fluid_solve.txt``, ``fe_solve.txt``, ``fe_solve_numpy.txt``,
-``cli_startup.txt``, ``importtime.txt``) and prints the top of each. Not a test.
+Writes text reports to ``--out`` (default ``benchmarks/profiles/``, not tracked: ``fluid_solve.txt``,
+``fe_solve.txt``, ``fe_solve_numpy.txt``, ``cli_startup.txt``, ``importtime.txt``) and prints the top of each.
+Not a test. Needs pyinstrument, the extra ``[bench]``: ``pip install "femcapsule[bench]"`` (from a clone:
+``pip install ".[bench]"``); without it the script says so in one line and exits with status 2.
 
 * fluid solve: ``femcapsule.solve`` of the default scene with mu = 0, repeated 200 times in one process (warm:
   scipy already imported), so the report shows where a solve spends its time;
@@ -15,6 +17,8 @@ Writes text reports to ``benchmarks/profiles/`` (``fluid_solve.txt``, ``fe_solve
 
 from __future__ import annotations
 
+import argparse
+import importlib.util
 import subprocess
 import sys
 import tempfile
@@ -24,7 +28,7 @@ HERE = Path(__file__).resolve().parent
 OUT = HERE / "profiles"
 sys.path.insert(0, str(HERE))
 
-from bench_all import FLUID_SCENE  # noqa: E402
+INSTALL = 'pip install "femcapsule[bench]" (from a clone: pip install ".[bench]")'
 
 
 def profile_fluid_solve(path: Path):
@@ -93,23 +97,40 @@ def import_times(path: Path, scene_file: Path):
     return text
 
 
-def main():
-    OUT.mkdir(exist_ok=True)
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python benchmarks/profile_hotspots.py",
+        description="Profile the fluid solve, the FE solve (compiled and numpy element loops) and the CLI "
+                    "start-up with pyinstrument; write text reports and print the top of each.",
+        epilog=f"needs pyinstrument: {INSTALL}. Exit status: 0 reports written; 2 pyinstrument missing or bad "
+               "arguments.")
+    parser.add_argument("--out", type=Path, default=OUT,
+                        help="directory for the reports (default: profiles/ beside this script, not tracked)")
+    parser.add_argument("--lines", type=int, default=45, help="lines of each report to print (default: %(default)s)")
+    args = parser.parse_args(argv)
+    if importlib.util.find_spec("pyinstrument") is None:
+        print(f"error: profiling needs pyinstrument, which is not installed: {INSTALL}", file=sys.stderr)
+        return 2
+    from bench_all import FLUID_SCENE
+
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         scene_file = Path(tmp) / "fluid.toml"
         scene_file.write_text(FLUID_SCENE)
         reports = {
-            "fluid_solve.txt": profile_fluid_solve(OUT / "fluid_solve.txt"),
-            "fe_solve.txt": profile_fe_solve(OUT / "fe_solve.txt"),
-            "fe_solve_numpy.txt": profile_fe_solve(OUT / "fe_solve_numpy.txt", loops="numpy"),
-            "cli_startup.txt": profile_cli(OUT / "cli_startup.txt", scene_file),
-            "importtime.txt": import_times(OUT / "importtime.txt", scene_file),
+            "fluid_solve.txt": profile_fluid_solve(out / "fluid_solve.txt"),
+            "fe_solve.txt": profile_fe_solve(out / "fe_solve.txt"),
+            "fe_solve_numpy.txt": profile_fe_solve(out / "fe_solve_numpy.txt", loops="numpy"),
+            "cli_startup.txt": profile_cli(out / "cli_startup.txt", scene_file),
+            "importtime.txt": import_times(out / "importtime.txt", scene_file),
         }
     for name, text in reports.items():
         print(f"==== {name} " + "=" * 60)
-        print("\n".join(text.splitlines()[:45]))
-    print(f"reports in {OUT}")
+        print("\n".join(text.splitlines()[:args.lines]))
+    print(f"reports in {out}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -15,9 +15,13 @@ from __future__ import annotations
 import numpy as np
 from _common import (
     RED_CELL_SHEAR_MODULUS,
+    UM,
     arguments,
+    axes_with_strip,
     done,
+    draw_missing,
     new_figure,
+    progress,
     save_figure,
     seed_scene,
 )
@@ -36,24 +40,29 @@ def plot_families(ax, seq, style, color, label):
 def main():
     args = arguments(__doc__.splitlines()[0])
     contacts = np.linspace(4.55, 0.5, 14 if args.quick else 163)
-    fig = new_figure((6.4, 4.4))
-    ax = fig.add_subplot(111)
-    fluid = sequence(seed_scene(volume=115.0, pipette_diameter=4.6), contacts, after_end="restart")
-    plot_families(ax, fluid, "-", "C0", "fully pressurized (fluid, exact)")
-    print("fluid: " + "; ".join(e["message"] for e in fluid.events))
-    if method_available("fe") and not args.quick:
-        mu, rp = RED_CELL_SHEAR_MODULUS, 2.3
-        shear = sequence(seed_scene(volume=115.0, pipette_diameter=4.6, shear_modulus=mu,
-                                    suction=4.0 * mu / rp * 1e3), contacts, method="fe", after_end="restart")
-        plot_families(ax, shear, "--", "C3", "with shear, P_bar = 4 (FE)")
-        print("shear: " + "; ".join(e["message"] for e in shear.events))
-    none = [s.contact_diameter for s in fluid.steps if not s.ok]
-    ax.plot(none, np.full(len(none), 91.0), "|", color="0.4", ms=6, label="no sealed fluid equilibrium")
+    shear = method_available("fe") and not args.quick
+    fig = new_figure((6.4, 4.8))
+    ax, strip = axes_with_strip(fig, fig.add_gridspec(1, 1)[0], rows=2 if shear else 1)
+    jobs = ["fluid"] + (["shear"] if shear else [])
+    rows = []
+    for job in progress(jobs, "fig7: detachment sequences", unit="sequence"):
+        if job == "fluid":
+            seq = sequence(seed_scene(volume=115.0, pipette_diameter=4.6), contacts, after_end="restart")
+            plot_families(ax, seq, "-", "C0", "fully pressurized (fluid, exact)")
+            rows.append(("fluid", [s.contact_diameter for s in seq.steps if not s.ok], "C0"))
+        else:
+            mu, rp = RED_CELL_SHEAR_MODULUS, 2.3
+            seq = sequence(seed_scene(volume=115.0, pipette_diameter=4.6, shear_modulus=mu,
+                                      suction=4.0 * mu / rp * 1e3), contacts, method="fe", after_end="restart")
+            plot_families(ax, seq, "--", "C3", "with shear, P_bar = 4 (FE)")
+            rows.append(("shear", [s.contact_diameter for s in seq.steps if not s.ok], "C3"))
+        print(f"{job}: " + "; ".join(e["message"] for e in seq.events))
+    draw_missing(strip, rows, title="no equilibrium found at")
     ax.axhline(90, color="0.8", lw=0.8)
     ax.set_xlim(4.7, 0.4)
-    ax.set_xlabel("contact diameter Dc (um)")
-    ax.set_ylabel("contact angle theta_c (deg)")
-    ax.set_title("A = 135 um$^2$, V = 115 um$^3$, pipette 4.6 um, sphere 6.0 um", fontsize=9)
+    strip.set_xlabel(f"contact diameter Dc ({UM})")
+    ax.set_ylabel("contact angle \u03b8c (\u00b0)")
+    ax.set_title(f"A = 135 {UM}$^2$, V = 115 {UM}$^3$, pipette 4.6 {UM}, sphere 6.0 {UM}", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     done(save_figure(fig, args.out / "fig7_contact_angle.png"))

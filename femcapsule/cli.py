@@ -6,12 +6,16 @@ Each ``cmd_*`` parses its options, calls the library and prints; the work is in 
 imported inside the commands so that ``femcapsule --help`` stays fast.
 
 Contract: on any error the exit status is 2 and stderr holds one line starting ``error:``
-(no traceback). ``--json`` commands print one JSON document on stdout and nothing else.
+(no traceback). ``--json`` commands print one JSON document on stdout and nothing else. Exit
+status (:data:`EXIT_STATUS`, in every command's ``--help``): 0 success, 2 an error, 130
+interrupted; ``stability --strict`` also exits 1 when a run is neither verified nor a named
+error. Long commands show progress on stderr (tqdm).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from pathlib import Path
@@ -19,7 +23,45 @@ from pathlib import Path
 from .errors import FemcapsuleError, SceneError
 
 
+EXIT_STATUS = ("exit status: 0 success; 2 an error, with one line starting 'error:' on stderr (bad input, no "
+               "equilibrium, no convergence, a missing optional package, an internal error); 130 interrupted")
+
+
+STABILITY_EXIT_STATUS = ("exit status: 0 the study completed, whatever its runs found (the summary says what); 1 "
+                         "only with --strict, when some run is neither verified nor a named error (a time limit, an "
+                         "internal error, a disagreement between methods); 2 an error (one line starting 'error:'); "
+                         "130 interrupted")
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Descriptions and epilogs wrapped paragraph by paragraph (indented lines kept as written);
+    ``(default: ...)`` after every option that has a default worth showing (not None, not False)."""
+
+    def _fill_text(self, text, width, indent):
+        import textwrap
+
+        out = []
+        for paragraph in text.split("\n\n"):
+            lines = paragraph.splitlines()
+            head = [ln for ln in lines if not ln.startswith("  ")]
+            if len(head) == len(lines):
+                out.append(textwrap.fill(" ".join(lines), width, initial_indent=indent, subsequent_indent=indent))
+            else:
+                out.append("\n".join(indent + ln for ln in lines))
+        return "\n\n".join(out)
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "%(default)" in text or action.default in (None, False, argparse.SUPPRESS) or not action.option_strings:
+            return text
+        return text + " (default: %(default)s)"
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # one line, exit 2, as for every other error
         raise SceneError(f"{self.prog}: {message}", "arguments")
 
@@ -36,25 +78,45 @@ def _apply_method(scene, args):
     return scene
 
 
-def parse_values(text: str, key: str) -> list[float]:
+def parse_values(text: str, key: str, unit: str = "") -> list[float]:
     """Values from ``"start:stop:count"`` (``count`` evenly spaced values, both ends included) or
     a comma list ``"3.0,2.5,2.0"`` (a single number is a list of one).
 
-    Returns a list of finite floats in the order given. Raises SceneError naming ``key`` (e.g.
-    ``"--contact-diameters"``) for text that is neither form, a count that is not an integer >= 2,
-    or a non-finite number.
+    With ``unit`` (the canonical unit, e.g. "um") every value, and the start and stop of a range,
+    may carry its own unit, read like a scene's (``"3um,2.5um"``, ``"4.5um:1um:40"``,
+    ``"100dyn/cm^2,200dyn/cm^2"``); a plain number is in ``unit``.
+
+    Returns a list of finite floats (in ``unit``) in the order given. Raises SceneError naming
+    ``key`` (e.g. ``"--contact-diameters"``) for text that is neither form, a count that is not an
+    integer >= 2, a non-finite number or a quantity of another dimension.
     """
     if not isinstance(text, str) or not text.strip():
         raise SceneError(f"{key}: expected start:stop:count or a comma list of numbers, got {text!r}", key)
     raw = text.strip()
 
     def number(piece, what):
+        piece = piece.strip()
         try:
             value = float(piece)
         except ValueError:
-            raise SceneError(f"{key}: {what} {piece.strip()!r} is not a number (in {raw!r})", key) from None
+            value = None
+        if value is None:
+            if not unit:
+                raise SceneError(f"{key}: {what} {piece!r} is not a number (in {raw!r})", key) from None
+            from .scene import parse_quantity
+
+            try:
+                return parse_quantity(piece, unit, key)
+            except SceneError as exc:
+                detail = str(exc).removeprefix(f"{key}: ")
+                raise SceneError(f"{key}: {what} {piece!r} is not a number or a quantity in {unit} ({detail}; "
+                                 f"in {raw!r})", key) from None
         if not math.isfinite(value):
-            raise SceneError(f"{key}: {what} {piece.strip()!r} must be finite (in {raw!r})", key)
+            raise SceneError(f"{key}: {what} {piece!r} must be finite (in {raw!r})", key)
+        if unit:
+            from .scene import check_plain_number
+
+            check_plain_number(value, unit, key)
         return value
 
     if ":" in raw:
@@ -90,6 +152,7 @@ def cmd_run(args) -> int:
         name = getattr(scene.output, key)
         if name:
             ensure_parent_writable(out / name, f"output.{key}")
+    _require_optional_outputs(scene)
     result = solve(scene)
     print(summary_table(result))
     written = []
@@ -102,6 +165,21 @@ def cmd_run(args) -> int:
     written += _optional_outputs(scene, result, out)
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
+
+
+def _require_optional_outputs(scene) -> None:
+    """Before any computation: the optional packages the scene's [output] table needs are
+    installed, and a picture can be rendered here (else one error line saying what to install)."""
+    from .errors import require_installed
+
+    if scene.output.mesh:
+        require_installed("meshio", "output.mesh (a VTK/XDMF mesh)")
+        if Path(scene.output.mesh).suffix.lower() in (".xdmf", ".xmf"):
+            require_installed("h5py", "output.mesh (an XDMF mesh)")
+    if scene.output.png:
+        from .render import require_rendering
+
+        require_rendering()
 
 
 def _optional_outputs(scene, result, out: Path) -> list:
@@ -158,6 +236,11 @@ def cmd_export(args) -> int:
     if args.divisions < 8:
         raise SceneError(f"--divisions {args.divisions}: allowed range >= 8", "--divisions")
     ensure_parent_writable(out, "--out")
+    from .errors import require_installed
+
+    require_installed("meshio", "femcapsule export")
+    if fmt == "xdmf":
+        require_installed("h5py", "femcapsule export --format xdmf")
     scene = _apply_method(_scene(args.scene), args)
     eq = _solution(solve(scene), args.solution)
     from .export import write_scene
@@ -178,6 +261,10 @@ def cmd_render(args) -> int:
     for key, path in (("--png", args.png), ("--profile", args.profile)):
         if path:
             ensure_parent_writable(path, key)
+    if args.png:
+        from .render import require_rendering
+
+        require_rendering()  # before solving: pyvista installed, and off-screen OpenGL works
     scene = _apply_method(_scene(args.scene), args)
     eq = _solution(solve(scene), args.solution)
     if args.png:
@@ -222,22 +309,31 @@ def cmd_converge(args) -> int:
 
 
 def cmd_stability(args) -> int:
-    """The stability matrix of stiff and extreme cases, as a markdown table."""
-    from .outputs import atomic_write_text
-    from .studies import is_acceptable, stability, stability_table
+    """The stability matrix of stiff and extreme cases: a markdown table and what it found.
 
+    A study that completes exits 0 whatever its runs found (the summary says it); with
+    ``--strict`` it exits 1 when some run is neither verified nor a named error."""
+    from .outputs import atomic_write_text, ensure_parent_writable
+    from .result import wrap_note
+    from .studies import is_acceptable, stability, stability_summary, stability_table
+
+    if args.time_limit <= 0:
+        raise SceneError(f"--time-limit {args.time_limit:g}: allowed range > 0 seconds", "--time-limit")
+    if args.out:
+        ensure_parent_writable(args.out, "--out")
     scene = _scene(args.scene)
     if scene.shear_modulus == 0:
         scene = scene.replace(shear_modulus=6e-3)  # the matrix is about the shear solvers
     rows = stability(scene, quick=args.quick, time_limit=args.time_limit)
     table = stability_table(rows)
     print(table)
-    bad = [r for r in rows if not is_acceptable(r)]
-    print(f"{len(rows)} runs: {len(rows) - len(bad)} converged and verified or refused with a named error, "
-          f"{len(bad)} not")
+    print()
+    print("\n".join(wrap_note(stability_summary(rows), indent="")))
     if args.out:
         atomic_write_text(args.out, table + "\n")
-    return 0 if not bad else 1
+        print(f"wrote {args.out}")
+    bad = [r for r in rows if not is_acceptable(r)]
+    return 1 if bad and args.strict else 0
 
 
 def cmd_sequence(args) -> int:
@@ -246,8 +342,8 @@ def cmd_sequence(args) -> int:
     from .sequences import sequence
 
     scene = _apply_method(_scene(args.scene), args)
-    diameters = parse_values(args.contact_diameters, "--contact-diameters")
-    suctions = parse_values(args.suctions, "--suctions") if args.suctions else None
+    diameters = parse_values(args.contact_diameters, "--contact-diameters", "um")
+    suctions = parse_values(args.suctions, "--suctions", "Pa") if args.suctions else None
     result = sequence(scene, diameters, suctions=suctions, after_end=args.after_end)
     if args.json:
         sys.stdout.write(json_text(result.to_dict()))
@@ -266,7 +362,7 @@ def cmd_suction_sweep(args) -> int:
     for v in variants:
         if v not in VARIANTS:
             raise SceneError(f"--variants {v!r}: allowed values are {', '.join(VARIANTS)}", "--variants")
-    result = suction_sweep(scene, parse_values(args.suctions, "--suctions"), variants=variants)
+    result = suction_sweep(scene, parse_values(args.suctions, "--suctions", "Pa"), variants=variants)
     if args.json:
         sys.stdout.write(json_text(result.to_dict()))
     else:
@@ -319,94 +415,155 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def _output_keys_epilog() -> str:
+    from .scene import OUTPUT_KEYS, OutputSettings
+
+    defaults = OutputSettings()
+    lines = ["the scene's [output] table (every key optional; file names relative to the directory):"]
+    for key, rule in OUTPUT_KEYS.items():
+        shown = ", ".join(json.dumps(v) for v in rule) if isinstance(rule, tuple) else rule
+        default = getattr(defaults, key)
+        default = str(default).lower() if isinstance(default, bool) else json.dumps(default)
+        lines.append(f"  {key:<12} {shown} (default {default})")
+    return "\n".join(lines)
+
+
+def _add(sub, name, summary, description, epilog="", exit_status=EXIT_STATUS):
+    """A subcommand with its one-line summary (in ``femcapsule --help``), its description and the
+    exit status in its own ``--help``."""
+    return sub.add_parser(name, help=summary, description=description,
+                          epilog=(epilog + "\n\n" if epilog else "") + exit_status)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
     parser = _Parser(prog="femcapsule", description="Mechanics of micropipette adhesion experiments: equilibrium "
-                     "shapes, tensions, contact angle and fracture energy of an aspirated capsule on a sphere.")
+                     "shapes, tensions, contact angle and fracture energy of an aspirated capsule on a sphere.",
+                     epilog="Every command takes --help. SCENE defaults to the embedded red-cell scene. Values "
+                     "take units (\"2.5um\", \"100dyn/cm^2\"); plain numbers are in um, um^2, um^3, Pa, mN/m.\n\n"
+                     + EXIT_STATUS)
     parser.add_argument("--version", action="version", version=f"femcapsule {__version__}")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
     methods = ("auto", "cmc", "fe", "shooting", "bvp")
+    method_help = "override [solver] method (auto: exact fluid solution for mu = 0, finite elements otherwise)"
+    scene_help = "TOML scene file (default: the embedded red-cell scene)"
 
-    p = sub.add_parser("run", help="solve a scene (default: the embedded red-cell scene), print a table, write results")
-    p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")
-    p.add_argument("--out", help="output directory (default: [output] directory, else ./femcapsule-out)")
-    p.add_argument("--method", choices=methods, help="override [solver] method")
+    p = _add(sub, "run", "solve a scene (default: the embedded red-cell scene), print a table, write results",
+             "Solve a scene and write its results: the summary table of every equilibrium on stdout, "
+             "summary.json and profile.csv (profile_1.csv, ... for further equilibria), and the mesh and "
+             "pictures the scene's [output] table asks for.", _output_keys_epilog())
+    p.add_argument("scene", nargs="?", help=scene_help)
+    p.add_argument("--out", help="output directory (default: the scene's [output] directory, else ./femcapsule-out)")
+    p.add_argument("--method", choices=methods, help=method_help)
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("solve", help="solve a scene and print the equilibria (table, or JSON with --json)")
+    p = _add(sub, "solve", "solve a scene and print the equilibria (table, or JSON with --json)",
+             "Solve a scene and print every equilibrium, the primary first (the stable one of lowest "
+             "energy), as a table or, with --json, as one JSON document on stdout (keys: README, 'JSON output').")
     p.add_argument("scene", help="TOML scene file")
-    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
-    p.add_argument("--method", choices=methods, help="override [solver] method")
+    p.add_argument("--json", action="store_true", help="print one JSON document on stdout and nothing else")
+    p.add_argument("--method", choices=methods, help=method_help)
     p.set_defaults(func=cmd_solve)
 
-    p = sub.add_parser("sweep", help="solve every point of a sweep file into a resumable CSV table")
+    p = _add(sub, "sweep", "solve every point of a sweep file into a resumable CSV table",
+             "Solve every point of a sweep file (a base scene and a [sweep] grid or list of points) into one "
+             "CSV table, written in durable batches. Running the same command again resumes an interrupted "
+             "sweep: it says how many points are done and computes only the missing ones.")
     p.add_argument("sweep", help="TOML sweep file (base scene + [sweep] grid or points)")
     p.add_argument("--workers", type=int, help="local processes (default: [sweep] workers, else automatic: 1 for "
                    "a small fluid sweep, else the CPU count)")
-    p.add_argument("--scheduler", help="address of a Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    p.add_argument("--scheduler", help="address of a Dask scheduler, e.g. tcp://127.0.0.1:8786 (extra [parallel])")
     p.add_argument("--out", help="result table (default: [sweep] output)")
     p.add_argument("--restart", action="store_true", help="discard an existing table instead of resuming it")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or resume message on stderr")
     p.set_defaults(func=cmd_sweep)
 
-    p = sub.add_parser("export", help="write the revolved 3D capsule, sphere and pipette (VTK/XDMF via meshio)")
-    p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")
-    p.add_argument("--out", required=True, help="capsule file; sphere and pipette go beside it")
-    p.add_argument("--format", choices=("vtu", "vtk", "xdmf"), help="default: from the file suffix")
-    p.add_argument("--divisions", type=int, default=64, help="azimuthal divisions (default 64)")
-    p.add_argument("--cell", choices=("quad", "triangle"), default="quad")
+    p = _add(sub, "export", "write the revolved 3D capsule, sphere and pipette (VTK/XDMF via meshio)",
+             "Revolve the meridian of an equilibrium into a closed 3D surface in micrometres (point data: "
+             "tensions, stretches, region, arc length) and write it with the test sphere and the pipette "
+             "beside it (<name>_sphere.<ext>, <name>_pipette.<ext>). Needs the extra [export]: "
+             "pip install \"femcapsule[export]\".")
+    p.add_argument("scene", nargs="?", help=scene_help)
+    p.add_argument("--out", required=True, help="capsule file (.vtu, .vtk, .xdmf); sphere and pipette go beside it")
+    p.add_argument("--format", choices=("vtu", "vtk", "xdmf"), help="file format (default: from the suffix of --out)")
+    p.add_argument("--divisions", type=int, default=64, help="azimuthal divisions (>= 8)")
+    p.add_argument("--cell", choices=("quad", "triangle"), default="quad", help="cell type of the meshes")
     p.add_argument("--solution", type=int, default=0, help="which equilibrium (0 = primary)")
-    p.add_argument("--method", choices=methods, help="override [solver] method")
+    p.add_argument("--method", choices=methods, help=method_help)
     p.set_defaults(func=cmd_export)
 
-    p = sub.add_parser("render", help="render the scene off-screen to PNG (pyvista) and/or plot the meridian")
-    p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")
+    p = _add(sub, "render", "render the scene off-screen to PNG (pyvista) and/or plot the meridian",
+             "Draw an equilibrium: --png an off-screen 3D picture, capsule coloured by its meridional tension "
+             "(needs the extra [render]: pip install \"femcapsule[render]\", and an OpenGL library, see the "
+             "README's Install); --profile the meridian in 2D (matplotlib, no extra).")
+    p.add_argument("scene", nargs="?", help=scene_help)
     p.add_argument("--png", help="3D picture, capsule coloured by tension")
     p.add_argument("--profile", help="2D meridian plot (matplotlib)")
     p.add_argument("--solution", type=int, default=0, help="which equilibrium (0 = primary)")
-    p.add_argument("--method", choices=methods, help="override [solver] method")
+    p.add_argument("--method", choices=methods, help=method_help)
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("converge", help="convergence study: error against dofs and run time for every method")
-    p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")
-    p.add_argument("--out", default="convergence", help="output directory (default ./convergence)")
+    p = _add(sub, "converge", "convergence study: error against dofs and run time for every method",
+             "Measure every method's error and run time on a scene against a fine reference (FE P1 and P2 "
+             "over element counts, shooting and solve_bvp over tolerances); write convergence.csv and two "
+             "work-precision plots (error_vs_dofs.png, error_vs_time.png). Progress on stderr.")
+    p.add_argument("scene", nargs="?", help=scene_help)
+    p.add_argument("--out", default="convergence", help="output directory")
     p.add_argument("--quick", action="store_true", help="a small study (for tests)")
-    p.add_argument("--repeats", type=int, default=3, help="timing repeats, median reported")
+    p.add_argument("--repeats", type=int, default=3, help="timing repeats per setting; the fastest is reported")
     p.set_defaults(func=cmd_converge)
 
-    p = sub.add_parser("stability", help="the matrix of stiff and extreme cases for every method")
-    p.add_argument("scene", nargs="?", help="base scene (default: embedded; mu = 6e-3 mN/m if fluid)")
+    p = _add(sub, "stability", "the matrix of stiff and extreme cases for every method",
+             "Run every shear method (fe, shooting, bvp) on the matrix of stiff and extreme cases built around "
+             "the scene; each run either converges and is checked against an independent method, or ends in "
+             "a named error that says why. Prints the markdown table and a summary of what the study found. "
+             "Progress on stderr.",
+             exit_status=STABILITY_EXIT_STATUS)
+    p.add_argument("scene", nargs="?", help="base scene (default: the embedded scene; mu = 6e-3 mN/m if fluid)")
     p.add_argument("--quick", action="store_true", help="a smaller matrix (for CI)")
     p.add_argument("--time-limit", type=float, default=60.0, help="seconds per run before it is stopped")
     p.add_argument("--out", help="also write the markdown table to this file")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 if some run is neither converged and verified nor a named error")
     p.set_defaults(func=cmd_stability)
 
-    p = sub.add_parser("sequence", help="follow one equilibrium family as the contact shrinks (Berk & Evans Fig. 4)")
-    p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")
+    p = _add(sub, "sequence", "follow one equilibrium family as the contact shrinks (Berk & Evans Fig. 4)",
+             "Follow one equilibrium family as the contact shrinks (and the suction changes, with --suctions): "
+             "every step's equilibrium, where the family ends and why.")
+    p.add_argument("scene", nargs="?", help=scene_help)
     p.add_argument("--contact-diameters", required=True,
-                   help="um: start:stop:count (ends included) or a comma list, e.g. 4.5:1.0:40")
-    p.add_argument("--suctions", help="Pa, one per contact (same syntax); default: the scene's suction")
+                   help="contact diameters, um: start:stop:count (ends included) or a comma list; each value may "
+                   "carry a unit, e.g. 4.5:1.0:40, 4.5um:1um:40, 3um,2.5um")
+    p.add_argument("--suctions", help="suction pressures, Pa, one per contact (same syntax, e.g. 100dyn/cm^2,"
+                   "200dyn/cm^2); default: the scene's suction")
     p.add_argument("--after-end", choices=("stop", "restart"), default="stop",
                    help="when the family ends: stop, or start a new family at the next feasible step")
-    p.add_argument("--method", choices=methods, help="override [solver] method")
+    p.add_argument("--method", choices=methods, help=method_help)
     p.add_argument("--json", action="store_true", help='print {"steps": [...], "events": [...]} on stdout')
     p.set_defaults(func=cmd_sequence)
 
-    p = sub.add_parser("suction-sweep", help="tension at the rim against suction at a fixed contact (Berk & Evans Fig. 6)")
-    p.add_argument("scene", nargs="?", help="TOML scene file with shear_modulus > 0 (default: embedded)")
-    p.add_argument("--suctions", required=True, help="Pa: start:stop:count or a comma list, e.g. 2:40:20")
+    p = _add(sub, "suction-sweep", "tension at the rim against suction at a fixed contact (Berk & Evans Fig. 6)",
+             "The tension at the contact perimeter against the suction at the scene's fixed contact, for the "
+             "full solution with shear (fixed volume), the fully pressurized fluid solution and the "
+             "pressure-less bound (Pc = 0), each followed as one family along the suctions.")
+    p.add_argument("scene", nargs="?", help="TOML scene file with shear_modulus > 0 (default: the embedded scene)")
+    p.add_argument("--suctions", required=True, help="suction pressures, Pa: start:stop:count or a comma list; "
+                   "each value may carry a unit, e.g. 2:40:20, 20dyn/cm^2:400dyn/cm^2:20")
     p.add_argument("--variants", help="comma list of full, fluid, pressureless (default: all three)")
     p.add_argument("--method", choices=methods, help="override [solver] method for the shear variants")
     p.add_argument("--json", action="store_true", help="print the sweep document on stdout")
     p.set_defaults(func=cmd_suction_sweep)
 
-    p = sub.add_parser("fit", help="estimate area and volume from a detachment experiment CSV, analyse each step")
+    p = _add(sub, "fit", "estimate area and volume from a detachment experiment CSV, analyse each step",
+             "Fit the capsule's area and volume to a detachment experiment (a CSV of suction, contact diameter "
+             "and length per step), then give every step its tension, contact angle and fracture energy.")
     p.add_argument("experiment", help="CSV with columns suction_<unit>, contact_diameter_um, length_um")
-    p.add_argument("--pipette-radius", required=True, help='e.g. "2.5 um" (a number: um)')
-    p.add_argument("--sphere-diameter", required=True, help='e.g. "6.0 um" (a number: um)')
+    p.add_argument("--pipette-radius", required=True, help='pipette inner radius, e.g. "2.5 um" (a number: um)')
+    p.add_argument("--sphere-diameter", required=True, help='test sphere diameter, e.g. "6.0 um" (a number: um)')
     p.add_argument("--shear-modulus", help='e.g. "6e-3 mN/m" for the full model (default: fluid model)')
-    p.add_argument("--reference", choices=("sphere", "biconcave"), default="sphere")
+    p.add_argument("--reference", choices=("sphere", "biconcave"), default="sphere",
+                   help="stress-free shape of the full model")
     p.add_argument("--method", choices=methods, help="solver for the full model")
     p.add_argument("--out", help="directory for the results CSV, JSON and plots")
     p.add_argument("--json", action="store_true", help="print the fit document on stdout")
@@ -416,6 +573,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Entry point of the ``femcapsule`` script; returns the exit status."""
+    import warnings
+
+    from .errors import MeshRefinementWarning
+
+    # the summary table and the JSON say when the FE mesh was refined: no warning line on stderr
+    warnings.filterwarnings("ignore", category=MeshRefinementWarning)
     try:
         parser = build_parser()
         args = parser.parse_args(argv)

@@ -14,6 +14,13 @@ a single ``error: ...`` line.
 ``NotConverged``
     an iterative method stopped without meeting its tolerance; ``history`` holds the residual
     norms of the iterations made.
+``MissingDependency`` (also an ``ImportError``)
+    an optional package a feature needs is not installed; the message names the pip command
+    that installs it (:func:`require`).
+
+``MeshRefinementWarning`` is not an error: the finite-element solver refined the mesh beyond
+the elements asked for to reach its accuracy target (the result's ``info.refinements`` lists
+the meshes).
 An equilibrium that is found but fails a physical validity check (Pc < 0, negative wall
 reaction, wall crossing, bending not negligible) is not an error: it is returned with the check
 in its ``warnings``, never silently dropped.
@@ -50,6 +57,57 @@ class NotConverged(FemcapsuleError):
     def __init__(self, message: str, history=None):
         super().__init__(message)
         self.history = list(history or [])
+
+
+class MissingDependency(FemcapsuleError, ImportError):
+    """An optional package is not installed; the message names the pip command that adds it."""
+
+
+# optional package -> the extra of pyproject.toml that installs it
+EXTRAS = {"meshio": "export", "h5py": "export", "pyvista": "render", "vtk": "render", "dask": "parallel",
+          "distributed": "parallel", "pandas": "pandas", "pyinstrument": "bench"}
+
+
+def install_hint(extra: str) -> str:
+    """The pip command that installs the extra ``extra``: from the package index, and from a clone."""
+    return f'pip install "femcapsule[{extra}]" (from a clone of the repository: pip install ".[{extra}]")'
+
+
+def missing(module: str, purpose: str, because: str = "") -> MissingDependency:
+    """The MissingDependency for the optional package ``module`` that ``purpose`` needs, naming
+    the pip command of its extra (:data:`EXTRAS`)."""
+    top = module.split(".")[0]
+    extra = EXTRAS.get(top)
+    how = install_hint(extra) if extra else f"pip install {top}"
+    return MissingDependency(f"{purpose} needs the optional package {top}{because}, which is not installed: {how}")
+
+
+def require_installed(module: str, purpose: str) -> None:
+    """MissingDependency (:func:`missing`) unless ``module`` can be found; imports nothing."""
+    import importlib.util
+
+    if importlib.util.find_spec(module.split(".")[0]) is None:
+        raise missing(module, purpose)
+
+
+def require(module: str, purpose: str):
+    """Import and return the optional module ``module`` (e.g. "pandas"), or raise
+    MissingDependency saying that ``purpose`` (e.g. "Result.to_frame()") needs it and which pip
+    command installs it."""
+    import importlib
+
+    top = module.split(".")[0]
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        name = (exc.name or top).split(".")[0]
+        raise missing(top, purpose, "" if name == top else f" (its dependency {name} is missing)") from None
+    except ImportError as exc:  # installed, but it cannot load (e.g. a system library is missing)
+        raise MissingDependency(f"{purpose} needs {top}, which is installed but cannot be imported: {exc}") from None
+
+
+class MeshRefinementWarning(UserWarning):
+    """The FE mesh was refined beyond the elements asked for, to reach the accuracy target."""
 
 
 # ---- the one vocabulary of outcomes --------------------------------------------------------

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import FemcapsuleError, SceneError
+from .errors import FemcapsuleError, SceneError, require_installed
 from .outputs import atomic_write_all
 from .result import Equilibrium
 
@@ -86,8 +86,9 @@ class Surface:
         return [(kind, cells) for kind, cells in (("triangle", self.triangles), ("quad", self.quads)) if len(cells)]
 
     def to_meshio(self):
-        import meshio
+        from .errors import require
 
+        meshio = require("meshio", "meshio meshes (femcapsule export, [output] mesh)")
         return meshio.Mesh(self.points, self.cell_blocks(), point_data=dict(self.point_data))
 
 
@@ -413,12 +414,9 @@ def format_from_path(path, fmt: str | None = None) -> str:
 
 def _require_writer(fmt: str) -> None:
     """Fail before any file is touched when the writer for ``fmt`` cannot work here."""
-    import importlib.util
-
-    if importlib.util.find_spec("meshio") is None:
-        raise ExportError("mesh export needs meshio: pip install 'meshio>=5.3,<6' (or femcapsule[export])")
-    if fmt == "xdmf" and importlib.util.find_spec("h5py") is None:
-        raise ExportError("xdmf export needs h5py (meshio's XDMF writer and reader import it): pip install h5py")
+    require_installed("meshio", "mesh export (femcapsule export, [output] mesh)")
+    if fmt == "xdmf":
+        require_installed("h5py", "xdmf export (meshio's XDMF writer and reader import h5py)")
 
 
 def _write_meshio(mesh, path: Path, fmt: str) -> None:

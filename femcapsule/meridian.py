@@ -129,7 +129,8 @@ class ReferenceMap:
             return a * (self.area - a) * self._h0
         i = min(max(int(a / self.area * self.PIECES), 0), self.PIECES - 1)
         lo, hi, coef = self._pieces[i]
-        t = (2.0 * a - lo - hi) / (hi - lo)
+        # the ratio h is evaluated inside [0, A] only (held at its end value beyond)
+        t = min(max((2.0 * a - lo - hi) / (hi - lo), -1.0), 1.0)
         acc = 0.0
         for c in coef:
             acc = acc * t + c
@@ -142,7 +143,7 @@ class ReferenceMap:
             return a * (self.area - a) * self._h0
         piece = np.clip((a / self.area * self.PIECES).astype(int), 0, self.PIECES - 1)
         lo, hi = self._edges[piece], self._edges[piece + 1]
-        t = (2.0 * a - lo - hi) / (hi - lo)
+        t = np.clip((2.0 * a - lo - hi) / (hi - lo), -1.0, 1.0)
         coef = self._coef_table[piece]
         acc = np.zeros_like(a)
         for k in range(coef.shape[-1]):

@@ -16,10 +16,11 @@ import numpy as np
 from .export import PIPETTE_BEHIND_POLE, PIPETTE_WALL, rim_height, sphere_centre_height, wall_exit_height
 from .result import CAP, CONTACT, CYLINDER, FREE, REGION_NAMES, Equilibrium
 
-__all__ = ["REGION_COLORS", "new_figure", "plot_convergence", "plot_fit_fracture", "plot_fit_length",
+__all__ = ["REGION_COLORS", "UM", "new_figure", "plot_convergence", "plot_fit_fracture", "plot_fit_length",
            "profile_figure", "profile_png", "save_figure"]
 
 REGION_COLORS = {CAP: "tab:blue", CYLINDER: "tab:green", FREE: "tab:orange", CONTACT: "tab:red"}
+UM = "\u00b5m"  # micrometres in figure labels: the micro sign, not "um"
 
 
 def new_figure(size=(6.0, 4.2), dpi: int = 120):
@@ -57,7 +58,7 @@ def plot_fit_length(fit, path) -> Path:
     xs = [s.contact_diameter for s in curve.steps if s.ok]
     ys = [s.equilibrium.length * fit.scene.pipette_radius for s in curve.steps if s.ok]
     ax.plot(xs, ys, "-", color="C0",
-            label=f"fit: A = {fit.area:.1f} um$^2$, V = {fit.volume:.1f} um$^3$ ({fit.method})")
+            label=f"fit: A = {fit.area:.1f} {UM}$^2$, V = {fit.volume:.1f} {UM}$^3$ ({fit.method})")
     ok = np.array([s.ok for s in fit.steps])
     dc, length = fit.experiment.contact_diameter, fit.experiment.length
     ax.plot(dc[ok], length[ok], "o", color="k", label="measured")
@@ -68,8 +69,8 @@ def plot_fit_length(fit, path) -> Path:
             ax.axvline(e["contact_diameter_um"], color="0.6", ls=":", lw=1)
             ax.annotate(e["kind"].replace("_", " "), (e["contact_diameter_um"], ax.get_ylim()[0]),
                         rotation=90, va="bottom", ha="right", fontsize=7, color="0.4")
-    ax.set_xlabel("contact diameter Dc (um)")
-    ax.set_ylabel("end-to-end length L (um)")
+    ax.set_xlabel(f"contact diameter Dc ({UM})")
+    ax.set_ylabel(f"end-to-end length L ({UM})")
     ax.invert_xaxis()
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -93,7 +94,7 @@ def plot_fit_fracture(fit, path) -> Path:
     if bad:
         title += f"; {len(bad)} row(s) without equilibrium"
     ax.set_title(title, fontsize=9)
-    ax.set_xlabel("contact diameter Dc (um)")
+    ax.set_xlabel(f"contact diameter Dc ({UM})")
     ax.set_ylabel("fracture energy w_f (mJ/m$^2$)")
     ax.invert_xaxis()
     fig.tight_layout()
@@ -104,7 +105,11 @@ def plot_fit_fracture(fit, path) -> Path:
 def plot_convergence(study, path_dofs, path_time) -> list[Path]:
     """Two log-log PNGs of a :class:`femcapsule.studies.ConvergenceStudy`: the largest relative
     error (Pc, L, theta_c, tau_c) against degrees of freedom and against run time (s), one line
-    per method (FE per order) in order of refinement. Returns the two paths."""
+    per method (FE per order) through its points in order of refinement (more elements, tighter
+    tolerance). Each time is the fastest of the study's repeats; against time, the line joins the
+    settings that no other setting of the method beats in both time and error, and the others
+    (e.g. the coarsest meshes, which need more Newton steps) are open markers off the line.
+    Returns the two paths."""
     groups = {}
     for r in study.rows:
         if r["status"] != "ok":
@@ -115,12 +120,28 @@ def plot_convergence(study, path_dofs, path_time) -> list[Path]:
     for path, xkey, xlabel in ((path_dofs, "dofs", "degrees of freedom"), (path_time, "seconds", "run time (s)")):
         fig = new_figure(size=(6.4, 4.8))
         ax = fig.add_subplot(111)
-        for label, rows in groups.items():
+        dominated_shown = False
+        for k, (label, rows) in enumerate(groups.items()):
+            color = f"C{k}"
             # in order of refinement (more elements, tighter tolerance): a work-precision line
             rows = sorted(rows, key=lambda r: (r["elements"] or 0, -(r["tolerance"] or 0.0)))
             # the row's relative errors are its err_<quantity> columns (studies.QUANTITIES)
             err = [max(v for k, v in r.items() if k.startswith("err_")) for r in rows]
-            ax.loglog([r[xkey] for r in rows], err, "o-", label=label)
+            x = [r[xkey] for r in rows]
+            if xkey != "seconds":
+                ax.loglog(x, err, "o-", color=color, label=label)
+                continue
+            # against time the line joins the settings no other is both as fast and more accurate
+            # than (coarse meshes can cost more than finer ones: more Newton steps from a poor
+            # start); the dominated settings are drawn open, off the line, so it never doubles back
+            front = [i for i in range(len(x)) if not any(x[j] <= x[i] and err[j] < err[i] for j in range(len(x)))]
+            front.sort(key=lambda i: x[i])
+            ax.loglog([x[i] for i in front], [err[i] for i in front], "o-", color=color, label=label)
+            rest = [i for i in range(len(x)) if i not in front]
+            if rest:
+                ax.loglog([x[i] for i in rest], [err[i] for i in rest], "o", color=color, mfc="none",
+                          label=None if dominated_shown else "slower than a more accurate setting")
+                dominated_shown = True
         ax.set_xlabel(xlabel)
         ax.set_ylabel("max relative error (Pc, L, theta_c, tau_c)")
         title = "reference: " + study.reference_note
@@ -128,7 +149,7 @@ def plot_convergence(study, path_dofs, path_time) -> list[Path]:
             title += "\n" + ", ".join(f"{k}: order {v:.2f}" for k, v in study.orders.items())
         ax.set_title(title, fontsize=8)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend()
+        ax.legend(loc="lower left", fontsize=8)
         fig.tight_layout()
         written.append(save_figure(fig, path))
     return written
@@ -171,8 +192,8 @@ def profile_figure(equilibrium: Equilibrium):
     ax.axhline(0.0, color="0.6", linewidth=0.6, linestyle="--")
     ax.axvline(rim_height(equilibrium) * rp, color="0.6", linewidth=0.6, linestyle=":")
     ax.set_aspect("equal")
-    ax.set_xlabel("z (um)")
-    ax.set_ylabel("r (um)")
+    ax.set_xlabel(f"z ({UM})")
+    ax.set_ylabel(f"r ({UM})")
     d = equilibrium.to_dict()
     ax.set_title(
         f"{equilibrium.method}: P_c/P_p = {d['internal_pressure_ratio']:.4g}, tension at rim "

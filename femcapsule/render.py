@@ -19,9 +19,13 @@ the system's libraries, which are not in the wheel. On Debian/Ubuntu either of
 is enough; no X server or Xvfb is needed. Without any of them VTK crashes the process (a
 segmentation fault, not a Python exception), so :func:`render_png` first renders a tiny scene
 in a subprocess (once per process) and raises :class:`RenderError` with this advice if that
-fails.
+fails. Without pyvista or vtk (the extra ``[render]`` not installed) it raises
+:class:`femcapsule.errors.MissingDependency` naming the pip command instead; the OpenGL advice
+is given only when pyvista and vtk are installed and the probe still fails.
 
-pyvista and vtk are imported only inside the functions here.
+The picture is cropped to its content (a small margin kept) and labels the capsule, the bonded
+contact, the test sphere and the pipette. pyvista and vtk are imported only inside the
+functions here.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import FemcapsuleError
+from .errors import FemcapsuleError, require_installed
 from .export import (
     PIPETTE_BEHIND_POLE,
     PIPETTE_WALL,
@@ -55,6 +59,9 @@ TENSION_COLORMAP = "viridis"
 CONTACT_COLOR = (0.70, 0.16, 0.16)
 SPHERE_COLOR = (0.62, 0.62, 0.62)
 GLASS_COLOR = (0.72, 0.80, 0.88)
+LABEL_COLOR = (0.1, 0.1, 0.1)
+CROP_MARGIN = 16  # pixels of background kept around the content
+RENDER_PURPOSE = "3D rendering (femcapsule render --png, [output] png)"
 
 _PROBE = r"""
 import numpy as np, pyvista as pv
@@ -128,11 +135,35 @@ def _silence_vtk_warnings():
     return lambda: vtkLogger.SetStderrVerbosity(previous)
 
 
-def render_image(equilibrium: Equilibrium, *, window_size=(1200, 900), divisions: int = 96) -> np.ndarray:
-    """The 3D scene as an (height, width, 3) uint8 RGB array (see :func:`render_png`)."""
+def require_rendering() -> None:
+    """Raise unless a picture can be made here: MissingDependency (with the pip command) without
+    pyvista or vtk; RenderError (with the system packages to install) when they are installed but
+    VTK cannot open an off-screen OpenGL context."""
+    for module in ("pyvista", "vtk"):
+        require_installed(module, RENDER_PURPOSE)
     ok, detail = rendering_available()
     if not ok:
-        raise RenderError(f"cannot render: {INSTALL_HINT} ({detail})")
+        raise RenderError(f"cannot render: pyvista is installed, but VTK cannot open an off-screen OpenGL "
+                          f"context; {INSTALL_HINT} ({detail})")
+
+
+def crop_to_content(image: np.ndarray, background=BACKGROUND, margin: int = CROP_MARGIN) -> np.ndarray:
+    """``image`` (h, w, 3 uint8) cut to the bounding box of its non-background pixels plus
+    ``margin`` pixels (within the image); unchanged when it is all background."""
+    bg = np.round(np.asarray(background) * 255).astype(int)
+    content = np.any(np.abs(image[..., :3].astype(int) - bg) > 8, axis=-1)
+    rows, cols = np.flatnonzero(content.any(axis=1)), np.flatnonzero(content.any(axis=0))
+    if not rows.size:
+        return image
+    top, bottom = max(rows[0] - margin, 0), min(rows[-1] + margin + 1, image.shape[0])
+    left, right = max(cols[0] - margin, 0), min(cols[-1] + margin + 1, image.shape[1])
+    return image[top:bottom, left:right]
+
+
+def render_image(equilibrium: Equilibrium, *, window_size=(1200, 900), divisions: int = 96) -> np.ndarray:
+    """The 3D scene as an (height, width, 3) uint8 RGB array, cropped to its content (see
+    :func:`render_png`)."""
+    require_rendering()
     import pyvista as pv
 
     p = equilibrium.problem
@@ -174,12 +205,10 @@ def render_image(equilibrium: Equilibrium, *, window_size=(1200, 900), divisions
         plotter.add_mesh(sphere, color=SPHERE_COLOR, opacity=0.35, smooth_shading=True)
         plotter.add_mesh(glass_half, color=GLASS_COLOR, opacity=0.55)
         d = equilibrium.to_dict()
-        plotter.add_text(
-            f"P_c/P_p = {d['internal_pressure_ratio']:.4g}    tension at rim {d['tension_rim_mN_per_m']:.4g} mN/m\n"
-            f"contact angle {d['contact_angle_deg']:.4g} deg    L = {d['length_um']:.4g} um    "
-            f"Dc = {2 * p.contact_radius * rp:.4g} um, Dp = {2 * p.sphere_radius * rp:.4g} um",
-            position="upper_left", font_size=font(11), color="black",
-        )
+        caption = (f"Pc/Pp = {d['internal_pressure_ratio']:.4g}    tension at the rim {d['tension_rim_mN_per_m']:.4g} "
+                   f"mN/m    contact angle {d['contact_angle_deg']:.4g}\u00b0\n"
+                   f"L = {d['length_um']:.4g} \u00b5m    Dc = {2 * p.contact_radius * rp:.4g} \u00b5m    "
+                   f"Dp = {2 * p.sphere_radius * rp:.4g} \u00b5m    contact (bonded) in red")
         z_lo = -PIPETTE_BEHIND_POLE * rp
         z_hi = (sphere_centre_height(equilibrium) + p.sphere_radius) * rp
         centre = np.array([0.0, 0.0, 0.5 * (z_lo + z_hi)])
@@ -187,8 +216,21 @@ def render_image(equilibrium: Equilibrium, *, window_size=(1200, 900), divisions
         # a scale bar under the pipette over 5 um (added before the camera is set: adding
         # actors may reset the camera)
         x_ruler = -(1.0 + PIPETTE_WALL) * rp * 1.25
-        plotter.add_ruler((x_ruler, 0.0, z_lo), (x_ruler, 0.0, z_lo + 5.0), title="um", number_labels=2,
+        plotter.add_ruler((x_ruler, 0.0, z_lo), (x_ruler, 0.0, z_lo + 5.0), title="\u00b5m", number_labels=2,
                           label_format="%.0f", font_size_factor=0.5, label_color="black", tick_color="black")
+        # what is what: labels anchored beside each part (above it on the screen, x up)
+        prof = equilibrium.profile
+        r_max = float(np.max(prof.r)) * rp
+        z_free = float(np.mean(prof.z[prof.region != CONTACT])) * rp
+        z_sphere = sphere_centre_height(equilibrium) * rp
+        anchors = np.array([
+            [r_max + 0.35 * rp, 0.0, z_free],                                   # capsule
+            [p.sphere_radius * rp * 1.08, 0.0, z_sphere],                       # sphere
+            [(1.0 + PIPETTE_WALL) * rp + 0.3 * rp, 0.0, z_lo + 0.35 * rp],       # pipette
+        ])
+        plotter.add_point_labels(anchors, ["capsule", "test sphere", "pipette"], font_size=font(15),
+                                 text_color=LABEL_COLOR, shape=None, show_points=False, always_visible=True,
+                                 bold=False)
         # side view: z (pipette -> sphere) to the right, x up, from +y, a little above and ahead
         direction = np.array([0.45, 1.0, 0.2])
         direction /= np.linalg.norm(direction)
@@ -208,7 +250,28 @@ def render_image(equilibrium: Equilibrium, *, window_size=(1200, 900), divisions
     image = np.asarray(image)[..., :3]
     if image.size == 0 or np.ptp(image) == 0:
         raise RenderError(f"renderer produced a blank image; {INSTALL_HINT}")
-    return image
+    return with_caption(crop_to_content(image), caption, font_points=11 * font_scale)
+
+
+def with_caption(image: np.ndarray, caption: str, font_points: float = 11.0) -> np.ndarray:
+    """``image`` (h, w, 3 uint8) with ``caption`` (lines of text) in a strip above it, drawn by
+    matplotlib on the Agg canvas (no pyplot)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    dpi = 100.0
+    lines = caption.count("\n") + 1
+    strip = int(round(lines * font_points * 1.6 * dpi / 72.0 + 10))
+    h, w = image.shape[:2]
+    fig = Figure(figsize=(w / dpi, (h + strip) / dpi), dpi=dpi, facecolor=BACKGROUND)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_axes((0.0, 0.0, 1.0, h / (h + strip)))
+    ax.imshow(image, interpolation="none")
+    ax.set_axis_off()
+    fig.text(8.0 / w, 1.0 - 5.0 / (h + strip), caption, ha="left", va="top", fontsize=font_points,
+             color="black", linespacing=1.4)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
 def _png_bytes_of_array(image: np.ndarray) -> bytes:
@@ -237,6 +300,8 @@ def render_png(equilibrium: Equilibrium, path, *, window_size=(1200, 900), divis
 
     Raises
     ------
+    MissingDependency
+        pyvista or vtk is not installed (the message names the pip command of ``[render]``).
     RenderError
         No off-screen OpenGL context is available (message says which system package to
         install) or the renderer returned a blank image.
@@ -245,4 +310,5 @@ def render_png(equilibrium: Equilibrium, path, *, window_size=(1200, 900), divis
     return atomic_write_bytes(path, _png_bytes_of_array(image))
 
 
-__all__ = ["INSTALL_HINT", "RenderError", "render_image", "render_png", "rendering_available", "tension_range"]
+__all__ = ["INSTALL_HINT", "RenderError", "crop_to_content", "with_caption", "render_image", "render_png", "rendering_available",
+           "require_rendering", "tension_range"]

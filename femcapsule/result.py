@@ -9,11 +9,14 @@ compare like for like.
 
 from __future__ import annotations
 
+import html
 import math
+import warnings as _warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import SceneError, require
 from .geometry import Problem
 
 CAP, CYLINDER, FREE, CONTACT = 0, 1, 2, 3
@@ -42,6 +45,11 @@ class Profile:
     lambda_m: np.ndarray
     lambda_phi: np.ndarray
     region: np.ndarray
+
+    def __repr__(self) -> str:
+        counts = ", ".join(f"{REGION_NAMES[k]} {int(np.sum(self.region == k))}" for k in REGION_NAMES
+                           if np.any(self.region == k))
+        return f"Profile({len(self.a)} points: {counts}; dimensionless, lengths / Rp)"
 
     def select(self, region: int) -> "Profile":
         """The points of one region."""
@@ -126,6 +134,15 @@ class SolverInfo:
     def _names(self):
         return [f for f in self.__dataclass_fields__ if f != "extra"]
 
+    def __repr__(self) -> str:
+        shown = [f"{k}={v!r}" for k, v in self.items() if k in self.__dataclass_fields__
+                 and k not in ("history", "extra") and not (isinstance(v, list) and not v)]
+        if self.history:
+            shown.append(f"history=<{len(self.history)} entries>")
+        if self.extra:
+            shown.append(f"extra=<{', '.join(sorted(self.extra))}>")
+        return f"SolverInfo({', '.join(shown)})"
+
     def items(self):
         """(key, value) of the fields that are set (not None) and of ``extra``."""
         out = [(k, getattr(self, k)) for k in self._names() if getattr(self, k) is not None]
@@ -197,30 +214,86 @@ class Equilibrium:
     """
 
     problem: Problem
+    """The dimensionless Problem solved (its ``pipette_radius_um``, ``suction_Pa`` and
+    ``tension_scale_mN_per_m`` convert the attributes below to physical units)."""
     method: str
+    """"cmc", "fe", "shooting" or "bvp"."""
     internal_pressure_ratio: float
+    """P_c = Pc / Pp, dimensionless (physical: ``quantity("internal_pressure", "Pa")``)."""
     cap_area: float
+    """Area of the cap in the pipette, units of Rp^2 (``quantity("cap_area", "um^2")``)."""
     cap_volume: float
+    """Volume of the cap, units of Rp^3 (``quantity("cap_volume", "um^3")``)."""
     cap_length: float
+    """Axial length of the cap (pole to the wall), units of Rp (``quantity("cap_length", "um")``)."""
     free_area: float
+    """Area of the free region, units of Rp^2 (``quantity("free_area", "um^2")``)."""
     free_volume: float
+    """Volume of the free region up to the plane of the perimeter, units of Rp^3
+    (``quantity("free_volume", "um^3")``)."""
     free_length: float
+    """Axial distance from the wall exit to the contact perimeter, units of Rp
+    (``quantity("free_length", "um")``)."""
     free_reach: float
+    """Largest axial distance of a free-region point beyond the wall exit, units of Rp."""
     rim_angle: float
+    """theta_rim, meridian angle at the perimeter, radians (``quantity("rim_angle", "deg")``)."""
     rim_tension: float
+    """tau_c, meridional tension at the perimeter, units of Pp Rp / 2
+    (``quantity("tension_rim", "mN/m")``)."""
     profile: Profile
+    """The sampled meridian (dimensionless); in physical units: :meth:`profile_table`."""
     info: SolverInfo = field(default_factory=SolverInfo)
+    """How the method reached it (:class:`SolverInfo`)."""
     energy: float | None = None
+    """E = W_el - Pp V_bore, units of Pp Rp^3, up to a constant per scene (``quantity("energy", "fJ")``)."""
     release_rate: float | None = None
+    """G = dE/dA_c, units of Pp Rp (``quantity("energy_release_rate", "mJ/m^2")``)."""
     stability: object = None
+    """:class:`femcapsule.energy.Stability` (``.stable``, ``.index``) or None."""
 
     def __post_init__(self):
         self.info = SolverInfo.of(self.info)
 
+    # ---- display -------------------------------------------------------------------------
+    def __repr__(self) -> str:
+        """One line: the method and the headline quantities in physical units."""
+        return f"Equilibrium({self.method}: {_headline(self.to_dict())})"
+
+    def _repr_html_(self) -> str:
+        """A one-row HTML table of the summary columns (Jupyter)."""
+        return _html_table([self.to_dict()], f"Equilibrium ({html.escape(self.method)})")
+
+    def quantity(self, name: str, unit: str | None = None):
+        """A reported quantity in physical units.
+
+        ``name`` is a JSON key without its unit (``"tension_rim"``, ``"length"``,
+        ``"contact_angle"``, ``"internal_pressure"``, ``"free_area"``, ...; :data:`QUANTITY_UNITS`)
+        or the attribute's name (``"rim_tension"``, ``"fracture_energy"``, ...). With ``unit``
+        (any pint unit of the same dimension, e.g. ``"mN/m"``, ``"dyn/cm"``, ``"nm"``, ``"rad"``)
+        the value as a float in that unit; without it a pint Quantity in the canonical unit.
+        None where the quantity is not known (e.g. the energy without analysis).
+
+        Raises SceneError for an unknown name, an unknown unit or a unit of another dimension.
+        """
+        key = ATTRIBUTE_QUANTITIES.get(name, name)
+        if key not in QUANTITY_UNITS:
+            raise SceneError(f"quantity {name!r}: allowed names are {', '.join(QUANTITY_UNITS)}", "quantity")
+        canonical = QUANTITY_UNITS[key]
+        value = self.to_dict()[quantity_key(key)]
+        if value is None:
+            return None
+        from .scene import convert_quantity, unit_registry
+
+        if unit is None:
+            return unit_registry().Quantity(value, canonical)
+        return convert_quantity(value, canonical, unit, f"quantity {name!r}")
+
     # ---- derived scalars (dimensionless) -------------------------------------------------
     @property
     def cylinder_length(self) -> float:
-        """Lcyl = (a_t - a_cap) / (2 pi): area not in cap, free region or contact, on the wall."""
+        """Lcyl = (a_t - a_cap) / (2 pi), units of Rp: the cylinder on the wall
+        (``quantity("cylinder_length", "um")``)."""
         p = self.problem
         lcyl = (p.rim_area - self.free_area - self.cap_area) / (2.0 * math.pi)
         # a cylinder of length 0 computed as -1e-15: round-off, not a broken seal
@@ -228,37 +301,43 @@ class Equilibrium:
 
     @property
     def wall_exit(self) -> float:
-        """a_t, material coordinate where the free region leaves the wall."""
+        """a_t, material coordinate (area from the pole, units of Rp^2) where the free region leaves
+        the wall."""
         return self.problem.rim_area - self.free_area
 
     @property
     def length(self) -> float:
-        """L: pole in the pipette to the farthest point towards the sphere."""
+        """L, units of Rp: pole in the pipette to the farthest point towards the sphere
+        (``quantity("length", "um")``)."""
         return self.cap_length + self.cylinder_length + max(self.free_reach, self.free_length)
 
     @property
     def total_volume(self) -> float:
-        """Volume bookkeeping: cap + cylinder + free region - sphere segment."""
+        """Volume bookkeeping, units of Rp^3: cap + cylinder + free region - sphere segment
+        (``quantity("volume", "um^3")``)."""
         p = self.problem
         return self.cap_volume + math.pi * self.cylinder_length + self.free_volume - p.indent_volume
 
     @property
     def contact_angle(self) -> float:
-        """theta_c = pi - |theta_rim - alpha| (rad), docs/model.md."""
+        """theta_c = pi - |theta_rim - alpha|, radians, docs/model.md (``quantity("contact_angle", "deg")``)."""
         return math.pi - abs(self.rim_angle - self.problem.contact_half_angle)
 
     @property
     def fracture_energy(self) -> float:
-        """w_f = tau_c (1 - cos theta_c), units of Pp Rp / 2 (Young-Dupre)."""
+        """w_f = tau_c (1 - cos theta_c), units of Pp Rp / 2 (Young-Dupre;
+        ``quantity("fracture_energy", "mJ/m^2")``)."""
         return self.rim_tension * (1.0 - math.cos(self.contact_angle))
 
     @property
     def pipette_tension(self) -> float:
-        """tau_m on the cylinder, (P_c + 1) in units of Pp Rp / 2 (axial balance at the wall)."""
+        """tau_m on the cylinder, (P_c + 1) in units of Pp Rp / 2 (axial balance at the wall;
+        ``quantity("tension_pipette", "mN/m")``)."""
         return self.internal_pressure_ratio + 1.0
 
     def wall_reaction(self) -> np.ndarray:
-        """N / Pp = P_c + 1 - tau_phi / 2 on the cylinder (at the junction if Lcyl = 0)."""
+        """N / Pp = P_c + 1 - tau_phi / 2 on the cylinder (at the junction if Lcyl = 0), dimensionless
+        (``quantity("wall_reaction_min", "Pa")``: its minimum in Pa)."""
         prof = self.profile
         on_wall = prof.region == CYLINDER
         if not np.any(on_wall):
@@ -271,20 +350,22 @@ class Equilibrium:
         return self.internal_pressure_ratio + 1.0 - prof.tau_phi[on_wall] / 2.0
 
     # ---- validity ------------------------------------------------------------------------
-    def warnings(self) -> list[str]:
-        """Physical validity checks of docs/model.md, as readable strings (empty: all passed)."""
+    @property
+    def warnings(self) -> "Warnings":
+        """Physical validity checks of docs/model.md, as readable strings (empty: all passed);
+        the JSON's ``warnings`` list. (A property; calling it, ``eq.warnings()``, still works.)"""
         p = self.problem
-        out = []
+        out = Warnings()
         if self.internal_pressure_ratio < 0:
             out.append(
-                f"internal pressure Pc/Pp = {self.internal_pressure_ratio:.6g} < 0: the membrane "
-                "would buckle (unphysical shape)"
+                f"internal pressure Pc = {self.internal_pressure_ratio * p.suction_Pa:.4g} Pa (Pc/Pp = "
+                f"{self.internal_pressure_ratio:.6g}) < 0: the membrane would buckle (unphysical shape)"
             )
         reaction = self.wall_reaction()
         if reaction.size and reaction.min() < -1e-9:
             out.append(
-                f"negative wall reaction (min N/Pp = {reaction.min():.6g}): the membrane would leave "
-                "the pipette wall"
+                f"negative wall reaction (min N = {reaction.min() * p.suction_Pa:.4g} Pa, N/Pp = "
+                f"{reaction.min():.6g}): the membrane would leave the pipette wall"
             )
         free = self.profile.select(FREE)
         if free.z.size:
@@ -372,7 +453,7 @@ class Equilibrium:
             "stable": None if self.stability is None else self.stability.stable,
             "stability_index": None if self.stability is None else self.stability.index,
             "reference": p.reference_kind,
-            "warnings": self.warnings(),
+            "warnings": list(self.warnings),
         }
         d.update({k: v for k, v in self.info.items() if k in INFO_KEYS})
         return d
@@ -395,10 +476,77 @@ class Equilibrium:
             "lambda_phi": prof.lambda_phi,
         }
 
+    def profile_frame(self):
+        """:meth:`profile_table` as a pandas DataFrame (one row per meridian point, physical units
+        in the column names). Needs pandas: MissingDependency naming the pip command otherwise."""
+        pandas = require("pandas", "Equilibrium.profile_frame()")
+        return pandas.DataFrame(self.profile_table())
+
+
+class Warnings(list):
+    """The validity warnings of an equilibrium: a list of sentences.
+
+    ``Equilibrium.warnings`` used to be a method; calling the list (``eq.warnings()``) still
+    returns it, with a DeprecationWarning."""
+
+    def __call__(self):
+        _warnings.warn("Equilibrium.warnings is a property: use eq.warnings, not eq.warnings()",
+                       DeprecationWarning, stacklevel=2)
+        return self
+
+
+# the JSON keys without their unit -> the canonical unit (Equilibrium.quantity)
+QUANTITY_UNITS = {
+    "internal_pressure": "Pa", "tension_rim": "mN/m", "tension_pipette": "mN/m", "contact_angle": "deg",
+    "rim_angle": "deg", "contact_half_angle": "deg", "fracture_energy": "mJ/m^2", "length": "um",
+    "cylinder_length": "um", "cap_length": "um", "free_length": "um", "free_area": "um^2", "cap_area": "um^2",
+    "cylinder_area": "um^2", "contact_area": "um^2", "free_volume": "um^3", "cap_volume": "um^3",
+    "cylinder_volume": "um^3", "indent_volume": "um^3", "volume": "um^3", "wall_reaction_min": "Pa",
+    "energy": "fJ", "energy_release_rate": "mJ/m^2",
+}
+# attribute names of Equilibrium -> the quantity they are the dimensionless form of
+ATTRIBUTE_QUANTITIES = {
+    "internal_pressure_ratio": "internal_pressure", "rim_tension": "tension_rim", "pipette_tension": "tension_pipette",
+    "total_volume": "volume", "release_rate": "energy_release_rate",
+}
+_KEY_SUFFIX = {"Pa": "Pa", "mN/m": "mN_per_m", "deg": "deg", "mJ/m^2": "mJ_per_m2", "um": "um", "um^2": "um2",
+               "um^3": "um3", "fJ": "fJ"}
+
+
+def quantity_key(name: str) -> str:
+    """The JSON key of a quantity of :data:`QUANTITY_UNITS` (e.g. "tension_rim" -> "tension_rim_mN_per_m")."""
+    return f"{name}_{_KEY_SUFFIX[QUANTITY_UNITS[name]]}"
+
+
+def _headline(d: dict) -> str:
+    """The headline quantities of a solution dict, physical units first."""
+    def num(key, fmt):
+        value = d.get(key)
+        return "-" if value is None else format(value, fmt)
+
+    stable = {True: "stable", False: "unstable"}.get(d.get("stable"), "stability not known")
+    n = len(d.get("warnings") or [])
+    return (f"Pc/Pp = {num('internal_pressure_ratio', '.6g')}, tau_c = {num('tension_rim_mN_per_m', '.5g')} mN/m, "
+            f"theta_c = {num('contact_angle_deg', '.5g')} deg, w_f = {num('fracture_energy_mJ_per_m2', '.5g')} "
+            f"mJ/m^2, L = {num('length_um', '.5g')} um, {stable}, {n} warning{'' if n == 1 else 's'}")
+
+
+def _html_table(rows: list, caption: str, extra: str = "") -> str:
+    """An HTML table of the SUMMARY_COLUMNS of solution dicts (the notebook view)."""
+    head = "".join(f"<th>{html.escape(h)}</th>" for h, _, _ in SUMMARY_COLUMNS)
+    body = []
+    for i, d in enumerate(rows):
+        cells = [str(i) if k is None else _cell(f, d[k]).strip() for _, k, f in SUMMARY_COLUMNS]
+        body.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
+    warnings = [f"<li>solution {i}: {html.escape(w)}</li>" for i, d in enumerate(rows) for w in d["warnings"]]
+    notes = f"<p>warnings:</p><ul>{''.join(warnings)}</ul>" if warnings else ""
+    return (f"<div><table><caption>{caption}</caption><thead><tr>{head}</tr></thead><tbody>{''.join(body)}"
+            f"</tbody></table>{extra}{notes}</div>")
+
 
 # diagnostics copied from Equilibrium.info into the JSON document
 INFO_KEYS = ("branch", "iterations", "residual", "elements", "order", "dofs", "cap_model", "error_estimate", "mesh",
-             "assembly")
+             "assembly", "refinements")
 
 
 @dataclass
@@ -419,6 +567,30 @@ class Result:
     def primary_rule(self) -> str:
         """Which rule put the primary equilibrium first (:func:`order_solutions`)."""
         return primary_rule(self.solutions)
+
+    def __repr__(self) -> str:
+        """One line: method, scene, number of equilibria and the primary's headline quantities."""
+        n = len(self.solutions)
+        source = getattr(self.scene, "source", "") or "<memory>"
+        head = f"Result({self.method}, scene {source}: {n} equilibri{'um' if n == 1 else 'a'}"
+        return head + (f"; primary: {_headline(self.primary.to_dict())})" if n else ")")
+
+    def _repr_html_(self) -> str:
+        """The summary table as HTML (Jupyter)."""
+        n = len(self.solutions)
+        source = html.escape(getattr(self.scene, "source", "") or "<memory>")
+        caption = (f"{html.escape(self.method)}: {n} equilibri{'um' if n == 1 else 'a'} of scene {source} "
+                   f"(primary first: {html.escape(self.primary_rule)})")
+        return _html_table([s.to_dict() for s in self.solutions], caption)
+
+    def to_frame(self):
+        """The equilibria as a pandas DataFrame: one row per equilibrium (primary first, index
+        ``solution``), the JSON solution keys as columns (physical units in the names). Needs
+        pandas: MissingDependency naming the pip command otherwise."""
+        pandas = require("pandas", "Result.to_frame()")
+        frame = pandas.DataFrame([s.to_dict() for s in self.solutions])
+        frame.index.name = "solution"
+        return frame
 
     def to_dict(self) -> dict:
         return {
@@ -504,7 +676,37 @@ def summary_table(result: Result) -> str:
     if any(e is not None for e in estimates):
         lines.append("estimated relative discretisation error (Richardson, max of Pc, L, theta_c, tau_c): "
                      + ", ".join("-" if e is None else f"{e:.1e}" for e in estimates))
+    for i, sol in enumerate(result.solutions):
+        note = refinement_note(sol)
+        if note:
+            lines += wrap_note(f"solution {i}: {note}", indent="")
     if warnings:
         lines.append("warnings:")
-        lines += warnings
+        for w in warnings:
+            lines += wrap_note(w.strip())
     return "\n".join(lines)
+
+
+def refinement_note(eq: Equilibrium) -> str:
+    """"FE mesh refined from 16 to 2048 elements per region ..." when the FE solver refined the
+    first mesh to reach its accuracy target ('' otherwise)."""
+    meshes = eq.info.refinements or []
+    if len(meshes) < 2:
+        return ""
+    accuracy = eq.info.get("accuracy")
+    target = f" to reach the error-estimate target {accuracy:g}" if accuracy else ""
+    return (f"FE mesh refined from {meshes[0]} to {meshes[-1]} elements per region{target} (meshes solved: "
+            f"{', '.join(map(str, meshes))}; [solver] elements is the first mesh)")
+
+
+def wrap_note(text: str, indent: str = "  ", width: int | None = None) -> list[str]:
+    """``text`` as lines no wider than the terminal (``width``; default the terminal's, at most 120,
+    80 when unknown): the first line indented by ``indent``, the rest by two more spaces. Words
+    are never split (a long word overflows its line)."""
+    import shutil
+    import textwrap
+
+    if width is None:
+        width = min(shutil.get_terminal_size((80, 24)).columns, 120)
+    return textwrap.wrap(text, width=max(width, 40), initial_indent=indent, subsequent_indent=indent + "  ",
+                         break_long_words=False, break_on_hyphens=False) or [indent]

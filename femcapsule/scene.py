@@ -82,6 +82,25 @@ def _units():
     return _ureg
 
 
+def unit_registry():
+    """The package's pint UnitRegistry (for Quantities returned by ``Equilibrium.quantity``)."""
+    return _units()
+
+
+def convert_quantity(value: float, unit: str, to: str, key: str) -> float:
+    """``value`` in ``unit`` converted to the unit ``to`` (pint); SceneError naming ``key`` for an
+    unknown unit or one of another dimension."""
+    if _BAD_POWER.search(to) or len(to) > 60:
+        raise SceneError(f"{key}: cannot read the unit {to!r} (use small integer powers, e.g. um^2)", key)
+    ureg = _units()
+    try:
+        return float(ureg.Quantity(value, unit).to(to.replace("µ", "u").replace("μ", "u")).magnitude)
+    except Exception as exc:
+        if type(exc).__name__ == "DimensionalityError":
+            raise SceneError(f"{key}: cannot express {unit} in {to!r} (another dimension)", key) from None
+        raise SceneError(f"{key}: unknown unit {to!r} (example: \"{unit}\")", key) from None
+
+
 def parse_quantity(value, unit: str, key: str) -> float:
     """``value`` (number in ``unit`` or string with units) as a float in ``unit``.
 
@@ -92,14 +111,42 @@ def parse_quantity(value, unit: str, key: str) -> float:
         raise SceneError(f"{key}: expected a number in {unit} or a string with units, got {value!r}", key)
     if isinstance(value, str):
         number = _parse_text(value, unit, key)
+        plain = _NUMBER.match(value) is not None and not _NUMBER.match(value).group(2)
     else:
         try:
             number = float(value)
         except OverflowError:
             raise SceneError(f"{key}: value {value!r} is out of the floating-point range", key) from None
+        plain = True
     if not math.isfinite(number):
         raise SceneError(f"{key}: value must be finite, got {value!r}", key)
+    if plain:
+        check_plain_number(number, unit, key)
     return number
+
+
+# a plain number for a length-like key whose length scale is below this (um) is not a size of
+# this model (0.1 nm); if it reads as a plausible size in SI units, it was meant in metres
+_IMPLAUSIBLE_LENGTH_UM = 1e-4
+_PLAUSIBLE_SI_LENGTH_UM = (1e-2, 1e4)
+_LENGTH_POWERS = {"um": 1, "um^2": 2, "um^3": 3}
+
+
+def check_plain_number(number: float, unit: str, key: str) -> None:
+    """SceneError for a plain number (no unit) that is far outside any plausible size but reads as
+    one in SI units: ``radius = 2.5e-6`` gives "did you mean 2.5e-6 m = 2.5 um? plain numbers are
+    in um". Only lengths, areas and volumes (um, um^2, um^3) are checked: a length scale below
+    0.1 nm whose value in metres is 10 nm to 1 cm."""
+    power = _LENGTH_POWERS.get(unit)
+    if power is None or not number > 0:
+        return
+    scale = number ** (1.0 / power)
+    si_um = number * 1e6**power
+    if scale < _IMPLAUSIBLE_LENGTH_UM and _PLAUSIBLE_SI_LENGTH_UM[0] <= si_um ** (1.0 / power) <= _PLAUSIBLE_SI_LENGTH_UM[1]:
+        si_unit = {1: "m", 2: "m^2", 3: "m^3"}[power]
+        raise SceneError(f"{key} = {number:g} {unit} is implausibly small: did you mean {number:g} {si_unit} = "
+                         f"{si_um:.6g} {unit}? plain numbers are in {unit} (or write the unit: \"{si_um:.6g} {unit}\")",
+                         key)
 
 
 # a number (no expressions: pint would evaluate "2**2**40" for ever) followed by a unit
@@ -240,12 +287,32 @@ class Scene:
         )
 
     def replace(self, **changes) -> "Scene":
-        """A new validated scene with some values changed (canonical units), e.g. contact_diameter."""
-        solver = changes.pop("solver", None)
-        if isinstance(solver, dict):
-            solver = dataclasses.replace(self.solver, **solver)
-        new = dataclasses.replace(self, **changes, **({"solver": solver} if solver else {}))
-        return new
+        """A new validated scene with some values changed, e.g. ``replace(contact_diameter=2.5)``.
+
+        Values are numbers in the canonical units or strings with units (``volume="120 um^3"``);
+        ``solver`` and ``output`` take a dict of the keys of those tables (``solver={"method": "fe"}``)
+        or a SolverSettings / OutputSettings. Raises SceneError naming the key for an unknown key
+        (with the allowed keys) or a value out of its range.
+        """
+        allowed = [f.name for f in dataclasses.fields(self)]
+        for key in changes:
+            if key not in allowed:
+                import difflib
+
+                close = difflib.get_close_matches(key, allowed, n=1)
+                hint = f" (did you mean {close[0]}?)" if close else ""
+                raise SceneError(f"Scene.replace: unknown key {key!r}{hint}; allowed keys: {', '.join(allowed)}", key)
+        for name, (table, unit) in _FIELD_QUANTITIES.items():
+            if isinstance(changes.get(name), str):
+                changes[name] = parse_quantity(changes[name], unit, f"{table}.{_TOML_NAMES.get(name, name)}")
+        for name, cls, keys in (("solver", SolverSettings, SOLVER_KEYS), ("output", OutputSettings, OUTPUT_KEYS)):
+            value = changes.get(name)
+            if isinstance(value, dict):
+                changes[name] = dataclasses.replace(getattr(self, name), **_checked(cls, value, name, keys))
+            elif value is not None and not isinstance(value, cls):
+                raise SceneError(f"Scene.replace: {name} must be a dict of [{name}] keys or a {cls.__name__}, "
+                                 f"got {value!r}", name)
+        return dataclasses.replace(self, **changes)
 
     # ---- validation ------------------------------------------------------------------
     def validate(self) -> None:
@@ -402,6 +469,19 @@ def _finite(name, value):
 
 def _settings(cls, table: dict, prefix: str, allowed: dict):
     """Build SolverSettings / OutputSettings from a TOML table, checking every key and value."""
+    return cls(**_checked(cls, table, prefix, allowed))
+
+
+# Scene fields that are quantities -> (TOML table, canonical unit); TOML key where it differs
+_FIELD_QUANTITIES = {"area": ("capsule", "um^2"), "volume": ("capsule", "um^3"), "shear_modulus": ("capsule", "mN/m"),
+                     "bending_modulus": ("capsule", "J"), "pipette_radius": ("pipette", "um"),
+                     "suction": ("pipette", "Pa"), "sphere_diameter": ("sphere", "um"),
+                     "contact_diameter": ("contact", "um")}
+_TOML_NAMES = {"pipette_radius": "radius", "sphere_diameter": "diameter", "contact_diameter": "diameter"}
+
+
+def _checked(cls, table: dict, prefix: str, allowed: dict) -> dict:
+    """The keys and values of a [solver] / [output] table, each checked (SceneError naming it)."""
     defaults = cls()
     values = {}
     for key, value in table.items():
@@ -431,4 +511,4 @@ def _settings(cls, table: dict, prefix: str, allowed: dict):
             if not isinstance(value, str):
                 raise SceneError(f"{name} = {value!r}: must be a string ({rule})", name)
         values[key] = value
-    return cls(**values)
+    return values

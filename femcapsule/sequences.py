@@ -18,6 +18,7 @@ import numpy as np
 
 from .errors import INVALID, OK, SceneError
 from .follow import Follower, ScenePath, Step, annotate_steps
+from .result import wrap_note
 from .scene import Scene
 from .solve import method as method_entry
 from .solve import resolve
@@ -77,7 +78,8 @@ def steps_table(steps_dicts, columns, title_lines, events) -> str:
         lines.append(line)
     if events:
         lines.append("events:")
-        lines += [f"  step {e['step']}: {e['type']}: {e['message']}" for e in events]
+        for e in events:
+            lines += wrap_note(f"step {e['step']}: {e['type']}: {e['message']}")
     if notes:
         lines.append("notes:")
         # repeated 'ended' reasons are said once
@@ -87,7 +89,8 @@ def steps_table(steps_dicts, columns, title_lines, events) -> str:
             if key not in seen:
                 seen.add(key)
                 unique.append(n)
-        lines += unique
+        for n in unique:  # each note wrapped at the terminal's width
+            lines += wrap_note(n.strip())
     return "\n".join(lines)
 
 

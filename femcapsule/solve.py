@@ -137,6 +137,12 @@ def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None 
     ------
     SceneError, InfeasibleGeometry, NotConverged
         See :mod:`femcapsule.errors`.
+
+    Warns
+    -----
+    MeshRefinementWarning
+        ``elements`` was given and the FE solver refined that mesh to reach its accuracy target
+        (``accuracy=None`` solves on the mesh asked for; ``eq.info.refinements`` lists the meshes).
     """
     chosen = resolve(scene, method)
     entry = REGISTRY[chosen]
@@ -148,12 +154,28 @@ def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None 
             kwargs["initial"] = initial
     kwargs.update(options)
     solutions = entry.solver()(problem, **kwargs)
+    if "elements" in options:
+        _warn_if_refined(solutions, options["elements"])
     if analyse:
         from .energy import annotate
 
         for eq in solutions:
             annotate(eq)
     return Result(problem=problem, method=chosen, solutions=order_solutions(solutions), scene=scene)
+
+
+def _warn_if_refined(solutions, elements) -> None:
+    """MeshRefinementWarning when a solution was solved on more elements than asked for."""
+    import warnings
+
+    from .errors import MeshRefinementWarning
+
+    finest = max((s.info.elements or 0 for s in solutions if s.info.refinements), default=0)
+    if finest > elements:
+        accuracy = solutions[0].info.get("accuracy")
+        warnings.warn(f"FE mesh refined from {elements} to {finest} elements per region to reach the error-estimate "
+                      f"target {accuracy:g} (eq.info.refinements lists the meshes; accuracy=None solves on "
+                      f"{elements} elements)", MeshRefinementWarning, stacklevel=3)
 
 
 def feasible_volumes(scene: Scene) -> list[tuple[int, float, float]]:

@@ -4,7 +4,8 @@ Both are loops over scenes and methods that call the same solvers as ``femcapsul
 they never reach into a solver's internals.
 
 Convergence (``converge``): each method and setting (FE order 1 and 2 over element counts,
-shooting and solve_bvp over tolerances) is timed (median of ``repeats`` runs) and its relative
+shooting and solve_bvp over tolerances) is timed (the fastest of ``repeats`` runs, after one
+untimed warm-up run of the first setting) and its relative
 error on P_c, L, theta_c and the rim tension measured against a reference: the exact fluid
 solution when mu = 0, otherwise a P2 finite-element solution with ``reference_elements``
 elements (checked against the shooting solver, the difference is reported). Its two log-log
@@ -21,7 +22,6 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
-import statistics
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -86,12 +86,15 @@ def default_settings(quick: bool = False) -> list[tuple[str, dict]]:
 
 
 def _timed(fn, repeats):
+    """(result, seconds): the fastest of ``repeats`` runs -- the cost of the computation itself,
+    free of the load of the machine and of one-off costs (caches filled, code compiled) that a
+    median of few runs still catches."""
     times, out = [], None
-    for _ in range(repeats):
+    for _ in range(max(1, repeats)):
         t0 = time.perf_counter()
         out = fn()
         times.append(time.perf_counter() - t0)
-    return out, statistics.median(times)
+    return out, min(times)
 
 
 def observed_orders(rows, quantity="err_tension") -> dict:
@@ -108,7 +111,7 @@ def observed_orders(rows, quantity="err_tension") -> dict:
 
 
 def converge(scene: Scene, runs=None, *, reference_elements: int = 1024, repeats: int = 3,
-             progress: bool = True) -> ConvergenceStudy:
+             progress: bool = True, assembly: str = "compiled") -> ConvergenceStudy:
     """Error against degrees of freedom and run time for every method and setting in ``runs``.
 
     Parameters
@@ -119,7 +122,11 @@ def converge(scene: Scene, runs=None, *, reference_elements: int = 1024, repeats
     reference_elements : int
         Elements of the P2 reference solution used when mu > 0.
     repeats : int
-        Timing repeats (the median is reported).
+        Timing repeats (the fastest is reported).
+    assembly : {"compiled", "numpy", "auto"}
+        The FE element loops of every timed run (:mod:`femcapsule.fe.numba_policy`): one kind for
+        the whole study, so that its times compare ("compiled", what long runs use, falls back to
+        numpy where numba is not installed); "auto" lets the policy switch mid-study.
 
     Returns
     -------
@@ -127,6 +134,13 @@ def converge(scene: Scene, runs=None, *, reference_elements: int = 1024, repeats
         One row per run with the columns of CONVERGENCE_COLUMNS; a run that raised is kept with
         ``status`` = the error's class name and message and no errors.
     """
+    from .fe import numba_policy
+
+    with numba_policy.using(assembly if assembly != "compiled" or numba_policy.compiled_available() else "numpy"):
+        return _converge(scene, runs, reference_elements, repeats, progress)
+
+
+def _converge(scene, runs, reference_elements, repeats, progress) -> ConvergenceStudy:
     problem = scene.problem()
     runs = runs if runs is not None else default_settings()
     if problem.mu == 0 and not problem.pressureless:
@@ -144,6 +158,14 @@ def converge(scene: Scene, runs=None, *, reference_elements: int = 1024, repeats
             note += f" (shooting check failed: {exc})"
     rows = []
     iterator = runs
+    if runs:
+        # one untimed run first: fills the per-problem caches (the fluid starts) and lets the
+        # element loops settle on their assembly, so no timed setting pays a one-off cost
+        method, options = runs[0]
+        try:
+            solve_problem(problem, method, **({"accuracy": None} if method == "fe" else {}), **options)
+        except FemcapsuleError:
+            pass
     if progress:
         from tqdm import tqdm
 
@@ -242,7 +264,7 @@ def _run_one(queue, method, scene_dict, options):
                    "values": {k: float(f(eq)) for k, f in QUANTITIES.items()},
                    "all_values": [{k: float(f(e)) for k, f in QUANTITIES.items()} for e in sols],
                    "iterations": eq.info.get("iterations"), "residual": eq.info.get("residual"),
-                   "warnings": eq.warnings()})
+                   "warnings": list(eq.warnings)})
     except FemcapsuleError as exc:
         queue.put({"status": outcome_of(exc), "message": str(exc)})
     except Exception as exc:  # a bug: report it as such, never hide it
@@ -343,7 +365,7 @@ def stability(base: Scene, *, quick: bool = False, methods=None, time_limit: flo
 def stability_table(rows) -> str:
     """Markdown table of a stability run: one line per row of :func:`stability` (status as the
     outcome word; check: the distance to the independent method; detail: the error's message
-    or the solution's warnings, cut at 160 characters)."""
+    or the solution's warnings, whole)."""
     head = "| case | method | status | iterations | residual | time (s) | check | detail |\n|---|---|---|---|---|---|---|---|"
     lines = [head]
     for r in rows:
@@ -356,9 +378,44 @@ def stability_table(rows) -> str:
         lines.append(
             f"| {r['case']} | {r['method']} | {r['status']} | {r.get('iterations') or ''} | "
             f"{'' if res is None else f'{res:.1e}'} | "
-            f"{seconds} | {check} | {detail[:160]} |"
+            f"{seconds} | {check} | {' '.join(detail.split())} |"
         )
     return "\n".join(lines)
+
+
+def stability_summary(rows, tolerance: float = 1e-5) -> str:
+    """What a stability run found, in one paragraph of whole sentences: how many runs converged
+    and were verified against an independent method (within ``tolerance``), which converged runs
+    were not (and by how much they differ), how many ended in each named error, and the runs
+    outside the contract (:func:`is_acceptable`: a time limit or an internal error), if any."""
+    from .errors import INFEASIBLE, INVALID, NOT_CONVERGED
+
+    converged = [r for r in rows if r["status"] == OK]
+    unchecked = [r for r in converged if r.get("check") is None]
+    unverified = [r for r in converged if r.get("check") is not None and not is_acceptable(r, tolerance)]
+    verified = len(converged) - len(unchecked) - len(unverified)
+    count = {s: sum(r["status"] == s for r in rows) for s in (INFEASIBLE, NOT_CONVERGED, INVALID, TIME_LIMIT,
+                                                                INTERNAL_ERROR)}
+    first = (f"{len(rows)} runs ({len({r['case'] for r in rows})} cases): {len(converged)} converged, {verified} "
+             f"of them verified against an independent method to {tolerance:g}")
+    if unchecked:
+        first += f", {len(unchecked)} with no independent method to check against"
+    if unverified:
+        first += "; not verified: " + "; ".join(
+            f"{r['case']} by {r['method']} (differs from {r['check_against']} by {r['check']:.2g}"
+            + (f"; {r['verified']} equilibria matched" if r.get("verified") else "") + ")" for r in unverified)
+    sentences = [first]
+    named = [f"{count[s]} {what}" for s, what in (
+        (INFEASIBLE, "ended in InfeasibleGeometry (no equilibrium; the message says why)"),
+        (NOT_CONVERGED, "in NotConverged"), (INVALID, "in SceneError")) if count[s]]
+    if named:
+        sentences.append(", ".join(named))
+    outside = [f"{count[s]} {what}" for s, what in (
+        (TIME_LIMIT, "stopped at the time limit"),
+        (INTERNAL_ERROR, "ended in an internal error (a bug: please report it)")) if count[s]]
+    sentences.append("Outside the contract: " + ", ".join(outside) if outside
+                     else "No run hung or ended in an unexplained error")
+    return ". ".join(sentences) + "."
 
 
 def is_acceptable(row, tolerance: float = 1e-5) -> bool:

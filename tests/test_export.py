@@ -375,9 +375,23 @@ def test_failed_first_write_creates_nothing(equilibrium, tmp_path, monkeypatch):
 
 
 def test_missing_h5py_is_reported_before_writing(equilibrium, tmp_path, monkeypatch):
+    from femcapsule.errors import MissingDependency
+
     monkeypatch.setitem(sys.modules, "h5py", None)  # import h5py now fails, find_spec gives None
-    with pytest.raises(export.ExportError, match="h5py"):
+    with pytest.raises(MissingDependency, match=r'h5py, which is not installed: pip install "femcapsule\[export\]"'):
         export.write_scene(equilibrium, tmp_path / "scene.xdmf")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_missing_meshio_names_the_pip_command(equilibrium, tmp_path, monkeypatch):
+    from femcapsule.errors import MissingDependency
+
+    monkeypatch.setitem(sys.modules, "meshio", None)
+    with pytest.raises(MissingDependency, match=r'meshio, which is not installed: pip install "femcapsule\[export\]" '
+                                                r'\(from a clone of the repository: pip install "\.\[export\]"\)'):
+        export.write_scene(equilibrium, tmp_path / "scene.vtu")
+    with pytest.raises(MissingDependency, match="meshio"):
+        export.capsule_mesh(equilibrium, 8)
     assert list(tmp_path.iterdir()) == []
 
 

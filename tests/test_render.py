@@ -70,11 +70,51 @@ def uniform_png(equilibrium, tmp_path_factory):
 
 def test_png_is_non_blank_and_shows_the_scene(uniform_png):
     image = rgb(uniform_png)
-    assert image.shape == (WINDOW[1], WINDOW[0], 3)
+    # cropped to the scene (no wider than the window) plus a caption strip above it
+    assert image.shape[1] <= WINDOW[0] and image.shape[0] <= WINDOW[1] + 80 and image.shape[2] == 3
     background = np.all(image > 0.97, axis=-1)
     # capsule, sphere, pipette and colour bar: a sizeable but not overwhelming share of the frame
-    assert 0.08 < 1.0 - background.mean() < 0.7
+    assert 0.15 < 1.0 - background.mean() < 0.8
     assert sorted(p.name for p in uniform_png.parent.iterdir()) == ["scene.png"]  # no temporaries
+
+
+def test_png_has_no_wide_white_margins(uniform_png):
+    """Every edge of the picture is within a few pixels of something drawn (crop_to_content)."""
+    content = ~np.all(rgb(uniform_png) > 0.97, axis=-1)
+    rows, cols = np.flatnonzero(content.any(axis=1)), np.flatnonzero(content.any(axis=0))
+    margin = render.CROP_MARGIN + 2
+    assert rows[0] <= margin and cols[0] <= margin
+    assert content.shape[0] - 1 - rows[-1] <= margin and content.shape[1] - 1 - cols[-1] <= margin
+
+
+def test_crop_to_content_keeps_a_margin():
+    image = np.full((100, 200, 3), 255, dtype=np.uint8)
+    image[40:50, 60:90] = (10, 20, 30)
+    cropped = render.crop_to_content(image, margin=5)
+    assert cropped.shape == (20, 40, 3)
+    assert np.array_equal(cropped[5:15, 5:35], image[40:50, 60:90])
+    assert render.crop_to_content(np.full((4, 4, 3), 255, dtype=np.uint8)).shape == (4, 4, 3)
+
+
+def test_png_labels_capsule_sphere_and_pipette(equilibrium, monkeypatch):
+    """The labels are added as point labels at the parts they name (pyvista's add_point_labels)."""
+    import pyvista as pv
+
+    seen = []
+    original = pv.Plotter.add_point_labels
+
+    def spy(self, points, labels, *args, **kwargs):
+        seen.append((np.asarray(points), list(labels)))
+        return original(self, points, labels, *args, **kwargs)
+
+    monkeypatch.setattr(pv.Plotter, "add_point_labels", spy)
+    render.render_image(equilibrium, window_size=WINDOW, divisions=24)
+    points, labels = seen[-1]
+    assert labels == ["capsule", "test sphere", "pipette"]
+    rp = equilibrium.problem.pipette_radius_um
+    assert points[0][0] > equilibrium.profile.r.max() * rp          # above the capsule
+    assert points[1][0] > equilibrium.problem.sphere_radius * rp     # above the sphere
+    assert points[2][2] < 0.0                                        # at the pipette's back (behind the pole)
 
 
 def test_capsule_shows_the_colormap_colour_of_its_tension(uniform_png):
@@ -111,6 +151,21 @@ def test_colour_follows_the_tension(graded_equilibrium, tmp_path):
     assert yellowness[:, right - width // 3:right][high_end].mean() > 0.3
     yellow = np.array(colormaps["viridis"](1.0)[:3])
     assert np.any(np.linalg.norm(scene - yellow, axis=-1) < 0.15)
+
+
+def test_missing_pyvista_names_the_pip_command_not_opengl(equilibrium, tmp_path, monkeypatch):
+    """Without pyvista the message is the extra's pip command; the OpenGL advice is not given."""
+    from femcapsule.errors import MissingDependency
+
+    monkeypatch.setitem(sys.modules, "pyvista", None)
+    probed = []
+    monkeypatch.setattr(render, "rendering_available", lambda: probed.append(1) or (False, "never asked"))
+    with pytest.raises(MissingDependency) as err:
+        render.render_png(equilibrium, tmp_path / "x.png", window_size=WINDOW)
+    message = str(err.value)
+    assert 'pyvista, which is not installed: pip install "femcapsule[render]"' in message
+    assert "apt-get" not in message and "OpenGL" not in message and not probed
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_render_failure_leaves_old_file(equilibrium, tmp_path, monkeypatch):
@@ -160,7 +215,7 @@ def test_profile_figure_is_equal_aspect_in_micrometres(equilibrium):
     fig = plotting.profile_figure(equilibrium)
     ax = fig.axes[0]
     assert ax.get_aspect() == 1.0
-    assert ax.get_xlabel() == "z (um)" and ax.get_ylabel() == "r (um)"
+    assert ax.get_xlabel() == "z (\u00b5m)" and ax.get_ylabel() == "r (\u00b5m)"  # the micro sign
     # the meridian spans z from the cap pole (0) past the rim, and r = +-Rp on the wall
     lines = [line for line in ax.get_lines() if line.get_label() in ("cap", "free")]
     z = np.concatenate([line.get_xdata() for line in lines])

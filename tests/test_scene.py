@@ -23,8 +23,10 @@ def test_units_are_converted_to_canonical():
     assert s2.pipette_radius == pytest.approx(2.5, rel=1e-14)
     s3 = Scene.from_dict(with_value("capsule", "shear_modulus", "6e-3 dyn/cm"))
     assert s3.shear_modulus == pytest.approx(6e-3, rel=1e-14)  # dyn/cm = mN/m
-    s4 = Scene.from_dict(with_value("capsule", "volume", 1.3e-16))  # plain number: canonical um^3
-    assert s4.volume == 1.3e-16
+    s4 = Scene.from_dict(with_value("capsule", "volume", 120))  # plain number: canonical um^3
+    assert s4.volume == 120.0
+    with pytest.raises(SceneError, match=r"did you mean 1\.3e-16 m\^3 = 130 um\^3\? plain numbers are in um\^3"):
+        Scene.from_dict(with_value("capsule", "volume", 1.3e-16))  # SI m^3 written as a plain number
     assert Scene.from_dict(with_value("capsule", "area", "1.35e-10 m^2")).area == pytest.approx(135.0, rel=1e-12)
 
 

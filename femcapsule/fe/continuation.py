@@ -104,9 +104,12 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
                 end = families.classify_end(points, target, parameter, stalled_at=system.mu, rp_um=rp)
                 if end is not None:
                     raise end.error() from None
+                set_parameter(system, t)
+                scale = system.problem.tension_scale_mN_per_m
                 raise NotConverged(
-                    f"FE continuation stalled at {describe(t)} (P_c = {state.pc:.6g}; next step to "
-                    f"{describe(t_next)} failed: {exc})", history=exc.history) from None
+                    f"FE continuation stalled at shear modulus {system.mu * scale:.4g} mN/m ({describe(t)}, "
+                    f"Pc/Pp = {state.pc:.6g}; next step to {describe(t_next)} failed: {exc})",
+                    history=exc.history) from None
             continue
         prev = (t, *system.pack(state))
         state, t = new_state, t_next

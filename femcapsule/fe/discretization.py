@@ -114,6 +114,12 @@ class ChebyshevReference:
     to ~1e-14 (checked on a fine grid when built; otherwise the exact shape is used). The
     derivative is the interpolant's own, so the Newton Jacobian stays exact for the discrete
     residual.
+
+    The series is evaluated only inside [0, A]: a Newton iterate far outside it (a trial free
+    boundary beyond the membrane) would make a degree-256 series overflow (and numpy print a
+    RuntimeWarning on stderr). Outside, ``r0**2`` continues linearly with the slope at the end
+    (continuous, with its derivative consistent), as the sphere's ``a (A - a) / (pi A)`` does to
+    first order.
     """
 
     def __init__(self, reference, degree: int):
@@ -133,10 +139,15 @@ class ChebyshevReference:
         return 2.0 * np.asarray(a, dtype=float) / self.area - 1.0
 
     def radius_squared(self, a):
-        return self._cheb.chebval(self._to_x(a), self._coef)
+        x = self._to_x(a)
+        inside = np.clip(x, -1.0, 1.0)
+        value = self._cheb.chebval(inside, self._coef)
+        if np.any(x != inside):  # beyond an end: the tangent line there
+            value = value + self._cheb.chebval(inside, self._dcoef) * (x - inside) * (0.5 * self.area)
+        return value
 
     def d_radius_squared(self, a):
-        return self._cheb.chebval(self._to_x(a), self._dcoef)
+        return self._cheb.chebval(np.clip(self._to_x(a), -1.0, 1.0), self._dcoef)
 
     def radius(self, a):
         return np.sqrt(np.maximum(self.radius_squared(a), 0.0))

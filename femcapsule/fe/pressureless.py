@@ -31,7 +31,12 @@ class VolumePoint(NamedTuple):
     state: State
 
 
-def _raise_if_volume_fold(points, v_failed, mu, rp) -> None:
+def _shear(scale: float, mu: float) -> str:
+    """The shear modulus in mN/m, the dimensionless mu in brackets (``scale``: Pp Rp / 2 in mN/m)."""
+    return f"shear modulus {mu * scale:.4g} mN/m (mu = {mu:.4g})"
+
+
+def _raise_if_volume_fold(points, v_failed, mu, rp, system_scale) -> None:
     """The walk along V stalled: if the last three points show V turning back as a function of the
     cylinder length (V = V* + k (Lcyl - L*)^2, the vertex between the last point and the failed
     step), the family has a fold in V there with P_c > 0: report it as InfeasibleGeometry."""
@@ -52,9 +57,10 @@ def _raise_if_volume_fold(points, v_failed, mu, rp) -> None:
     if ahead and between and pcs[-1] > 0:
         pc_star = float(np.polyval(np.polyfit(ys, pcs, 2), y_star))
         raise InfeasibleGeometry(
-            f"no equilibrium: the pressure-less family from the fluid solution turns back before mu = {mu:.4g}: "
-            f"at this mu the family has a fold in the volume (V* ~ {v_star * rp**3:.4g} um^3, P_c/Pp ~ "
-            f"{pc_star:.3g} > 0, Lcyl ~ {y_star * rp:.3g} um), so Pc = 0 is not reached (more shear is needed)")
+            f"no equilibrium: the pressure-less family from the fluid solution turns back before "
+            f"{_shear(system_scale, mu)}: at this shear modulus the family has a fold in the volume (V* ~ "
+            f"{v_star * rp**3:.4g} um^3, P_c/Pp ~ {pc_star:.3g} > 0, Lcyl ~ {y_star * rp:.3g} um), so Pc = 0 is "
+            f"not reached (more shear is needed)")
 
 
 def along_volume(system: System, state: State, *, tol, max_iterations, history, max_steps: int = 30):
@@ -67,6 +73,7 @@ def along_volume(system: System, state: State, *, tol, max_iterations, history, 
     InfeasibleGeometry. The seal-loss check of the mu-continuation applies along V too."""
     mu = system.mu
     rp = system.problem.pipette_radius_um
+    scale = system.problem.tension_scale_mN_per_m
     v0 = system.volume_target
     points = [VolumePoint(v0, state.pc, state)]
     dv = -0.01 * v0 if state.pc > 0 else 0.01 * v0
@@ -81,8 +88,8 @@ def along_volume(system: System, state: State, *, tol, max_iterations, history, 
             if slope_prev is not None and slope * slope_prev <= 0 and pc > 0:
                 raise InfeasibleGeometry(
                     f"no equilibrium: the pressure-less family from the fluid solution turns back before "
-                    f"mu = {mu:.4g}: at this mu, P_c along the family (volume varied) has a minimum "
-                    f"P_c/Pp ~ {min(p.pc for p in points):.3g} > 0 near V = {v * rp**3:.4g} um^3, so Pc = 0 "
+                    f"{_shear(scale, mu)}: at this shear modulus, P_c along the family (volume varied) has a "
+                    f"minimum P_c/Pp ~ {min(p.pc for p in points):.3g} > 0 near V = {v * rp**3:.4g} um^3, so Pc = 0 "
                     f"is not reached (more shear is needed)")
             slope_prev = slope
             dv = -pc / slope if slope != 0 else dv
@@ -104,14 +111,14 @@ def along_volume(system: System, state: State, *, tol, max_iterations, history, 
                 dv *= 0.5
                 guess = st
         else:
-            _raise_if_volume_fold(points, v + dv_first, mu, rp)
-            raise NotConverged(f"FE: the walk along the volume to P_c = 0 stalled at mu = {mu:.4g}, "
-                               f"P_c = {pc:.4g}", history=[h["residual"] for h in history])
+            _raise_if_volume_fold(points, v + dv_first, mu, rp, scale)
+            raise NotConverged(f"FE: the walk along the volume to Pc = 0 stalled at {_shear(scale, mu)}, "
+                               f"V = {v * rp**3:.4g} um^3 (Pc/Pp = {pc:.4g})", history=[h["residual"] for h in history])
         if new.cylinder_length < 0:
             raise InfeasibleGeometry(
-                f"no equilibrium: the pressure-less family from the fluid solution loses its seal at mu = {mu:.4g} "
-                f"(the cylinder on the pipette wall shrinks to zero at P_c/Pp ~ {new.pc:.3g} > 0, V = "
-                f"{(v + dv) * rp**3:.4g} um^3)")
+                f"no equilibrium: the pressure-less family from the fluid solution loses its seal at "
+                f"{_shear(scale, mu)} (the cylinder on the pipette wall shrinks to zero at P_c/Pp ~ {new.pc:.3g} > 0, "
+                f"V = {(v + dv) * rp**3:.4g} um^3)")
         points.append(VolumePoint(v + dv, new.pc, new))
     system.pc_fixed = 0.0
     return newton(system, points[-1].state, tol=tol, max_iterations=max_iterations, history=history,

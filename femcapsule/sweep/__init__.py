@@ -40,7 +40,7 @@ from .table import (
 __all__ = [
     "ALIASES", "AMBIGUOUS", "COLUMNS", "HEADER", "INPUT_COLUMNS", "RENAMED", "RESULT_COLUMNS", "RETRIED_STATUSES",
     "STATUSES", "ResultTable", "SweepPoint", "SweepSpec", "load_sweep", "point_id", "point_rows", "read_table",
-    "rows_text", "run_sweep", "solve_chunk", "summary_line",
+    "resume_message", "rows_text", "run_sweep", "solve_chunk", "summary_line",
 ]
 
 
@@ -64,7 +64,8 @@ def run_sweep(path_or_spec, *, workers=None, scheduler=None, resume=True, progre
         True: keep the rows already in the table and compute only the missing points. False:
         start a new table (the old file is replaced).
     progress : bool
-        Show a tqdm progress bar on stderr.
+        Show a tqdm progress bar on stderr, and when resuming a table, say so there
+        (:func:`resume_message`: how many points are done and how many remain).
     output : str or Path, optional
         Table path overriding the sweep file's ``output``.
     on_batch : callable, optional
@@ -88,6 +89,9 @@ def run_sweep(path_or_spec, *, workers=None, scheduler=None, resume=True, progre
     try:
         todo = [(p.point_id, p.scene) for p in spec.points if p.point_id not in table.done]
         n_total = len(spec.points)
+        n_done = n_total - len(todo)
+        if progress and resume and n_done:
+            print(resume_message(out, n_done, n_total), file=sys.stderr, flush=True)
         if not todo:
             return out
         client, owned = (None, False) if scheduler is None else executors.connect(scheduler)
@@ -120,6 +124,17 @@ def run_sweep(path_or_spec, *, workers=None, scheduler=None, resume=True, progre
     finally:
         table.close()
     return out
+
+
+def resume_message(path, done: int, total: int) -> str:
+    """What a resumed sweep says before it computes: the table, the points already in it and the
+    points that remain."""
+    remaining = total - done
+    if not remaining:
+        return (f"sweep: all {total} points are already in {path}; nothing to compute "
+                f"(--restart computes them again)")
+    return (f"sweep: resuming {path}: {done} of {total} points already done, {remaining} remaining "
+            f"(--restart starts over)")
 
 
 def _progress(total, initial, enabled):

@@ -106,6 +106,11 @@ class Problem:
     def events(self, x, lam, data) -> dict:
         return {}
 
+    def stall_kind(self, point: "Point") -> str | None:
+        """The physical end a continuation that stalled at ``point`` has met (e.g. the tension
+        diverging, a closing neck), when the adapter can tell; None: "stalled"."""
+        return None
+
     def norm(self, residual) -> float:
         return float(np.max(np.abs(residual))) if residual.size else 0.0
 
@@ -265,7 +270,8 @@ def continue_family(problem: Problem, x0, lam0: float, *, direction: float, boun
         if accepted is None:
             h *= SHRINK
             if h < min_step:
-                branch.end = Event("stalled", current, True, f"no step of length >= {min_step:g} converged")
+                kind = problem.stall_kind(current) or "stalled"
+                branch.end = Event(kind, current, True, f"no step of length >= {min_step:g} converged")
                 return branch
             continue
         new_values = problem.events(accepted.x, accepted.lam, accepted.data)

@@ -306,6 +306,24 @@ def cmd_fit(args) -> int:
     return 0
 
 
+def cmd_map(args) -> int:
+    """Every family of equilibria over a range of one scene parameter: map.csv, map.json, map.png."""
+    from . import maps
+
+    scene = _scene(args.scene)
+    key, start, stop, grid = maps.parse_vary(args.vary)
+    out = args.out or scene.output.directory
+    from .outputs import ensure_output_dir
+
+    ensure_output_dir(out)
+    fmap = maps.compute(scene, key, start, stop, method=args.method, grid=grid, verify=not args.no_verify,
+                        progress=sys.stderr.isatty())
+    print(maps.summary(fmap))
+    for path in maps.write(fmap, out):
+        print(f"wrote {path}")
+    return 0
+
+
 def cmd_sweep(args) -> int:
     """``femcapsule sweep SWEEP.toml``: run (or resume) the sweep, print a one-line summary."""
     if args.workers is not None and args.workers < 1:
@@ -400,6 +418,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=methods, help="override [solver] method for the shear variants")
     p.add_argument("--json", action="store_true", help="print the sweep document on stdout")
     p.set_defaults(func=cmd_suction_sweep)
+
+    p = sub.add_parser("map", help="every family of equilibria over a range of one scene parameter, through folds",
+                       description="Follow every family of equilibria that crosses a range of one scene parameter "
+                       "(seeds: exact fluid equilibria on a grid, continued in the shear modulus), through its folds "
+                       "to its ends; write map.csv, map.json and map.png.")
+    p.add_argument("scene", nargs="?", help="TOML scene file (default: embedded default scene)")
+    p.add_argument("--vary", required=True,
+                   help="KEY=START:STOP[:COUNT], units as in scenes, e.g. contact.diameter=4.5:1.0 or "
+                        "capsule.volume=120um^3:135um^3:24 (keys: contact.diameter, sphere.diameter, capsule.volume, "
+                        "capsule.area, capsule.shear_modulus, pipette.suction)")
+    p.add_argument("--method", choices=("cmc", "fe"), help="default: cmc for a fluid membrane, fe with shear")
+    p.add_argument("--out", help="output directory (default: [output] directory, else ./femcapsule-out)")
+    p.add_argument("--no-verify", action="store_true", help="skip the shooting check of every FE equilibrium")
+    p.set_defaults(func=cmd_map)
 
     p = sub.add_parser("fit", help="estimate area and volume from a detachment experiment CSV, analyse each step")
     p.add_argument("experiment", help="CSV with columns suction_<unit>, contact_diameter_um, length_um")

@@ -598,4 +598,5 @@ def _equilibrium(problem: Problem, q: float, branch: int, points: int, psi_rim: 
         parts.append(Profile(**part, tau_m=np.full_like(part["r"], tension), tau_phi=np.full_like(part["r"], tension),
                              lambda_m=1.0 / lam_phi, lambda_phi=lam_phi, region=np.full(part["r"].shape, code)))
     return Equilibrium(problem=problem, method="cmc", profile=Profile.concatenate(parts),
-                       info=SolverInfo(branch=branch, path="exact fluid solution"), **equilibrium_scalars)
+                       info=SolverInfo(branch=branch, path="exact fluid solution", extra={"psi_rim": psi_rim}),
+                       **equilibrium_scalars)

@@ -47,7 +47,25 @@ CANNOT_SEAL = "cannot_seal"
 TENSION_VANISHES = "pipette_tension_vanishes"
 FOLD = "fold"
 SOLVER_FAILED = "solver_failed"
-KINDS = (CANNOT_SEAL, TENSION_VANISHES, FOLD, SOLVER_FAILED)
+NECK_CLOSING = "neck_closing"            # the free region's neck pinches (its smallest radius -> 0)
+TENSION_DIVERGES = "tension_diverges"    # Pc/Pp -> infinity: the free region tends to a sphere of radius Rp
+KINDS = (CANNOT_SEAL, TENSION_VANISHES, FOLD, SOLVER_FAILED, NECK_CLOSING, TENSION_DIVERGES)
+# events a family passes through without ending (docs/model.md: validity, not existence)
+PRESSURE_ZERO = "pressure_zero"          # Pc = 0: below, the membrane would buckle (flagged unphysical)
+WALL_CROSSING = "wall_crossing"          # the free membrane starts to cross the pipette wall
+# P_c beyond this on a family: the tension has diverged for all practical purposes
+TENSION_CEILING = 1e6
+# what each kind means, in the words every message uses
+MEANING = {
+    CANNOT_SEAL: "the capsule cannot seal in the pipette (the cylinder on the wall shrinks to zero length)",
+    TENSION_VANISHES: "the tension in the pipette vanishes (Pc/Pp -> -1)",
+    FOLD: "the family turns back",
+    SOLVER_FAILED: "the solver did not converge",
+    NECK_CLOSING: "the neck of the free region closes",
+    TENSION_DIVERGES: "the tension grows without bound (Pc/Pp -> infinity)",
+    PRESSURE_ZERO: "the internal pressure crosses zero (below it the membrane would buckle)",
+    WALL_CROSSING: "the free membrane starts to cross the pipette wall",
+}
 
 # P_c + 1 below this (Pc/Pp < -0.75) and falling on a path that cannot go on: the tension in the
 # pipette is vanishing (the shooting path stops near P_c = -0.83 on the red cell: the cap problem

@@ -17,6 +17,7 @@ circumferential stretch is ``lambda_phi = r / r0(a)``.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -33,6 +34,28 @@ HEMISPHERE_VOLUME = TWO_PI / 3.0
 # Evans-Fung biconcave disc (docs/model.md): z = +-(R0/2) sqrt(1 - x^2) (C0 + C1 x^2 + C2 x^4)
 EVANS_FUNG_R0_UM = 3.91
 EVANS_FUNG_C = (0.207161, 2.002558, -1.122762)
+
+
+def chebyshev_points(degree: int) -> np.ndarray:
+    """The degree + 1 Chebyshev points of the first kind on [-1, 1], x_k = cos(pi (k + 1/2) / (degree + 1))."""
+    return np.cos(np.pi * (np.arange(degree + 1) + 0.5) / (degree + 1))
+
+
+@functools.lru_cache(maxsize=16)
+def _cosine_matrix(n: int) -> np.ndarray:
+    k = np.arange(n) + 0.5
+    matrix = (2.0 / n) * np.cos(np.pi * np.outer(np.arange(n), k) / n)     # T_j(x_k), scaled
+    matrix[0] *= 0.5
+    matrix.setflags(write=False)
+    return matrix
+
+
+def chebyshev_coefficients(values) -> np.ndarray:
+    """Chebyshev coefficients of the polynomial interpolating ``values`` at :func:`chebyshev_points`
+    (same order): the discrete cosine transform, exact, with no least-squares solve (numpy's chebfit
+    costs an SVD of an (n, n) matrix for the same answer)."""
+    values = np.asarray(values, dtype=float)
+    return _cosine_matrix(values.shape[0]) @ values
 
 
 def sphere_volume_for_area(area: float) -> float:
@@ -93,9 +116,8 @@ class BiconcaveReference:
         self.area = float(area)
         c0, c1, c2 = EVANS_FUNG_C
         # unscaled shape with R0 = 1; the scale follows from the area
-        t = np.cos(np.pi * (np.arange(self._DEGREE + 1) + 0.5) / (self._DEGREE + 1))
-        t = (t + 1.0) * (np.pi / 4.0)  # Chebyshev points of [0, pi/2]
-        coef = cheb.chebfit(self._to_unit(t), self._dadt_unit(t, c0, c1, c2), self._DEGREE)
+        t = (chebyshev_points(self._DEGREE) + 1.0) * (np.pi / 4.0)  # Chebyshev points of [0, pi/2]
+        coef = chebyshev_coefficients(self._dadt_unit(t, c0, c1, c2))
         icoef = cheb.chebint(coef, lbnd=-1.0) * (np.pi / 4.0)  # d/dx -> d/dt scaling
         half_area_unit = cheb.chebval(1.0, icoef)
         scale2 = (self.area / 2.0) / half_area_unit  # R0**2 in dimensionless units

@@ -53,6 +53,19 @@ class Parameter:
     unit: str
     name: str
 
+    def scale(self, scene: Scene) -> float:
+        """The parameter's natural unit of change at ``scene`` (canonical units): the length of a
+        unit step of the parameter in a continuation's metric. A quarter of the pipette radius
+        for diameters, 2 % of the volume or area, a quarter of the shear modulus (or of the
+        tension scale Pp Rp / 2 for a fluid scene) and of the suction."""
+        if self.field in ("contact_diameter", "sphere_diameter"):
+            return 0.25 * scene.pipette_radius
+        if self.field in ("volume", "area"):
+            return 0.02 * getattr(scene, self.field)
+        if self.field == "shear_modulus":
+            return 0.25 * (scene.shear_modulus or 0.5e-3 * scene.suction * scene.pipette_radius)
+        return 0.25 * scene.suction
+
     def value(self, scene: Scene) -> float:
         return float(getattr(scene, self.field))
 

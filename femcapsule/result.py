@@ -397,7 +397,7 @@ class Equilibrium:
 
 
 # diagnostics copied from Equilibrium.info into the JSON document
-INFO_KEYS = ("branch", "iterations", "residual", "elements", "order", "dofs", "cap_model", "error_estimate", "mesh",
+INFO_KEYS = ("branch", "path", "iterations", "residual", "elements", "order", "dofs", "cap_model", "error_estimate", "mesh",
              "assembly")
 
 

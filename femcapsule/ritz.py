@@ -36,7 +36,7 @@ import numpy as np
 from numpy.polynomial import chebyshev as cheb
 from numpy.polynomial import legendre as leg
 
-from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, TWO_PI
+from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, TWO_PI, chebyshev_coefficients, chebyshev_points
 from .result import CAP, FREE, Equilibrium
 
 STATIONARITY_TOL = 1e-10      # KKT residual accepted for the polished Ritz equilibrium
@@ -87,8 +87,7 @@ class FreeMap:
         xi /= xi[-1]
         # da/dxi = 2 pi r ds/dxi, proportional to r / (beta + 1/r)
         h = cheb.chebfit(2 * xi - 1, np.log(r / density), min(degree, max(2, xi.size // 3)))
-        x = np.cos(np.pi * (np.arange(self.DEGREE + 1) + 0.5) / (self.DEGREE + 1))
-        gx = cheb.chebfit(x, np.exp(cheb.chebval(x, h)), self.DEGREE)
+        gx = chebyshev_coefficients(np.exp(cheb.chebval(chebyshev_points(self.DEGREE), h)))
         g = cheb.chebint(gx, lbnd=-1.0) * 0.5                  # d/dxi = 2 d/dx
         total = cheb.chebval(1.0, g)
         self._g, self._gx = g / total, gx / total

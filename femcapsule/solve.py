@@ -13,7 +13,7 @@ import importlib
 import importlib.util
 from dataclasses import dataclass
 
-from .errors import SceneError
+from .errors import InfeasibleGeometry, SceneError
 from .result import Equilibrium, Result, order_solutions
 from .scene import METHODS, Scene
 
@@ -72,6 +72,11 @@ class Method:
             options["tol"] = s.tolerance
         return options
 
+
+# how each method reaches an equilibrium when it says nothing more specific (SolverInfo.path)
+PATHS = {"cmc": "exact fluid solution", "fe": "fluid equilibrium at this scene continued in the shear modulus",
+         "shooting": "fluid equilibrium at this scene continued in the shear modulus",
+         "bvp": "fluid equilibrium at this scene continued in the shear modulus"}
 
 REGISTRY = {m.name: m for m in (
     Method("cmc", "cmc", "exact fluid solution (unduloids), every equilibrium", fluid_only=True),
@@ -147,7 +152,20 @@ def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None 
         if initial is not None:
             kwargs["initial"] = initial
     kwargs.update(options)
-    solutions = entry.solver()(problem, **kwargs)
+    try:
+        solutions = entry.solver()(problem, **kwargs)
+    except InfeasibleGeometry as exc:
+        # with shear, the family of the fluid solution at this scene can end before the scene's
+        # shear modulus while other families reach it: search further before saying "no equilibrium"
+        if not (chosen == "fe" and start is None and problem.mu > 0 and not problem.pressureless
+                and "initial" not in kwargs):
+            raise
+        from .search import search
+
+        solutions = search(scene, exc)
+    for eq in solutions:
+        if eq.info.path is None:
+            eq.info.path = PATHS.get(chosen)
     if analyse:
         from .energy import annotate
 

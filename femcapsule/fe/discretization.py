@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from skfem import CellBasis, ElementDG, ElementLineP0, ElementLineP1, ElementLineP2, MeshLine
 
-from ..geometry import SphereReference
+from ..geometry import SphereReference, chebyshev_coefficients, chebyshev_points
 
 TRIAL_ELEMENTS = {1: ElementLineP1, 2: ElementLineP2}
 
@@ -122,8 +122,8 @@ class ChebyshevReference:
         self._cheb = cheb
         self.area = float(reference.area)
         self.name = getattr(reference, "name", "reference")
-        x = np.cos(np.pi * (np.arange(degree + 1) + 0.5) / (degree + 1))
-        self._coef = cheb.chebfit(x, reference.radius_squared(self._to_a(x)), degree)
+        x = chebyshev_points(degree)
+        self._coef = chebyshev_coefficients(reference.radius_squared(self._to_a(x)))
         self._dcoef = cheb.chebder(self._coef) * (2.0 / self.area)
 
     def _to_a(self, x):

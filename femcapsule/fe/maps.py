@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import chebyshev_coefficients, chebyshev_points
 from ..result import FREE
 
 CAP_MAP, FREE_MAP = "cap", "free"
@@ -48,9 +49,12 @@ class GradedMap:
     def __init__(self, h_coef: np.ndarray, source: str = ""):
         cheb = np.polynomial.chebyshev
         self.source = source
-        x = np.cos(np.pi * (np.arange(self.DEGREE + 1) + 0.5) / (self.DEGREE + 1))
-        dens = np.exp(cheb.chebval(x, h_coef))
-        coef = cheb.chebfit(x, dens, self.DEGREE)
+        x = chebyshev_points(self.DEGREE)
+        with np.errstate(over="ignore"):       # a density beyond the float range: refused below
+            dens = np.exp(cheb.chebval(x, h_coef))
+        if not np.all(np.isfinite(dens)):
+            raise ValueError("graded map density overflows")
+        coef = chebyshev_coefficients(dens)
         integral = cheb.chebint(coef, lbnd=-1.0)            # int_{-1}^{x}, in x = 2 xi - 1
         total = cheb.chebval(1.0, integral)
         self._g = integral / total

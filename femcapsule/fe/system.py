@@ -17,6 +17,8 @@ and for added fields (issue 16: bending), the pieces are exposed separately: :me
 
 from __future__ import annotations
 
+import math
+
 import functools
 from dataclasses import dataclass
 
@@ -227,14 +229,17 @@ class System:
         ev.update(jacobian_arrays=jac, jacobian_values=np.concatenate(vals), B=bmat, C=cmat, D=dmat)
 
     # -- derivatives in parameters -------------------------------------------------------------
-    PARAMETERS = ("mu", "volume")
+    PARAMETERS = ("mu", "volume", "contact_radius")
 
     def parameter_derivative(self, ev, name: str):
         """(d field rows, d scalar rows) / d ``name`` at the evaluated state, for continuation.
 
         "mu": the shear modulus (only the normal rows N depend on it, affinely); "volume": the
-        volume target (the volume row, when P_c is an unknown). Other scene parameters (issue 15)
-        enter through the problem's constants and are not implemented yet (ValueError)."""
+        volume target (the volume row, when P_c is an unknown); "contact_radius": rc, which moves
+        the rim (the free region's map ends at a_rim = A - 2 pi Rs^2 (1 - cos alpha), so
+        da_rim/drc = -2 pi Rs tan(alpha)), the rim condition r(1) = rc and the indent volume
+        (dV_indent/drc = pi rc^2 tan(alpha)). Other parameters: ValueError (a continuation
+        differentiates the residual numerically then)."""
         field, scalar = np.zeros(self.field_size), np.zeros(ev["scalar"].size)
         if name == "mu":
             nd, nt = self.disc.ndof, self.disc.ntest
@@ -245,6 +250,19 @@ class System:
         elif name == "volume":
             if self.pc_fixed is None:
                 scalar[-1] = -1.0
+        elif name == "contact_radius":
+            p = self.problem
+            tan_alpha = math.tan(p.contact_half_angle)
+            da_rim = -2.0 * math.pi * p.sphere_radius * tan_alpha
+            free = self.regions.index("free")
+            nd, nt = self.disc.ndof, self.disc.ntest
+            off = free * N_FIELDS * nd
+            field[off:off + N_EQUATIONS * nt] = ev["jacobian_arrays"]["derivs"][free, A1].ravel() * da_rim
+            rim_row = 1 if self.cap == "free" else 0
+            scalar[rim_row] = -1.0
+            if self.pc_fixed is None:
+                dv_dax = float(ev["jacobian_arrays"]["dv_dax"][free])
+                scalar[-1] = dv_dax * da_rim - math.pi * p.contact_radius**2 * tan_alpha
         else:
             raise ValueError(f"parameter must be one of {self.PARAMETERS}, got {name!r}")
         return field, scalar

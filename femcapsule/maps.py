@@ -1,0 +1,311 @@
+"""Solution maps: every family of equilibria that crosses a range of one scene parameter.
+
+``femcapsule map SCENE --vary contact.diameter=4.5:1.0 --out DIR`` computes, for the scene's own
+shear modulus, every family of equilibria met over the range, each followed through its folds to
+its ends (:func:`compute`):
+
+1. seeds: the exact fluid equilibria (:mod:`femcapsule.cmc`, every root) at each value of a grid of
+   the parameter; with shear each is continued in the shear modulus from 0 to the scene's by the
+   finite-element solver (the family of the fluid solution, as ``solve`` does);
+2. a seed that is not on a family already found is followed along the parameter both ways by
+   pseudo-arclength continuation (:mod:`femcapsule.fe.paths` with shear,
+   :mod:`femcapsule.fluid_paths` for a fluid membrane: exact), through folds, to the ends of its
+   family or of the range; the family's equilibria at every grid value are solved on it exactly;
+3. every grid point's equilibria are then given to a deflated Newton search
+   (:func:`femcapsule.fe.deflation.search`, with shear) for equilibria on no family yet, which
+   seed further families.
+
+Each grid equilibrium of each family is refined (FE: the error estimate and refinement of every FE
+result) and analysed (:mod:`femcapsule.energy`: energy, energy release rate, stability); with shear
+each is also solved by the shooting method started from it (an independent check, reported as the
+largest relative difference of P_c, L, theta_c, tau_c). The map says what it searched and where
+families fold or end (located events: folds to the continuation's tolerance; fluid folds agree
+with :func:`femcapsule.cmc.contact_folds`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import families
+from .energy import annotate
+from .errors import FemcapsuleError, InfeasibleGeometry, NotConverged, SceneError
+from .parameters import Parameter, parameter, problem_at, scene_at
+from .result import Equilibrium
+from .scene import Scene
+from .search import fluid_seeds, shear_seed
+
+GRID = 16                     # grid values of the parameter (seeds and reported equilibria)
+SAME_FAMILY = 1e-4            # a seed this close to a family's equilibrium at its value is on it
+                              # (FE seeds are on a coarse mesh; families differ by O(0.1))
+
+
+@dataclass
+class MapPoint:
+    """One computed equilibrium of a family: the parameter ``value`` (canonical units), its
+    ``kind`` ("grid": at a grid value; or the event it marks: "fold", "cannot_seal", ...), the
+    Equilibrium, and its independent check (largest relative difference to a shooting solve
+    started from it; None where not checked)."""
+
+    value: float
+    kind: str
+    equilibrium: Equilibrium
+    check: float | None = None
+
+
+@dataclass
+class Family:
+    """A family of equilibria: its points in order along it (grid equilibria and events), the
+    located events (folds and the two ends) and the dense curve (value, P_c, L, theta_c, tau_c) of
+    the continuation, for plots."""
+
+    index: int
+    points: list = field(default_factory=list)
+    events: list = field(default_factory=list)
+    curve: list = field(default_factory=list)
+    seed: str = ""
+
+
+@dataclass
+class FamilyMap:
+    """The families of ``scene`` over ``bounds`` of ``parameter`` (``method`` "cmc" or "fe")."""
+
+    scene: Scene
+    parameter: Parameter
+    bounds: tuple
+    method: str
+    families: list
+    grid: list
+    searched: str = ""
+
+    def to_dict(self) -> dict:
+        """``{"parameter", "unit", "bounds", "method", "searched", "families": [{"points", "events"}]}``;
+        each point has ``value``, ``kind``, ``check`` and the solution keys of the JSON contract."""
+        return {
+            "parameter": self.parameter.key, "unit": self.parameter.unit, "bounds": list(self.bounds),
+            "method": self.method, "searched": self.searched, "scene": self.scene.canonical(),
+            "families": [{"index": f.index, "seed": f.seed, "events": f.events,
+                          "points": [dict(value=p.value, kind=p.kind, check=p.check, **p.equilibrium.to_dict())
+                                     for p in f.points]} for f in self.families],
+        }
+
+    def rows(self) -> dict:
+        """The CSV table: one row per computed point (column name -> list)."""
+        value_column = f"{self.parameter.field}_{self.parameter.unit.replace('^', '').replace('/', '_per_')}"
+        rows = []
+        for fam in self.families:
+            for i, p in enumerate(fam.points):
+                d = p.equilibrium.to_dict()
+                d["warnings"] = "; ".join(d["warnings"])
+                rows.append({"family": fam.index, "index": i, value_column: p.value, "kind": p.kind,
+                             "check": p.check, **d})
+        columns = list(dict.fromkeys(k for r in rows for k in r))
+        return {c: [r.get(c) for r in rows] for c in columns}
+
+
+def event_record(kind: str, value: float, param: Parameter, note: str = "") -> dict:
+    """A located event of a family, with the sentence that says what it means."""
+    terminal = kind not in (families.FOLD, families.PRESSURE_ZERO, families.WALL_CROSSING)
+    meaning = families.MEANING.get(kind, kind.replace("_", " "))
+    text = f"{kind.replace('_', ' ')} at {param.show(value)}: {meaning}"
+    if kind == families.FOLD:
+        text += " (beyond it, on this side, the family has no equilibrium)"
+    if kind == "range_end":
+        text = f"the family leaves the range at {param.show(value)}"
+    return {"kind": kind, "value": float(value), "terminal": terminal, "message": text + (f" ({note})" if note else "")}
+
+
+def _on_family(eq: Equilibrium, fam: Family, value: float) -> bool:
+    for p in fam.points:
+        if p.kind == "grid" and p.value == value:
+            q = p.equilibrium
+            if (abs(q.internal_pressure_ratio - eq.internal_pressure_ratio) <= SAME_FAMILY * (1 + abs(q.internal_pressure_ratio))
+                    and abs(q.wall_exit - eq.wall_exit) <= SAME_FAMILY * eq.problem.area):
+                return True
+    return False
+
+
+# ---- following ----------------------------------------------------------------------------------
+def _follow_fluid(scene, param, seed, seed_value, bounds, grid, index) -> Family:
+    from . import fluid_paths
+    from .solve import solve
+
+    fam_path = fluid_paths.follow(scene_at(scene, param, seed_value), param, seed, bounds, targets=grid)
+    fam = Family(index)
+    fluid_scene = scene.replace(shear_modulus=0.0, solver={"method": "cmc", "variant": "full"})
+
+    def exact(value, x):
+        sols = solve(scene_at(fluid_scene, param, value), analyse=False).solutions
+        return min(sols, key=lambda e: abs(1.0 / e.internal_pressure_ratio - x[0]) + abs(e.info.extra["psi_rim"] - x[1]))
+
+    items = [(p.s, "grid", p) for p in fam_path.outputs]
+    items += [(e.point.s, e.kind, e.point) for e in fam_path.events]
+    items += [(e.point.s, e.kind, e.point) for e in fam_path.ends if e not in fam_path.events]
+    for _, kind, point in sorted(items, key=lambda t: t[0]):
+        try:
+            eq = exact(point.lam, point.x) if kind == "grid" or kind == families.FOLD else None
+        except (InfeasibleGeometry, SceneError):
+            eq = None
+        if kind != "grid":
+            fam.events.append(event_record(kind, point.lam, param))
+        if eq is not None:
+            fam.points.append(MapPoint(float(point.lam), kind, eq))
+    fam.curve = [(p.lam, *fam_path.path.quantities(p.x, p.lam)) for p in fam_path.points]
+    return fam
+
+
+def _follow_fe(scene, param, seed, seed_value, bounds, grid, index, progress=None) -> Family:
+    from .fe import paths
+
+    fam_path = paths.follow(scene_at(scene, param, seed_value), param, seed, bounds, targets=grid, progress=progress)
+    fam = Family(index)
+    items = [(p.s, "grid", p) for p in fam_path.outputs] + [(e.point.s, e.kind, e.point) for e in fam_path.events]
+    items += [(e.point.s, e.kind, e.point) for e in fam_path.ends if e not in fam_path.events]
+    for _, kind, point in sorted(items, key=lambda t: t[0]):
+        if kind in ("stalled", "max_steps"):
+            fam.events.append(event_record(kind, point.lam, param, "the continuation could not go on here"))
+            continue
+        if kind != "grid":
+            fam.events.append(event_record(kind, point.lam, param))
+        if kind in ("grid", families.FOLD):
+            try:
+                eq = paths.polish(fam_path.path, point)
+            except (InfeasibleGeometry, NotConverged):
+                eq = fam_path.path.equilibrium(point)
+            fam.points.append(MapPoint(float(point.lam), kind, eq))
+    fam.curve = []
+    for p in fam_path.points:
+        e = fam_path.path.equilibrium(p)
+        fam.curve.append((p.lam, e.internal_pressure_ratio, e.length, e.contact_angle, e.rim_tension))
+    return fam
+
+
+def compute(scene: Scene, key: str, start: float, stop: float, *, method: str | None = None, grid: int = GRID,
+            verify: bool = True, progress: bool = False) -> FamilyMap:
+    """The solution map of ``scene`` over ``key`` from ``start`` to ``stop`` (canonical units).
+
+    ``method``: "cmc" (fluid, exact) or "fe" (with shear); default by the shear modulus.
+    ``grid``: grid values of the parameter (seeds and reported equilibria, both ends included).
+    ``verify``: solve every FE grid equilibrium by shooting from it (the independent check).
+    Raises SceneError for a bad key or range.
+    """
+    from .solve import resolve
+
+    param = parameter(key)
+    lo, hi = sorted((float(start), float(stop)))
+    if not hi > lo:
+        raise SceneError(f"--vary {key}: the range {start:g}:{stop:g} is empty", "--vary")
+    scene_at(scene, param, lo), scene_at(scene, param, hi)        # SceneError outside the range
+    chosen = method or ("cmc" if scene.shear_modulus == 0 else "fe")
+    if chosen not in ("cmc", "fe"):
+        raise SceneError(f"map --method {chosen!r}: maps are computed by 'cmc' (fluid) or 'fe' (shear)", "--method")
+    if chosen == "cmc":
+        resolve(scene, "cmc")
+    values = [float(v) for v in np.linspace(lo, hi, grid)]
+    bar = _progress(len(values), progress)
+    found: list[Family] = []
+    for value in values:
+        for fluid in fluid_seeds(scene, param, value):
+            seed = fluid if chosen == "cmc" else shear_seed(scene, param, value, fluid)
+            if seed is None or any(_on_family(seed, f, value) for f in found):
+                continue
+            try:
+                follow = _follow_fluid if chosen == "cmc" else _follow_fe
+                fam = follow(scene, param, seed, value, (lo, hi), values, len(found))
+            except (FemcapsuleError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                fam = Family(len(found), events=[event_record("stalled", value, param, f"could not be followed: {exc}")])
+            fam.seed = f"fluid equilibrium at {param.show(value)}" + (" continued in the shear modulus"
+                                                                       if chosen == "fe" else "")
+            found.append(fam)
+        bar.update(1)
+    bar.close()
+    for fam in found:
+        for p in fam.points:
+            annotate(p.equilibrium)
+            if verify and chosen == "fe":
+                p.check = _shooting_check(p.equilibrium)
+    searched = (f"exact fluid equilibria at {grid} values of the {param.name} from {lo:g} to {hi:g} {param.unit}"
+                + (", each continued in the shear modulus to the scene's" if chosen == "fe" else "")
+                + ", each followed both ways through its folds to its ends")
+    return FamilyMap(scene, param, (lo, hi), chosen, found, values, searched)
+
+
+def _shooting_check(eq: Equilibrium):
+    """Largest relative difference of (P_c, L, theta_c, tau_c) between ``eq`` and the shooting
+    solve started from it (None when shooting does not converge there)."""
+    try:
+        from .shooting import verify
+    except ImportError:
+        return None
+    try:
+        other = verify(eq)
+    except (FemcapsuleError, ValueError, ArithmeticError):
+        return None
+    pairs = [(eq.internal_pressure_ratio, other.internal_pressure_ratio), (eq.length, other.length),
+             (eq.contact_angle, other.contact_angle), (eq.rim_tension, other.rim_tension)]
+    return max(abs(a - b) / max(abs(b), 1e-12) for a, b in pairs)
+
+
+def _progress(total: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="value", desc="map", disable=not enabled, leave=False, dynamic_ncols=True)
+
+
+# ---- the command line's view ---------------------------------------------------------------------
+def parse_vary(text: str) -> tuple:
+    """``"contact.diameter=4.5:1.0"`` (or ``...=4.5 um:1.0 um``, ``...=4.5:1.0:24`` with a grid
+    count) -> (key, start, stop, grid), values in the key's canonical unit (plain numbers are in it,
+    strings with units are converted as in scenes). SceneError naming --vary otherwise."""
+    from .scene import parse_quantity
+
+    key, sep, rest = (text or "").partition("=")
+    if not sep or not key.strip():
+        raise SceneError(f"--vary {text!r}: expected KEY=START:STOP[:COUNT], e.g. contact.diameter=4.5:1.0", "--vary")
+    param = parameter(key.strip())
+    parts = rest.split(":")
+    if len(parts) not in (2, 3):
+        raise SceneError(f"--vary {text!r}: the range is START:STOP or START:STOP:COUNT", "--vary")
+    start, stop = (parse_quantity(v.strip(), param.unit, f"--vary {param.key}") for v in parts[:2])
+    grid = GRID
+    if len(parts) == 3:
+        try:
+            grid = int(parts[2])
+        except ValueError:
+            grid = 0
+        if not 3 <= grid <= 1000:
+            raise SceneError(f"--vary {text!r}: COUNT must be an integer from 3 to 1000", "--vary")
+    return param.key, start, stop, grid
+
+
+def write(fmap: FamilyMap, directory) -> list:
+    """``map.csv``, ``map.json`` and ``map.png`` into ``directory`` (atomically); returns the paths."""
+    from pathlib import Path
+
+    from .map_figure import map_png
+    from .outputs import atomic_write_text, csv_text, ensure_output_dir, json_text
+
+    out = ensure_output_dir(directory)
+    return [atomic_write_text(Path(out) / "map.csv", csv_text(fmap.rows())),
+            atomic_write_text(Path(out) / "map.json", json_text(fmap.to_dict())),
+            map_png(fmap, Path(out) / "map.png")]
+
+
+def summary(fmap: FamilyMap) -> str:
+    """A readable account of the map: what was searched, each family's span, folds and ends."""
+    lines = [f"map of {fmap.parameter.name} from {fmap.bounds[0]:g} to {fmap.bounds[1]:g} {fmap.parameter.unit} "
+             f"({fmap.method}): {len(fmap.families)} famil{'y' if len(fmap.families) == 1 else 'ies'}",
+             f"searched: {fmap.searched}"]
+    for fam in fmap.families:
+        values = [c[0] for c in fam.curve] or [p.value for p in fam.points]
+        span = f"{min(values):.6g} to {max(values):.6g} {fmap.parameter.unit}" if values else "no points"
+        stable = sum(1 for p in fam.points if p.equilibrium.stability is not None and p.equilibrium.stability.stable)
+        checks = [p.check for p in fam.points if p.check is not None]
+        check = f"; shooting check max {max(checks):.1e}" if checks else ""
+        lines.append(f"family {fam.index}: {span}, {len(fam.points)} equilibria ({stable} stable){check}; "
+                     f"seed: {fam.seed}")
+        lines += [f"  {ev['message']}" for ev in fam.events]
+    return "\n".join(lines)

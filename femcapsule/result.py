@@ -545,7 +545,7 @@ def _html_table(rows: list, caption: str, extra: str = "") -> str:
 
 
 # diagnostics copied from Equilibrium.info into the JSON document
-INFO_KEYS = ("branch", "iterations", "residual", "elements", "order", "dofs", "cap_model", "error_estimate", "mesh",
+INFO_KEYS = ("branch", "path", "iterations", "residual", "elements", "order", "dofs", "cap_model", "error_estimate", "mesh",
              "assembly", "refinements")
 
 

@@ -17,7 +17,7 @@ from .export import PIPETTE_BEHIND_POLE, PIPETTE_WALL, rim_height, sphere_centre
 from .result import CAP, CONTACT, CYLINDER, FREE, REGION_NAMES, Equilibrium
 
 __all__ = ["REGION_COLORS", "UM", "new_figure", "plot_convergence", "plot_fit_fracture", "plot_fit_length",
-           "profile_figure", "profile_png", "save_figure"]
+           "profile_figure", "profile_png", "save_figure", "work_precision_front"]
 
 REGION_COLORS = {CAP: "tab:blue", CYLINDER: "tab:green", FREE: "tab:orange", CONTACT: "tab:red"}
 UM = "\u00b5m"  # micrometres in figure labels: the micro sign, not "um"
@@ -102,6 +102,15 @@ def plot_fit_fracture(fit, path) -> Path:
 
 
 # ---- convergence study (femcapsule.studies) -----------------------------------------------------
+def work_precision_front(cost, error) -> list[int]:
+    """Indices of the settings that no other setting beats in both cost and error (no other is
+    as cheap and more accurate), in order of increasing cost: along them the cost grows and the
+    error falls, so a line through them never doubles back."""
+    n = len(cost)
+    front = [i for i in range(n) if not any(cost[j] <= cost[i] and error[j] < error[i] for j in range(n))]
+    return sorted(front, key=lambda i: (cost[i], -error[i]))
+
+
 def plot_convergence(study, path_dofs, path_time) -> list[Path]:
     """Two log-log PNGs of a :class:`femcapsule.studies.ConvergenceStudy`: the largest relative
     error (Pc, L, theta_c, tau_c) against degrees of freedom and against run time (s), one line
@@ -134,8 +143,7 @@ def plot_convergence(study, path_dofs, path_time) -> list[Path]:
             # against time the line joins the settings no other is both as fast and more accurate
             # than (coarse meshes can cost more than finer ones: more Newton steps from a poor
             # start); the dominated settings are drawn open, off the line, so it never doubles back
-            front = [i for i in range(len(x)) if not any(x[j] <= x[i] and err[j] < err[i] for j in range(len(x)))]
-            front.sort(key=lambda i: x[i])
+            front = work_precision_front(x, err)
             ax.loglog([x[i] for i in front], [err[i] for i in front], "o-", color=color, label=label)
             rest = [i for i in range(len(x)) if i not in front]
             if rest:
@@ -149,7 +157,8 @@ def plot_convergence(study, path_dofs, path_time) -> list[Path]:
             title += "\n" + ", ".join(f"{k}: order {v:.2f}" for k, v in study.orders.items())
         ax.set_title(title, fontsize=8)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(loc="lower left", fontsize=8)
+        # upper right: the error falls with the cost, so that corner stays clear of the data
+        ax.legend(loc="upper right", fontsize=8)
         fig.tight_layout()
         written.append(save_figure(fig, path))
     return written

@@ -135,7 +135,12 @@ class SolverInfo:
         return [f for f in self.__dataclass_fields__ if f != "extra"]
 
     def __repr__(self) -> str:
-        shown = [f"{k}={v!r}" for k, v in self.items() if k in self.__dataclass_fields__
+        def short(v):
+            if isinstance(v, (float, np.floating)):
+                return f"{float(v):.3g}"
+            return str(int(v)) if isinstance(v, np.integer) else repr(v)
+
+        shown = [f"{k}={short(v)}" for k, v in self.items() if k in self.__dataclass_fields__
                  and k not in ("history", "extra") and not (isinstance(v, list) and not v)]
         if self.history:
             shown.append(f"history=<{len(self.history)} entries>")

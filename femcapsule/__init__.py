@@ -9,7 +9,8 @@ solution, finite elements (scikit-fem) and independent shooting/BVP solvers.
     >>> result.primary.contact_angle  # radians
 """
 
-from .errors import FemcapsuleError, InfeasibleGeometry, NotConverged, SceneError
+from .errors import (FemcapsuleError, InfeasibleGeometry, MeshRefinementWarning, MissingDependency, NotConverged,
+                     SceneError)
 from .geometry import Problem
 from .result import Equilibrium, Result
 from .scene import Scene
@@ -18,5 +19,6 @@ from .solve import solve
 __version__ = "0.1.0"
 __all__ = [
     "Scene", "Problem", "solve", "Result", "Equilibrium",
-    "FemcapsuleError", "SceneError", "InfeasibleGeometry", "NotConverged",
+    "FemcapsuleError", "SceneError", "InfeasibleGeometry", "NotConverged", "MissingDependency",
+    "MeshRefinementWarning",
 ]

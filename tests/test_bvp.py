@@ -120,8 +120,8 @@ def test_a_family_out_of_time_keeps_the_others():
     eqs = bvp.solve(two_families(), time_limit=4.0)
     assert [e.info["branch"] for e in eqs] == [1]
     assert eqs[0].internal_pressure_ratio == pytest.approx(FE_PRESSURE, rel=1e-6)
-    assert eqs[0].warnings() and all(w.startswith("the family from fluid start 0 was not finished within the time "
-                                                  "limit of 4 s (") for w in eqs[0].warnings())
+    assert eqs[0].warnings and all(w.startswith("the family from fluid start 0 was not finished within the time "
+                                                  "limit of 4 s (") for w in eqs[0].warnings)
 
 
 def test_every_family_out_of_time_is_not_converged(monkeypatch):

@@ -155,7 +155,7 @@ def check_equilibrium(e, order, tol=1e-10):
 def test_red_cell_satisfies_equilibrium_checks(order):
     e = fe.solve(RED_CELL, order=order, elements=32, accuracy=None)[0]
     check_equilibrium(e, order)
-    assert e.method == "fe" and e.warnings() == []
+    assert e.method == "fe" and e.warnings == []
     info = e.info
     assert info["order"] == order and info["elements"] == 32 and info["cap_model"] == "free"
     assert info["dofs"] == 2 * 3 * (order * 32 + 1) + 3

@@ -115,7 +115,7 @@ def test_red_cell_self_convergence(red_cell):
     tight = shooting.solve(problem, tol=1e-12)[0]
     np.testing.assert_allclose(scalars(eqs[0]), scalars(tight), rtol=1e-9)
     assert eqs[0].info["cap_model"] == "free" and eqs[0].info["tolerance"] == 1e-10
-    assert eqs[0].warnings() == []
+    assert eqs[0].warnings == []
 
 
 def test_red_cell_shear_moves_away_from_fluid(red_cell):
@@ -246,7 +246,7 @@ def test_a_family_out_of_time_keeps_the_others(monkeypatch):
     eqs = shooting.solve(problem)
     assert len(eqs) == 1 and eqs[0].internal_pressure_ratio == pytest.approx(FE_PRESSURE, rel=1e-6)
     assert eqs[0].info["branch"] == 1
-    assert eqs[0].warnings() == ["the family from fluid start 0 was not finished within the time limit of 15 s "
+    assert eqs[0].warnings == ["the family from fluid start 0 was not finished within the time limit of 15 s "
                                  "(followed to mu = 0.1)"]
 
     def all_out_of_time(problem, shooter, eq, branch, *args):
@@ -264,7 +264,7 @@ def test_time_limit_shared_by_the_families():
     eqs = shooting.solve(two_families(), time_limit=6.0)
     assert [e.info["branch"] for e in eqs] == [1]
     assert eqs[0].internal_pressure_ratio == pytest.approx(FE_PRESSURE, rel=1e-6)
-    assert all("fluid start 0 was not finished within the time limit of 6 s" in w for w in eqs[0].warnings())
+    assert all("fluid start 0 was not finished within the time limit of 6 s" in w for w in eqs[0].warnings)
 
 
 def test_iterations_running_out_after_a_fold_is_the_fold(monkeypatch):

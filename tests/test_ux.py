@@ -667,3 +667,31 @@ def test_accuracy_report_quotes_the_summary_of_the_generated_stability_table():
         rows.append(row)
     text = " ".join((ROOT / "docs" / "accuracy.md").read_text(encoding="utf-8").split())
     assert f'summary: "{stability_summary(rows)}"' in text
+
+
+def test_fe_newton_failure_gives_the_shear_modulus_in_mN_per_m():
+    from femcapsule import cmc
+    from femcapsule.fe import System, discretization, newton, state_from_equilibrium
+
+    scene = Scene.default()
+    problem = scene.problem()
+    fluid = cmc.solve(scene.replace(shear_modulus=0.0).problem())[0]
+    disc = discretization(2, 16)
+    system = System(problem, disc, "free", 0.0)
+    start = state_from_equilibrium(fluid, disc, problem)
+    system.mu = 3.0  # one Newton step from the fluid shape cannot reach mu = 3
+    with pytest.raises(femcapsule.NotConverged) as err:
+        newton(system, start, tol=1e-11, max_iterations=1, history=[], stage="mu=3")
+    # Pp Rp / 2 = 0.0125 mN/m: mu = 3 is 0.0375 mN/m
+    assert str(err.value).startswith("FE Newton did not converge at shear modulus 0.0375 mN/m (mu=3): residual")
+
+
+def test_sweep_scheduler_without_dask_names_the_pip_command(monkeypatch):
+    from femcapsule.sweep import executors
+
+    monkeypatch.setitem(sys.modules, "dask", None)
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)
+    with pytest.raises(SceneError, match=r'dask\[distributed\], which is not installed: pip install '
+                                         r'"femcapsule\[parallel\]"') as err:
+        executors.connect("tcp://127.0.0.1:1")
+    assert err.value.key == "scheduler"

@@ -87,8 +87,10 @@ def newton(system: System, state: State, *, tol: float, max_iterations: int, his
         if step <= 1e-14 * scale and res <= 1e3 * tol:
             history.append(dict(stage=stage, iteration=it + 1, residual=res, step=0.0, damping=0.0))
             return state, ev, res
+    shear = system.mu * system.problem.tension_scale_mN_per_m  # physical first, the stage in brackets
     raise NotConverged(
-        f"FE Newton did not converge ({stage}): residual {res:.3g} > tol {tol:.3g} after "
+        f"FE Newton did not converge at shear modulus {shear:.4g} mN/m ({stage}): residual {res:.3g} > tol "
+        f"{tol:.3g} after "
         f"{sum(1 for h in history if h['stage'] == stage)} iterations",
         history=[h["residual"] for h in history],
     )

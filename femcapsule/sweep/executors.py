@@ -21,7 +21,7 @@ import contextlib
 import math
 import os
 
-from ..errors import SceneError
+from ..errors import SceneError, install_hint
 
 __all__ = ["AUTO_SERIAL_FLUID_POINTS", "MAX_CHUNK", "WORKER_THREAD_VARIABLES", "auto_workers", "chunk_size",
            "chunks", "connect", "dask_workers", "run_dask", "run_processes", "run_serial"]
@@ -125,8 +125,8 @@ def connect(scheduler):
     try:
         from dask.distributed import Client
     except ImportError:
-        raise SceneError("--scheduler needs dask.distributed: pip install 'femcapsule[parallel]'",
-                         "scheduler") from None
+        raise SceneError(f"--scheduler needs the optional package dask[distributed], which is not installed: "
+                         f"{install_hint('parallel')}", "scheduler") from None
     try:
         return Client(scheduler, timeout="20s"), True
     except (OSError, TimeoutError) as exc:

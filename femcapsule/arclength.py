@@ -44,7 +44,7 @@ class Stalled(Exception):
     """The continuation cannot take a step (the step fell below its minimum)."""
 
 
-@dataclass
+@dataclass(eq=False)
 class Point:
     """A point of the family: state ``x``, parameter ``lam``, unit tangent (``tx``, ``tlam``) in the
     observed metric, arc length ``s`` from the start, and the adapter's ``data`` (e.g. its
@@ -58,7 +58,7 @@ class Point:
     data: object = None
 
 
-@dataclass
+@dataclass(eq=False)
 class Event:
     """A located event: ``kind`` (the adapter's event name, "fold", "range_end" or "stalled"),
     the point where it happens, whether it ends the family, and a note."""

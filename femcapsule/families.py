@@ -53,8 +53,10 @@ KINDS = (CANNOT_SEAL, TENSION_VANISHES, FOLD, SOLVER_FAILED, NECK_CLOSING, TENSI
 # events a family passes through without ending (docs/model.md: validity, not existence)
 PRESSURE_ZERO = "pressure_zero"          # Pc = 0: below, the membrane would buckle (flagged unphysical)
 WALL_CROSSING = "wall_crossing"          # the free membrane starts to cross the pipette wall
-# P_c beyond this on a family: the tension has diverged for all practical purposes
-TENSION_CEILING = 1e6
+# P_c beyond this on a family: the tension has diverged for all practical purposes (the free region
+# is then a sphere of radius Rp to ~1e-3, and the tension Pp Rp (P_c + 1) / 2 is beyond the lysis
+# tension of a red cell, ~10 mN/m, at any experimental suction)
+TENSION_CEILING = 1e3
 # what each kind means, in the words every message uses
 MEANING = {
     CANNOT_SEAL: "the capsule cannot seal in the pipette (the cylinder on the wall shrinks to zero length)",

@@ -16,7 +16,7 @@ suction or the shear modulus). The 2 x 2 Jacobian is a central difference of the
 (1e-13) and folds are located to rounding. Events (all terminal): ``cannot_seal`` (Lcyl = 0),
 ``neck_closing`` (P_c -> infinity with the rim past a neck: the neck radius q -> 0) and
 ``tension_diverges`` (P_c -> infinity before the first neck: the free region tends to a sphere of
-radius Rp), both where P_c passes families.TENSION_CEILING.
+radius Rp), both where P_c passes families.TENSION_CEILING (1000).
 """
 
 from __future__ import annotations
@@ -110,7 +110,7 @@ class FluidPath(arclength.Problem):
         return 1.0 / q, 1.0 + lcyl + float(und["z"]), theta_c, 1.0 / q + 1.0
 
     def stall_kind(self, point) -> str | None:
-        """Closed forms lose precision as q -> 0: a stall at P_c > 1e6 / 10 is that end."""
+        """A stall at P_c > TENSION_CEILING / 10 is that end (steps shrink as the family runs off)."""
         if float(point.x[0]) < 10.0 / families.TENSION_CEILING:
             return families.NECK_CLOSING if float(point.x[1]) > 0.5 * math.pi else families.TENSION_DIVERGES
         return None

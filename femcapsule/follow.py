@@ -74,6 +74,7 @@ class Step:
     status: str
     equilibrium: Equilibrium | None = None
     family: int | None = None
+    search: str | None = None      # what solve's search said at a step without an equilibrium
 
     @property
     def ok(self) -> bool:
@@ -94,6 +95,8 @@ class Step:
             "reason": self.reason,
             "family": self.family,
         }
+        if self.search is not None:
+            d["search"] = self.search
         if self.equilibrium is not None:
             d.update(self.equilibrium.to_dict())
         return d

@@ -143,7 +143,8 @@ def _follow_fluid(scene, param, seed, seed_value, bounds, grid, index) -> Family
 
     items = [(p.s, "grid", p) for p in fam_path.outputs]
     items += [(e.point.s, e.kind, e.point) for e in fam_path.events]
-    items += [(e.point.s, e.kind, e.point) for e in fam_path.ends if e not in fam_path.events]
+    items += [(e.point.s, e.kind, e.point) for e in fam_path.ends
+              if not any(e is x for x in fam_path.events)]
     for _, kind, point in sorted(items, key=lambda t: t[0]):
         try:
             eq = exact(point.lam, point.x) if kind == "grid" or kind == families.FOLD else None
@@ -163,7 +164,8 @@ def _follow_fe(scene, param, seed, seed_value, bounds, grid, index, progress=Non
     fam_path = paths.follow(scene_at(scene, param, seed_value), param, seed, bounds, targets=grid, progress=progress)
     fam = Family(index)
     items = [(p.s, "grid", p) for p in fam_path.outputs] + [(e.point.s, e.kind, e.point) for e in fam_path.events]
-    items += [(e.point.s, e.kind, e.point) for e in fam_path.ends if e not in fam_path.events]
+    items += [(e.point.s, e.kind, e.point) for e in fam_path.ends
+              if not any(e is x for x in fam_path.events)]
     for _, kind, point in sorted(items, key=lambda t: t[0]):
         if kind in ("stalled", "max_steps"):
             fam.events.append(event_record(kind, point.lam, param, "the continuation could not go on here"))

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import INVALID, OK, SceneError
+from .detachment import follow_sequence, monotone
 from .follow import Follower, ScenePath, Step, annotate_steps
 from .scene import Scene
 from .solve import method as method_entry
@@ -139,7 +140,7 @@ def _check_contacts(scene: Scene, diameters, key: str):
 
 
 def sequence(scene: Scene, contact_diameters, method: str | None = None, *, suctions=None,
-             after_end: str = "stop", max_jump: float = 0.05, resolution: float = 1e-3,
+             after_end: str = "stop", max_jump: float = 0.05, resolution: float = 1e-3, progress=None,
              **options) -> SequenceResult:
     """Follow one equilibrium family as the contact diameter changes (Berk & Evans Fig. 4).
 
@@ -183,6 +184,11 @@ def sequence(scene: Scene, contact_diameters, method: str | None = None, *, suct
     if len(suctions) != len(diameters) or any(not (math.isfinite(v) and v > 0) for v in suctions):
         raise SceneError("suctions: one positive, finite suction (Pa) per contact diameter is needed", "suctions")
     chosen = resolve(scene, method)
+    if (chosen == "fe" and len(diameters) >= 2 and monotone(diameters) and all(v == scene.suction for v in suctions)
+            and after_end in ("stop", "restart")):
+        # with shear: the family followed by pseudo-arclength, its folds and ends located (femcapsule.detachment)
+        steps, events = follow_sequence(scene, diameters, after_end=after_end, options=options, progress=progress)
+        return SequenceResult(scene=scene, method=chosen, steps=annotate_steps(steps), events=events)
     follower = Follower(ScenePath(scene, diameters, suctions), chosen, options, max_jump=max_jump,
                          resolution=resolution, after_end=after_end)
     steps = annotate_steps(follower.run())

@@ -115,12 +115,58 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
         # Lcyl >= 0: following it through unsealed shapes costs most of an infeasible solve and
         # reports nothing physical) or where P_c reaches -1
         last = points[-1]
+        if last.cylinder_length < 0.0 <= points[-2].cylinder_length:
+            mu_end = _locate_seal_loss(system, set_parameter, prev, state, points[-2], last, tol=tol,
+                                       max_iterations=max_iterations, history=history)
+            raise families.cannot_seal(mu_end, parameter, target).error()
         end = families.classify_end(points[-2:], target, parameter, rp_um=rp) \
-            if last.cylinder_length < 0.0 or (last.pc is not None and last.pc <= -1.0) else None
+            if last.pc is not None and last.pc <= -1.0 else None
         if end is not None:
             raise end.error()
         dt = min(2.0 * dt, max_step)
     return state, ev
+
+
+SEAL_LOSS_TOL = 1e-10     # mu of a located seal loss, relative
+
+
+def _locate_seal_loss(system: System, set_parameter, prev, state1: State, p0: PathPoint, p1: PathPoint, *, tol,
+                      max_iterations, history) -> float:
+    """mu where the cylinder length crosses zero between two converged path points (p0 sealed,
+    p1 not): the Illinois method on Lcyl(mu), each evaluation a Newton solve at fixed mu from the
+    state interpolated between the two (the crossing is transversal: Lcyl varies linearly there).
+    Returns the located mu (to SEAL_LOSS_TOL relative, or the best bracket after 40 solves)."""
+    t0, u0, s0 = prev
+    u1, s1 = system.pack(state1)
+    mu0, mu1 = p0.mu, p1.mu
+    f0, f1 = p0.cylinder_length, p1.cylinder_length
+    a, fa, b, fb, side = 0.0, f0, 1.0, f1, 0
+    x = 0.0
+    for _ in range(40):
+        x = b - fb * (b - a) / (fb - fa) if fb != fa else 0.5 * (a + b)
+        if not 0.0 < x < 1.0:
+            x = 0.5 * (a + b)
+        mu = mu0 + x * (mu1 - mu0)
+        system.mu = mu
+        guess = system.unpack(u0 + x * (u1 - u0), s0 + x * (s1 - s0), state1)
+        try:
+            found, _, _ = newton(system, guess, tol=tol, max_iterations=max_iterations, history=history,
+                                 stage=f"locating the seal loss, mu={mu:.10g}")
+        except NotConverged:
+            break
+        f = found.cylinder_length
+        if abs(b - a) * abs(mu1 - mu0) <= SEAL_LOSS_TOL * max(abs(mu), 1e-12) or f == 0.0:
+            break
+        if (f > 0) == (fb > 0):
+            b, fb = x, f
+            if side == -1:
+                fa *= 0.5
+            side = -1
+        else:
+            a, fa = b, fb
+            b, fb = x, f
+            side = 1
+    return mu0 + x * (mu1 - mu0)
 
 
 def path_point(system: System, state: State) -> PathPoint:
@@ -164,7 +210,10 @@ def reach_mu(system: System, start: State, start_mu: float, target_mu: float, *,
             try:
                 state, ev, _ = newton(system, guess, tol=tol, max_iterations=max_iterations, history=history,
                                       stage=f"mu={target_mu:.6g}")
-                if same_family(state, coarse_state, system.problem):
+                if state.cylinder_length < 0.0 <= start.cylinder_length:
+                    # the family loses its seal on the way: follow it on this mesh to locate where
+                    history[-1]["note"] = "the seal is lost before the target: locating where on this mesh"
+                elif same_family(state, coarse_state, system.problem):
                     half = coarse if (coarse_system.disc.order == system.disc.order
                                       and 2 * coarse_system.disc.elements == system.disc.elements) else None
                     return state, ev, half

@@ -47,7 +47,7 @@ from .system import State, System
 
 NECK_FLOOR = 1e-3            # the free region's smallest radius (/ Rp) below which the neck has closed
 # a continuation that stalls beyond these has met the end they name (the mesh resolves no closer)
-STALL_TENSION = 1e3          # P_c: the tension diverging
+STALL_TENSION = 1e2          # P_c: the tension diverging
 STALL_NECK = 1e-2            # the free region's smallest radius / Rp: the neck closing
 TOLERANCE = 1e-10            # corrector tolerance on the max-norm of the (1/h-scaled) residual
 DIFFERENCE_STEP = 1e-6       # relative step of the central difference dF/dlam

@@ -166,11 +166,17 @@ def _follow_fe(scene, param, seed, seed_value, bounds, grid, index, progress=Non
     items = [(p.s, "grid", p) for p in fam_path.outputs] + [(e.point.s, e.kind, e.point) for e in fam_path.events]
     items += [(e.point.s, e.kind, e.point) for e in fam_path.ends
               if not any(e is x for x in fam_path.events)]
+    folds = {id(e.point): e for e in fam_path.events if e.kind == families.FOLD}
     for _, kind, point in sorted(items, key=lambda t: t[0]):
         if kind in ("stalled", "max_steps"):
             fam.events.append(event_record(kind, point.lam, param, "the continuation could not go on here"))
             continue
-        if kind != "grid":
+        if kind == families.FOLD:
+            value, error = paths.refine_fold(fam_path, folds[id(point)])
+            note = f"located on P2/128, estimated error {error:.1e} {param.unit}" if error is not None else ""
+            fam.events.append(event_record(kind, value, param, note))
+            fam.events[-1]["coarse_value"] = float(point.lam)
+        elif kind != "grid":
             fam.events.append(event_record(kind, point.lam, param))
         if kind in ("grid", families.FOLD):
             try:
@@ -207,10 +213,12 @@ def compute(scene: Scene, key: str, start: float, stop: float, *, method: str | 
     if chosen == "cmc":
         resolve(scene, "cmc")
     values = [float(v) for v in np.linspace(lo, hi, grid)]
-    bar = _progress(len(values), progress)
+    bar = _progress(len(values) * (2 if chosen == "fe" else 1), progress)
     found: list[Family] = []
+    fluid_at = {}
     for value in values:
-        for fluid in fluid_seeds(scene, param, value):
+        fluid_at[value] = fluid_seeds(scene, param, value)
+        for fluid in fluid_at[value]:
             seed = fluid if chosen == "cmc" else shear_seed(scene, param, value, fluid)
             if seed is None or any(_on_family(seed, f, value) for f in found):
                 continue
@@ -223,6 +231,8 @@ def compute(scene: Scene, key: str, start: float, stop: float, *, method: str | 
                                                                        if chosen == "fe" else "")
             found.append(fam)
         bar.update(1)
+    if chosen == "fe":
+        _deflation_pass(scene, param, values, fluid_at, found, (lo, hi), bar)
     bar.close()
     for fam in found:
         for p in fam.points:
@@ -231,8 +241,57 @@ def compute(scene: Scene, key: str, start: float, stop: float, *, method: str | 
                 p.check = _shooting_check(p.equilibrium)
     searched = (f"exact fluid equilibria at {grid} values of the {param.name} from {lo:g} to {hi:g} {param.unit}"
                 + (", each continued in the shear modulus to the scene's" if chosen == "fe" else "")
-                + ", each followed both ways through its folds to its ends")
+                + ", each followed both ways through its folds to its ends"
+                + (f"; at every value, deflated Newton from the fluid equilibria of the {DEFLATION_NEIGHBOURS} nearest "
+                   f"other values" if chosen == "fe" else ""))
     return FamilyMap(scene, param, (lo, hi), chosen, found, values, searched)
+
+
+DEFLATION_NEIGHBOURS = 2     # grid values whose fluid equilibria start the deflated search at a value
+
+
+def _confirmed(candidate: Equilibrium):
+    """A deflation candidate re-solved by the FE solver from it (refinement, error estimate, the
+    feasibility checks); None when that does not confirm it as a sealed equilibrium."""
+    from .fe import solve as fe_solve
+
+    try:
+        found = fe_solve(candidate.problem, initial=candidate)
+    except (FemcapsuleError, ValueError, ArithmeticError):
+        return None
+    best = min(found, key=lambda e: abs(e.internal_pressure_ratio - candidate.internal_pressure_ratio))
+    close = abs(best.internal_pressure_ratio - candidate.internal_pressure_ratio) <= 1e-3 * (
+        1 + abs(candidate.internal_pressure_ratio))
+    return best if close else None
+
+
+def _deflation_pass(scene, param, values, fluid_at, found, bounds, bar):
+    """At every grid value, deflated Newton (femcapsule.fe.deflation) from the fluid equilibria of
+    the nearest other grid values, away from the families' equilibria there: each equilibrium it
+    finds on no family seeds a new family (followed like the others)."""
+    from .fe import deflation
+
+    for value in values:
+        neighbours = sorted((v for v in values if v != value and fluid_at[v]), key=lambda v: abs(v - value))
+        guesses = [e for v in neighbours[:DEFLATION_NEIGHBOURS] for e in fluid_at[v]]
+        if guesses:
+            known = [p.equilibrium for f in found for p in f.points if p.kind == "grid" and p.value == value]
+            try:
+                new = deflation.search(problem_at(scene, param, value), known, guesses)
+            except (FemcapsuleError, ValueError):
+                new = []
+            for candidate in new:
+                seed = _confirmed(candidate)
+                if seed is None or any(_on_family(seed, f, value) for f in found):
+                    continue
+                try:
+                    fam = _follow_fe(scene, param, seed, value, bounds, values, len(found))
+                except (FemcapsuleError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                    fam = Family(len(found), events=[event_record("stalled", value, param,
+                                                                  f"could not be followed: {exc}")])
+                fam.seed = f"deflated Newton at {param.show(value)}"
+                found.append(fam)
+        bar.update(1)
 
 
 def _shooting_check(eq: Equilibrium):

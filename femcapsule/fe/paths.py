@@ -276,3 +276,42 @@ def polish(path: ParameterPath, point: arclength.Point, accuracy: float = 1e-6) 
     problem = start.problem
     found = solve(problem, initial=start, accuracy=accuracy)
     return min(found, key=lambda e: abs(e.internal_pressure_ratio - start.internal_pressure_ratio))
+
+
+def refine_fold(fam: FamilyPath, fold: arclength.Event, elements=(64, 128)) -> tuple:
+    """The fold ``fold`` of ``fam`` located again on finer P2 meshes (``elements`` per region, the
+    free region graded for the fold's own shape): (value on the finest mesh, |difference to the
+    one before|, the estimate of its discretisation error -- the fold location converges like the
+    scalars, O(h^4)). Each refinement starts from the family's point before the fold (where the
+    Jacobian is regular), solved on the finer mesh, and continues to the fold from there."""
+    path = fam.path
+    before = [p for p in fam.points if (p.s - fold.point.s) * (fam.points[0].s - fold.point.s) > 0]
+    if not before:
+        return fold.point.lam, None
+    start_point = min(before, key=lambda p: abs(p.s - fold.point.s) if abs(p.s - fold.point.s) > 1e-9 else math.inf)
+    toward = 1.0 if fold.point.lam > start_point.lam else -1.0
+    start = path.equilibrium(start_point)
+    scene = path.scene
+    lam_start = float(start_point.lam)
+    from ..parameters import scene_at
+
+    at = scene_at(scene, path.param, lam_start)
+    span = abs(fold.point.lam - lam_start)
+    bounds = (lam_start - 4 * span - path.lam_scale, lam_start + 4 * span + path.lam_scale)
+    located = []
+    for n in elements:
+        try:
+            fine, x0 = path_for(at, path.param, start, bounds, elements=n)
+            branch = arclength.continue_family(fine, x0, lam_start, direction=toward, bounds=bounds,
+                                               first_step=0.01, max_step=0.05, min_step=1e-8, max_steps=200)
+        except (InfeasibleGeometry, NotConverged, ValueError, ArithmeticError, np.linalg.LinAlgError):
+            break
+        folds = [e for e in branch.events if e.kind == families.FOLD]
+        if not folds:
+            break
+        located.append(float(folds[0].point.lam))
+    if not located:
+        return fold.point.lam, None
+    if len(located) == 1:
+        return located[0], abs(located[0] - fold.point.lam)
+    return located[-1], abs(located[-1] - located[-2]) / 15.0        # Richardson: (2^4 - 1)

@@ -81,6 +81,18 @@ class Branch:
     end: Event | None = None
 
 
+def negate_arclength(branch: Branch) -> None:
+    """Negate the arc length of a branch followed backward from a family's start (points, events,
+    outputs, end), so that one ordering by s puts both branches of the family in order."""
+    seen = set()
+    items = list(branch.points) + [e.point for e in branch.events] + [p for _, p in branch.outputs]
+    items += [branch.end.point] if branch.end is not None else []
+    for point in items:
+        if id(point) not in seen:
+            seen.add(id(point))
+            point.s = -point.s
+
+
 class Problem:
     """What an adapter provides (override every method).
 

@@ -155,9 +155,7 @@ def follow(scene, param: Parameter, start, bounds, *, direction: float = 0.0, ta
                 for w in ways}
     if len(branches) == 2:
         back, fwd = branches[-1.0], branches[1.0]
-        from .fe.paths import _flip
-
-        _flip(back)                   # the arc length signed: negative backward
+        arclength.negate_arclength(back)     # the arc length signed: negative backward
         points = list(reversed(back.points[1:])) + fwd.points
         events = list(reversed(back.events)) + fwd.events
         outputs = [p for _, p in list(reversed(back.outputs)) + fwd.outputs]

@@ -296,8 +296,8 @@ def test_readme_is_a_users_page():
 
 
 def readme_layers() -> dict:
-    """module -> (layer, position in the layer), from the README's Design section."""
-    body = section(TEXT, "Design")
+    """module -> (layer, position in the layer), from the Layers of docs/design.md."""
+    body = section((DOCS / "design.md").read_text(encoding="utf-8"), "Layers")
     items, current = [], None
     for line in body.splitlines():
         start = re.match(r"^(\d+)\. (.*)", line)
@@ -352,6 +352,9 @@ def test_design_layers_match_the_imports():
                 checked += 1
                 assert layers[dep] < layers[module], f"{'/'.join(parts)} imports {dep}, listed above it"
     assert checked > 30
+    modules = {p.relative_to(package).parts[0].removesuffix(".py") for p in package.glob("*") if
+               (p.suffix == ".py" or (p.is_dir() and (p / "__init__.py").exists()))}
+    assert modules - {"__init__", "__main__"} <= set(layers), modules - set(layers) - {"__init__", "__main__"}
 
 
 # ---- reports ------------------------------------------------------------------------------------

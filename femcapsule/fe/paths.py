@@ -240,7 +240,7 @@ def follow(scene, param: Parameter, start: Equilibrium, bounds, *, direction: fl
     if len(branches) == 2:
         # the backward branch reversed, then the forward one: one family in one order, its arc
         # length signed (negative backward)
-        _flip(back)
+        arclength.negate_arclength(back)
         result.points = list(reversed(back.points[1:])) + fwd.points
         result.events = list(reversed(back.events)) + fwd.events
         outputs = list(reversed(back.outputs)) + fwd.outputs
@@ -255,17 +255,6 @@ def follow(scene, param: Parameter, start: Equilibrium, bounds, *, direction: fl
             seen.add(key)
             result.outputs.append(point)
     return result
-
-
-def _flip(branch: arclength.Branch) -> None:
-    """Negate the arc length of a branch followed backward (points, events, outputs, end)."""
-    seen = set()
-    items = list(branch.points) + [e.point for e in branch.events] + [p for _, p in branch.outputs]
-    items += [branch.end.point] if branch.end is not None else []
-    for point in items:
-        if id(point) not in seen:
-            seen.add(id(point))
-            point.s = -point.s
 
 
 def polish(path: ParameterPath, point: arclength.Point, accuracy: float = 1e-6) -> Equilibrium:

@@ -44,7 +44,7 @@ class Stalled(Exception):
     """The continuation cannot take a step (the step fell below its minimum)."""
 
 
-@dataclass
+@dataclass(eq=False)
 class Point:
     """A point of the family: state ``x``, parameter ``lam``, unit tangent (``tx``, ``tlam``) in the
     observed metric, arc length ``s`` from the start, and the adapter's ``data`` (e.g. its
@@ -58,7 +58,7 @@ class Point:
     data: object = None
 
 
-@dataclass
+@dataclass(eq=False)
 class Event:
     """A located event: ``kind`` (the adapter's event name, "fold", "range_end" or "stalled"),
     the point where it happens, whether it ends the family, and a note."""
@@ -79,6 +79,18 @@ class Branch:
     events: list = field(default_factory=list)
     outputs: list = field(default_factory=list)
     end: Event | None = None
+
+
+def negate_arclength(branch: Branch) -> None:
+    """Negate the arc length of a branch followed backward from a family's start (points, events,
+    outputs, end), so that one ordering by s puts both branches of the family in order."""
+    seen = set()
+    items = list(branch.points) + [e.point for e in branch.events] + [p for _, p in branch.outputs]
+    items += [branch.end.point] if branch.end is not None else []
+    for point in items:
+        if id(point) not in seen:
+            seen.add(id(point))
+            point.s = -point.s
 
 
 class Problem:

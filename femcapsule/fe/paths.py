@@ -47,7 +47,7 @@ from .system import State, System
 
 NECK_FLOOR = 1e-3            # the free region's smallest radius (/ Rp) below which the neck has closed
 # a continuation that stalls beyond these has met the end they name (the mesh resolves no closer)
-STALL_TENSION = 1e3          # P_c: the tension diverging
+STALL_TENSION = 1e2          # P_c: the tension diverging
 STALL_NECK = 1e-2            # the free region's smallest radius / Rp: the neck closing
 TOLERANCE = 1e-10            # corrector tolerance on the max-norm of the (1/h-scaled) residual
 DIFFERENCE_STEP = 1e-6       # relative step of the central difference dF/dlam
@@ -240,7 +240,7 @@ def follow(scene, param: Parameter, start: Equilibrium, bounds, *, direction: fl
     if len(branches) == 2:
         # the backward branch reversed, then the forward one: one family in one order, its arc
         # length signed (negative backward)
-        _flip(back)
+        arclength.negate_arclength(back)
         result.points = list(reversed(back.points[1:])) + fwd.points
         result.events = list(reversed(back.events)) + fwd.events
         outputs = list(reversed(back.outputs)) + fwd.outputs
@@ -257,17 +257,6 @@ def follow(scene, param: Parameter, start: Equilibrium, bounds, *, direction: fl
     return result
 
 
-def _flip(branch: arclength.Branch) -> None:
-    """Negate the arc length of a branch followed backward (points, events, outputs, end)."""
-    seen = set()
-    items = list(branch.points) + [e.point for e in branch.events] + [p for _, p in branch.outputs]
-    items += [branch.end.point] if branch.end is not None else []
-    for point in items:
-        if id(point) not in seen:
-            seen.add(id(point))
-            point.s = -point.s
-
-
 def polish(path: ParameterPath, point: arclength.Point, accuracy: float = 1e-6) -> Equilibrium:
     """The FE equilibrium at a family point, refined to ``accuracy`` (fe.solve from the point)."""
     from . import solve
@@ -276,3 +265,42 @@ def polish(path: ParameterPath, point: arclength.Point, accuracy: float = 1e-6) 
     problem = start.problem
     found = solve(problem, initial=start, accuracy=accuracy)
     return min(found, key=lambda e: abs(e.internal_pressure_ratio - start.internal_pressure_ratio))
+
+
+def refine_fold(fam: FamilyPath, fold: arclength.Event, elements=(64, 128)) -> tuple:
+    """The fold ``fold`` of ``fam`` located again on finer P2 meshes (``elements`` per region, the
+    free region graded for the fold's own shape): (value on the finest mesh, |difference to the
+    one before|, the estimate of its discretisation error -- the fold location converges like the
+    scalars, O(h^4)). Each refinement starts from the family's point before the fold (where the
+    Jacobian is regular), solved on the finer mesh, and continues to the fold from there."""
+    path = fam.path
+    before = [p for p in fam.points if (p.s - fold.point.s) * (fam.points[0].s - fold.point.s) > 0]
+    if not before:
+        return fold.point.lam, None
+    start_point = min(before, key=lambda p: abs(p.s - fold.point.s) if abs(p.s - fold.point.s) > 1e-9 else math.inf)
+    toward = 1.0 if fold.point.lam > start_point.lam else -1.0
+    start = path.equilibrium(start_point)
+    scene = path.scene
+    lam_start = float(start_point.lam)
+    from ..parameters import scene_at
+
+    at = scene_at(scene, path.param, lam_start)
+    span = abs(fold.point.lam - lam_start)
+    bounds = (lam_start - 4 * span - path.lam_scale, lam_start + 4 * span + path.lam_scale)
+    located = []
+    for n in elements:
+        try:
+            fine, x0 = path_for(at, path.param, start, bounds, elements=n)
+            branch = arclength.continue_family(fine, x0, lam_start, direction=toward, bounds=bounds,
+                                               first_step=0.01, max_step=0.05, min_step=1e-8, max_steps=200)
+        except (InfeasibleGeometry, NotConverged, ValueError, ArithmeticError, np.linalg.LinAlgError):
+            break
+        folds = [e for e in branch.events if e.kind == families.FOLD]
+        if not folds:
+            break
+        located.append(float(folds[0].point.lam))
+    if not located:
+        return fold.point.lam, None
+    if len(located) == 1:
+        return located[0], abs(located[0] - fold.point.lam)
+    return located[-1], abs(located[-1] - located[-2]) / 15.0        # Richardson: (2^4 - 1)

@@ -34,7 +34,7 @@ from .result import FREE, Equilibrium
 # relative size of an eigenvalue of the reduced Hessian below which its sign is not established
 # (the Hessian is a central difference of the analytic gradient: ~1e-10 of the largest is noise)
 MARGINAL = 1e-7
-DEGREES = (24, 48, 96)         # Ritz polynomial degrees tried per region (more for thin necks)
+DEGREES = (24, 48)             # Ritz polynomial degrees tried per region (more for thin necks)
 CONTACT_STEP = 1e-6            # relative step in rc of the envelope derivative
 # a polished Ritz equilibrium with a larger KKT residual than this is no answer: its energy and
 # inertia are not reported (the equilibrium is, with a warning)
@@ -112,11 +112,16 @@ def _analyse(eq: Equilibrium) -> Analysis:
     best = None
     for degree in DEGREES:
         problem = _ritz(eq, degree)
-        u, lam, eigenvalues, residual = ritz.polish(problem, ritz.initial_state(eq, problem))
+        try:
+            u, lam, eigenvalues, residual = ritz.polish(problem, ritz.initial_state(eq, problem))
+        except (ValueError, np.linalg.LinAlgError):
+            continue          # not finite at this degree: a finer one may resolve the shape
         if best is None or residual < best[-1]:
             best = (problem, u, lam, eigenvalues, residual)
         if residual <= ritz.STATIONARITY_TOL:
             break
+    if best is None:
+        raise ValueError("the Ritz problem is not finite at this equilibrium at any degree tried")
     problem, u, lam, eigenvalues, residual = best
     if not (math.isfinite(residual) and np.all(np.isfinite(eigenvalues))):
         raise ValueError(f"the Ritz problem has no finite solution near this equilibrium (residual {residual:.3g})")

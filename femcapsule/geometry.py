@@ -218,6 +218,9 @@ class Problem:
         Berk & Evans (1991) Fig. 6 "pressure-less" variant: Pc = 0 and the volume is free.
     bending_tension : float
         8 B / rc^2 in units of the tension scale (the bending check's threshold).
+    kappa : float
+        Bending modulus kappa_bar = 2 kappa / (Pp Rp^3) (0: no bending stiffness, the model of
+        Berk & Evans; docs/model.md section 15).
     pipette_radius_um, suction_Pa : float
         The scales, to convert results back to physical units.
     """
@@ -230,6 +233,7 @@ class Problem:
     reference_kind: str = "sphere"
     pressureless: bool = False
     bending_tension: float = 0.0
+    kappa: float = 0.0
     pipette_radius_um: float = 1.0
     suction_Pa: float = 1.0
     reference: object = field(default=None, compare=False, repr=False)

@@ -207,7 +207,7 @@ def compute(scene: Scene, key: str, start: float, stop: float, *, method: str | 
     if not hi > lo:
         raise SceneError(f"--vary {key}: the range {start:g}:{stop:g} is empty", "--vary")
     scene_at(scene, param, lo), scene_at(scene, param, hi)        # SceneError outside the range
-    chosen = method or ("cmc" if scene.shear_modulus == 0 else "fe")
+    chosen = method or ("cmc" if scene.method == "cmc" else "fe")
     if chosen not in ("cmc", "fe"):
         raise SceneError(f"map --method {chosen!r}: maps are computed by 'cmc' (fluid) or 'fe' (shear)", "--method")
     if chosen == "cmc":

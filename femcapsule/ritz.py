@@ -337,6 +337,8 @@ def polish(problem: RitzProblem, u, iterations: int = 8):
         lam = np.linalg.solve(jac @ jac.T, -(jac @ g))    # least squares: J^T lam ~ -g
         stationarity = g + jac.T @ lam
         residual = float(max(np.abs(stationarity).max(), np.abs(cons).max()))
+        if not math.isfinite(residual):
+            break
         hess = problem.lagrangian_hessian(u, lam)
         if best is None or residual < best[-1]:
             best = (u, lam, jac, hess, residual)
@@ -348,6 +350,8 @@ def polish(problem: RitzProblem, u, iterations: int = 8):
         except np.linalg.LinAlgError:
             break
         u = u + step[:u.size]
+    if best is None:
+        raise ValueError("the Ritz problem is not finite at this equilibrium")
     u, lam, jac, hess, residual = best      # Newton can stall at the round-off floor: keep the best
     q, _ = np.linalg.qr(jac.T, mode="complete")
     null = q[:, k:]

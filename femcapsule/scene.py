@@ -39,14 +39,17 @@ QUANTITY_KEYS = {
     ("capsule", "area"): ("um^2", "membrane area A"),
     ("capsule", "volume"): ("um^3", "enclosed volume V"),
     ("capsule", "shear_modulus"): ("mN/m", "membrane shear modulus mu"),
-    ("capsule", "bending_modulus"): ("J", "bending modulus B (only for the bending check)"),
+    ("capsule", "bending_modulus"): ("J", "bending modulus kappa (0: no bending stiffness)"),
     ("pipette", "radius"): ("um", "pipette inner radius Rp"),
     ("pipette", "suction"): ("Pa", "suction pressure Pp"),
     ("sphere", "diameter"): ("um", "test sphere diameter Dp"),
     ("contact", "diameter"): ("um", "contact diameter Dc"),
 }
 REQUIRED = [k for k in QUANTITY_KEYS if k != ("capsule", "bending_modulus")] + [("capsule", "shear_modulus")]
-OPTIONAL_CAPSULE = {"reference": "sphere", "bending_modulus": 1e-19}
+OPTIONAL_CAPSULE = {"reference": "sphere", "bending_modulus": 0.0}
+# a scene without bending stiffness (bending_modulus 0) still has its validity checked against the
+# bending stiffness of a red cell: the "bending not negligible" warning uses this modulus
+CHECK_BENDING_MODULUS = 1e-19
 METHODS = ("auto", "cmc", "fe", "shooting", "bvp")
 SOLVER_KEYS = {
     "method": METHODS,
@@ -173,7 +176,7 @@ class Scene:
     sphere_diameter: float
     contact_diameter: float
     reference: str = "sphere"
-    bending_modulus: float = 1e-19
+    bending_modulus: float = 0.0
     solver: SolverSettings = field(default_factory=SolverSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
     source: str = ""
@@ -333,10 +336,11 @@ class Scene:
     # ---- derived -----------------------------------------------------------------------
     @property
     def method(self) -> str:
-        """The method "auto" resolves to: the fluid solver for mu = 0, FE otherwise."""
+        """The method "auto" resolves to: the exact fluid solver for a membrane with neither shear nor
+        bending stiffness, finite elements otherwise."""
         if self.solver.method != "auto":
             return self.solver.method
-        return "cmc" if self.shear_modulus == 0 else "fe"
+        return "cmc" if self.shear_modulus == 0 and self.bending_modulus == 0 else "fe"
 
     def problem(self) -> Problem:
         """The dimensionless Problem (lengths / Rp, pressures / Pp, tensions / (Pp Rp / 2))."""
@@ -344,7 +348,10 @@ class Scene:
         tension_scale = 0.5 * pp * rp * 1e-3  # mN/m
         rc = 0.5 * self.contact_diameter
         # B / rc^2 in mN/m: J / um^2 = 1e12 N/m = 1e15 mN/m
-        bending = 8.0 * self.bending_modulus / rc**2 * 1e15
+        # the validity check's threshold 8 B / rc^2 (B: the scene's modulus, or a red cell's when the
+        # scene has none); kappa in units of Pp Rp^3 / 2 (so that kappa_bar = 2 kappa / (Pp Rp^3))
+        check = self.bending_modulus if self.bending_modulus > 0 else CHECK_BENDING_MODULUS
+        bending = 8.0 * check / rc**2 * 1e15
         return Problem(
             area=self.area / rp**2,
             volume=self.volume / rp**3,
@@ -354,6 +361,7 @@ class Scene:
             reference_kind=self.reference,
             pressureless=self.solver.variant == "pressureless",
             bending_tension=bending / tension_scale,
+            kappa=2.0 * self.bending_modulus / (pp * rp**3 * 1e-18),
             pipette_radius_um=rp,
             suction_Pa=pp,
         )

@@ -37,6 +37,8 @@ class Method:
         ``info["unknowns"]``), or None (no start: the method finds every equilibrium itself).
     fluid_only : bool
         Only for a fluid membrane (shear modulus 0).
+    bending : bool
+        Solves the model with bending stiffness (``capsule.bending_modulus`` > 0).
     """
 
     name: str
@@ -45,6 +47,7 @@ class Method:
     scene_options: tuple = ()
     start: str | None = None
     fluid_only: bool = False
+    bending: bool = False
 
     def solver(self):
         """The method's ``solve(problem, **options)`` (imports its module)."""
@@ -103,9 +106,14 @@ def resolve(scene: Scene, name: str | None = None) -> str:
     if chosen not in METHODS:
         raise SceneError(f"method = {chosen!r}: allowed values are {', '.join(METHODS)}", "solver.method")
     if chosen == "auto":
-        chosen = "cmc" if scene.shear_modulus == 0 else "fe"
+        chosen = scene.method if scene.solver.method == "auto" else ("cmc" if scene.shear_modulus == 0 else "fe")
     if method(chosen).fluid_only and scene.shear_modulus > 0:
         raise SceneError(f"method \"{chosen}\" needs capsule.shear_modulus = 0", "solver.method")
+    if scene.bending_modulus > 0 and not method(chosen).bending:
+        raise SceneError(f"method \"{chosen}\" has no bending stiffness: capsule.bending_modulus = "
+                         f"{scene.bending_modulus:g} J needs a method with bending "
+                         f"({', '.join(m.name for m in REGISTRY.values() if m.bending) or 'none installed yet'})",
+                         "solver.method")
     return chosen
 
 

@@ -136,7 +136,10 @@ def physical_scene(chooser, shear_methods=(), kind: str | None = None) -> tuple[
     if chooser.chance(0.3):
         scene["capsule"]["reference"] = chooser.choice(("sphere", "biconcave"))
     if chooser.chance(0.2):
+        # a bending stiffness changes the model (and the method): a planted fluid equilibrium is
+        # then no longer known, so the plant is dropped
         scene["capsule"]["bending_modulus"] = _spell(chooser, 10.0 ** chooser.real(-21.0, -17.0), "J")
+        planted = None
     if solver:
         scene["solver"] = solver
     return scene, planted

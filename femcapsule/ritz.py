@@ -36,7 +36,8 @@ import numpy as np
 from numpy.polynomial import chebyshev as cheb
 from numpy.polynomial import legendre as leg
 
-from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, TWO_PI, chebyshev_coefficients, chebyshev_points
+from .geometry import (HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, TWO_PI, chebyshev_coefficients, chebyshev_points,
+                       fast_reference)
 from .result import CAP, FREE, Equilibrium
 
 STATIONARITY_TOL = 1e-10      # KKT residual accepted for the polished Ritz equilibrium
@@ -122,7 +123,7 @@ class RitzProblem:
         self.cap_free = eq.info.get("cap_model", "free") == "free"
         self.n_theta = m + 1
         self.volume_constrained = not p.pressureless
-        self.reference = p.reference
+        self.reference = fast_reference(p.reference)    # the disc's exact map needs Newton iterations per call
 
     # -- layout --
     @property

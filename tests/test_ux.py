@@ -399,7 +399,7 @@ def test_notes_wrap_at_the_terminal_width(monkeypatch):
 def test_chebyshev_reference_outside_its_interval_is_the_tangent_line():
     from femcapsule.geometry import BiconcaveReference
 
-    disc = importlib.import_module("femcapsule.fe.discretization")
+    disc = importlib.import_module("femcapsule.geometry")
     exact = BiconcaveReference(22.0)
     proxy = disc.fast_reference(exact)
     assert isinstance(proxy, disc.ChebyshevReference)

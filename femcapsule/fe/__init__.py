@@ -125,7 +125,8 @@ from ..result import Equilibrium
 from . import numba_policy, pressureless
 from .bordered import Border, bordered_solve
 from .continuation import reach_mu
-from .discretization import Discretization, discretization, fast_reference
+from ..geometry import fast_reference
+from .discretization import Discretization, discretization
 from .estimate import (MAX_ELEMENTS, UNUSABLE_ACCURACY_FACTOR, UNUSABLE_ESTIMATE, estimate_and_refine,
                        richardson_estimate)
 from .forms import FIELDS, R, TAU, THETA, skfem_forms

@@ -7,9 +7,9 @@ discontinuous, one degree lower) and the quadrature arrays; :class:`Kernels` the
 element-independent products of basis values and weights that the assembly multiplies by the
 pointwise coefficients. Both are cached (``functools.lru_cache``) and only read.
 
-Non-spherical references (the Evans-Fung disc) are evaluated through a verified Chebyshev proxy
-of r0(a)^2 (:class:`ChebyshevReference`, :func:`fast_reference`): the exact map needs Newton
-iterations per call and the assembly calls it at every quadrature point of every iterate.
+Non-spherical references (the Evans-Fung disc) are evaluated through the verified Chebyshev proxy
+of r0(a)^2 of :func:`femcapsule.geometry.fast_reference`: the exact map needs Newton iterations
+per call and the assembly calls it at every quadrature point of every iterate.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from skfem import CellBasis, ElementDG, ElementLineP0, ElementLineP1, ElementLineP2, MeshLine
 
-from ..geometry import SphereReference, chebyshev_coefficients, chebyshev_points
+
 
 TRIAL_ELEMENTS = {1: ElementLineP1, 2: ElementLineP2}
 
@@ -103,68 +103,6 @@ def discretization(order: int, elements: int) -> Discretization:
         ndof=trial.N, ntest=test.N, nodes=nodes, node_order=np.argsort(nodes, kind="stable"),
         first=int(np.argmin(nodes)), last=int(np.argmax(nodes)), h=1.0 / elements,
     )
-
-
-class ChebyshevReference:
-    """Chebyshev proxy of a reference shape's ``r0(a)**2`` on [0, A] (for speed).
-
-    The Evans-Fung disc's exact ``r0(a)`` needs Newton iterations per call; the assembly calls it
-    at every quadrature point of every Newton iterate. ``r0(a)**2`` is analytic on [0, A] (smooth
-    through the disc's rim), so an interpolant at Chebyshev points of degree 128-256 reproduces it
-    to ~1e-14 (checked on a fine grid when built; otherwise the exact shape is used). The
-    derivative is the interpolant's own, so the Newton Jacobian stays exact for the discrete
-    residual.
-
-    The series is evaluated only inside [0, A]: a Newton iterate far outside it (a trial free
-    boundary beyond the membrane) would make a degree-256 series overflow (and numpy print a
-    RuntimeWarning on stderr). Outside, ``r0**2`` continues linearly with the slope at the end
-    (continuous, with its derivative consistent), as the sphere's ``a (A - a) / (pi A)`` does to
-    first order.
-    """
-
-    def __init__(self, reference, degree: int):
-        from numpy.polynomial import chebyshev as cheb
-
-        self._cheb = cheb
-        self.area = float(reference.area)
-        self.name = getattr(reference, "name", "reference")
-        x = chebyshev_points(degree)
-        self._coef = chebyshev_coefficients(reference.radius_squared(self._to_a(x)))
-        self._dcoef = cheb.chebder(self._coef) * (2.0 / self.area)
-
-    def _to_a(self, x):
-        return 0.5 * (x + 1.0) * self.area
-
-    def _to_x(self, a):
-        return 2.0 * np.asarray(a, dtype=float) / self.area - 1.0
-
-    def radius_squared(self, a):
-        x = self._to_x(a)
-        inside = np.clip(x, -1.0, 1.0)
-        value = self._cheb.chebval(inside, self._coef)
-        if np.any(x != inside):  # beyond an end: the tangent line there
-            value = value + self._cheb.chebval(inside, self._dcoef) * (x - inside) * (0.5 * self.area)
-        return value
-
-    def d_radius_squared(self, a):
-        return self._cheb.chebval(np.clip(self._to_x(a), -1.0, 1.0), self._dcoef)
-
-    def radius(self, a):
-        return np.sqrt(np.maximum(self.radius_squared(a), 0.0))
-
-
-@functools.lru_cache(maxsize=16)
-def fast_reference(reference):
-    """The reference itself if it is cheap (sphere), else a verified :class:`ChebyshevReference`."""
-    if isinstance(reference, SphereReference):
-        return reference
-    a_test = np.linspace(0.0, reference.area, 2001)
-    exact = reference.radius_squared(a_test)
-    for degree in (128, 256):
-        proxy = ChebyshevReference(reference, degree)
-        if np.max(np.abs(proxy.radius_squared(a_test) - exact)) <= 1e-12 * max(1.0, np.max(np.abs(exact))):
-            return proxy
-    return reference
 
 
 # ---------------------------------------------------------------------------------------------

@@ -28,7 +28,8 @@ import scipy.sparse as sp
 from ..geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, TWO_PI, Problem
 from . import assembly as assembly_loops
 from . import numba_policy
-from .discretization import Discretization, discretization, fast_reference
+from ..geometry import fast_reference
+from .discretization import Discretization, discretization
 from .forms import A0, A1, EQUATIONS, FIELDS, JACOBIAN_BLOCKS, TAU, THETA, F, N, P, R
 from .maps import CAP_MAP, FREE_MAP
 

@@ -91,7 +91,8 @@ def physical_scene(chooser, shear_methods=(), kind: str | None = None) -> tuple[
 
     Pp in [1, 1000] Pa. With ``shear_methods`` non-empty a quarter of the scenes get a shear
     modulus in [1e-4, 1e-1] mN/m and one of those methods (the planted P_c is then None).
-    ``kind`` = "planted" or "box" forces the kind (default: chosen at random).
+    ``kind`` = "planted" or "box" forces the kind (default: chosen at random). A fifth of the
+    scenes get a bending modulus in [1e-21, 1e-17] J (dropping the plant), never a forced planted one.
     """
     radius = chooser.real(0.8, 4.0)
     planted = None
@@ -135,9 +136,9 @@ def physical_scene(chooser, shear_methods=(), kind: str | None = None) -> tuple[
         scene.setdefault(table, {})[key] = _spell(chooser, value, QUANTITIES[(table, key)])
     if chooser.chance(0.3):
         scene["capsule"]["reference"] = chooser.choice(("sphere", "biconcave"))
-    if chooser.chance(0.2):
+    if kind != "planted" and chooser.chance(0.2):
         # a bending stiffness changes the model (and the method): a planted fluid equilibrium is
-        # then no longer known, so the plant is dropped
+        # then no longer known, so the plant is dropped (never when a planted scene was asked for)
         scene["capsule"]["bending_modulus"] = _spell(chooser, 10.0 ** chooser.real(-21.0, -17.0), "J")
         planted = None
     if solver:

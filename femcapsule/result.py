@@ -153,6 +153,15 @@ class SolverInfo:
         out = [(k, getattr(self, k)) for k in self._names() if getattr(self, k) is not None]
         return out + list(self.extra.items())
 
+    def keys(self):
+        return [k for k, _ in self.items()]
+
+    def __iter__(self):
+        return iter(self.keys())
+
+    def __len__(self):
+        return len(self.items())
+
     def get(self, key, default=None):
         if key in self.__dataclass_fields__ and key != "extra":
             value = getattr(self, key)

@@ -91,23 +91,41 @@ def _volume_seeds(scene: Scene):
     return seeds, ranges
 
 
-def _followed_to_target(scene: Scene, param: Parameter, value: float, seed: Equilibrium, target: float):
-    """The FE equilibria at the scene's value of ``param`` on the family of ``seed`` (at ``value``),
-    followed towards the target, polished to the FE accuracy."""
+def _followed(scene: Scene, param: Parameter, seeds: list, target: float) -> list:
+    """FE equilibria at the scene's value ``target`` of ``param`` on the families of ``seeds``
+    ((value, fluid equilibrium) pairs), each continued in the shear modulus, followed towards the
+    target and polished to the FE accuracy. A seed whose shear equilibrium is a point of a family
+    already followed (its start, or a passage at the seed's value: every seed value is an output
+    of every family) is not followed again -- it would give the same equilibria."""
     from .fe import paths
 
-    at_seed = scene_at(scene, param, value)
-    bounds = (min(value, target), max(value, target))
-    fam = paths.follow(at_seed, param, seed, bounds, direction=1.0 if target > value else -1.0, targets=[target])
-    found = []
-    for point in fam.outputs:
-        if point.lam != target:
+    values = sorted({float(v) for v, _ in seeds})
+    families, found = [], []
+    for value, fluid in seeds:
+        shear = shear_seed(scene, param, value, fluid)
+        if shear is None:
             continue
-        try:
-            found.append(paths.polish(fam.path, point))
-        except (InfeasibleGeometry, NotConverged):
+        if any(paths.same_point(fam.path, point, shear) for fam in families for point in fam.outputs
+               if point.lam == value and _close(point, fam.path, shear)):
             continue
+        bounds = (min(value, target), max(value, target))
+        fam = paths.follow(scene_at(scene, param, value), param, shear, bounds,
+                           direction=1.0 if target > value else -1.0, targets=[target] + values)
+        families.append(fam)
+        for point in fam.outputs:
+            if point.lam != target:
+                continue
+            try:
+                found.append((value, paths.polish(fam.path, point)))
+            except (InfeasibleGeometry, NotConverged):
+                continue
     return found
+
+
+def _close(point, path, eq: Equilibrium, rel: float = 1e-3) -> bool:
+    """A cheap first test before :func:`femcapsule.fe.paths.same_point`: P_c within ``rel``."""
+    pc = path.scalars(point.x).get("pc", eq.internal_pressure_ratio)
+    return abs(pc - eq.internal_pressure_ratio) <= rel * (1.0 + abs(pc))
 
 
 def search(scene: Scene, first_error: Exception | None = None) -> list[Equilibrium]:
@@ -117,25 +135,17 @@ def search(scene: Scene, first_error: Exception | None = None) -> list[Equilibri
     found, tried = [], []
     contact = parameter("contact.diameter")
     seeds, span = _contact_seeds(scene, contact)
-    for value, fluid in seeds:
-        shear = shear_seed(scene, contact, value, fluid)
-        if shear is None:
-            continue
-        for eq in _followed_to_target(scene, contact, value, shear, scene.contact_diameter):
-            eq.info.path = (f"fluid equilibrium at contact diameter {value:.4g} um continued in the shear modulus, "
-                            f"then in the contact diameter to {scene.contact_diameter:.4g} um")
-            found.append(eq)
+    for value, eq in _followed(scene, contact, seeds, scene.contact_diameter):
+        eq.info.path = (f"fluid equilibrium at contact diameter {value:.4g} um continued in the shear modulus, "
+                        f"then in the contact diameter to {scene.contact_diameter:.4g} um")
+        found.append(eq)
     tried.append(f"contact diameters {span[0]:.3g} to {span[1]:.3g} um")
     volume = parameter("capsule.volume")
     seeds, ranges = _volume_seeds(scene)
-    for value, fluid in seeds:
-        shear = shear_seed(scene, volume, value, fluid)
-        if shear is None:
-            continue
-        for eq in _followed_to_target(scene, volume, value, shear, scene.volume):
-            eq.info.path = (f"fluid equilibrium at volume {value:.5g} um^3 continued in the shear modulus, "
-                            f"then in the volume to {scene.volume:.5g} um^3")
-            found.append(eq)
+    for value, eq in _followed(scene, volume, seeds, scene.volume):
+        eq.info.path = (f"fluid equilibrium at volume {value:.5g} um^3 continued in the shear modulus, "
+                        f"then in the volume to {scene.volume:.5g} um^3")
+        found.append(eq)
     if ranges:
         tried.append("volumes " + ", ".join(f"{lo:.4g} to {hi:.4g}" for lo, hi in ranges) + " um^3")
     unique = _distinct(found)

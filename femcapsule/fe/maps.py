@@ -37,7 +37,7 @@ class GradedMap:
     Construction (smooth and monotone by design): h(xi) = log(du/dxi) of the equidistributing map
     is fitted by a least-squares Chebyshev series of low degree (so the map is analytic: the FE
     convergence order O(h^2k) of the scalars is kept), and g = int_0^xi e^h / int_0^1 e^h, evaluated
-    through a Chebyshev interpolant of e^h of degree 256 and its exact integral (checked to 1e-13
+    through a Chebyshev interpolant of e^h of degree up to 256 (its tail below round-off dropped) and its exact integral (checked to 1e-13
     against the direct quadrature when built). g' > 0 holds by construction; it is verified on a
     fine grid. The map is fixed for a solve (it is not re-adapted while Newton moves a_t).
 
@@ -55,6 +55,10 @@ class GradedMap:
         if not np.all(np.isfinite(dens)):
             raise ValueError("graded map density overflows")
         coef = chebyshev_coefficients(dens)
+        # the tail at the round-off plateau (~1e-15) is dropped: the evaluations (Clenshaw, cost ~ degree) of a
+        # mildly graded map need far fewer than DEGREE terms; the check below still applies
+        significant = np.nonzero(np.abs(coef) > 1e-14 * np.abs(coef).sum())[0]
+        coef = coef[:max(int(significant[-1]) + 1 if significant.size else 1, 8)]
         integral = cheb.chebint(coef, lbnd=-1.0)            # int_{-1}^{x}, in x = 2 xi - 1
         total = cheb.chebval(1.0, integral)
         self._g = integral / total

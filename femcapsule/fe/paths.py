@@ -257,6 +257,23 @@ def follow(scene, param: Parameter, start: Equilibrium, bounds, *, direction: fl
     return result
 
 
+def same_point(path: ParameterPath, point: arclength.Point, eq: Equilibrium, tol: float = 1e-7) -> bool:
+    """Whether ``eq`` (an equilibrium at ``point.lam``, any mesh or method) is the family's
+    ``point``: ``eq`` interpolated onto the path's mesh and solved there by Newton lands on
+    ``point.x`` (max-norm within ``tol`` (1 + |x|)). On one mesh two equilibria are the same
+    discrete solution or isolated roots apart, so this is not fooled by discretisation error (two
+    meshes differ by ~1e-5 at 32 elements) nor by two equilibria close to a fold."""
+    system = path.system(point.lam)
+    t = path.template
+    state = state_from_equilibrium(eq, t.disc, system.problem, free_map=t.free_map)
+    try:
+        state, _, _ = newton(system, state, tol=TOLERANCE, max_iterations=12, history=[], stage="same point")
+    except (NotConverged, ValueError, ArithmeticError, np.linalg.LinAlgError):
+        return False
+    x = path.pack(state)
+    return bool(np.max(np.abs(x - point.x)) <= tol * (1.0 + np.max(np.abs(point.x))))
+
+
 def polish(path: ParameterPath, point: arclength.Point, accuracy: float = 1e-6) -> Equilibrium:
     """The FE equilibrium at a family point, refined to ``accuracy`` (fe.solve from the point)."""
     from . import solve

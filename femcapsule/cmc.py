@@ -558,6 +558,14 @@ def contact_folds(problem: Problem, rc_lo: float, rc_hi: float, samples: int = 4
     return sorted(folds, key=lambda f: (f.contact_radius, f.branch))
 
 
+def equilibrium_at(problem: Problem, q: float, branch: int, profile_points: int = 201) -> Equilibrium:
+    """The Equilibrium of ``problem`` at q = 1 / P_c on ``branch``, for a root q of the volume
+    constraint found by the caller (``volume_of(problem, q, branch) == problem.volume``; e.g. a
+    root followed near a known one, :mod:`femcapsule.rowmodel`). ``profile_points = 0``: the
+    scalars only, with an empty profile (no wall reaction, no profile checks)."""
+    return _equilibrium(problem, q, branch, profile_points, float(rim_parameter(q, problem.contact_radius, branch)))
+
+
 def _equilibrium(problem: Problem, q: float, branch: int, points: int, psi_rim: float) -> Equilibrium:
     """The Equilibrium of the root ``q`` on ``branch`` (rim at ``psi_rim``), profile in closed form."""
     p_c = 1.0 / q
@@ -576,6 +584,12 @@ def _equilibrium(problem: Problem, q: float, branch: int, points: int, psi_rim: 
         rim_angle=float(rim["theta"]),
         rim_tension=tension,
     )
+    info = SolverInfo(branch=branch, path="exact fluid solution")
+    if points == 0:  # the scalars only (equilibrium_at)
+        empty = np.zeros(0)
+        profile = Profile(a=empty, s=empty, r=empty, z=empty, theta=empty, tau_m=empty, tau_phi=empty,
+                          lambda_m=empty, lambda_phi=empty, region=np.zeros(0, dtype=int))
+        return Equilibrium(problem=problem, method="cmc", profile=profile, info=info, **equilibrium_scalars)
     lcyl = (problem.rim_area - free_area - HEMISPHERE_AREA) / (2 * math.pi)
     a_t = HEMISPHERE_AREA + 2 * math.pi * lcyl
     n_free = max(points, int(points * psi_rim / (0.5 * math.pi)))
@@ -597,5 +611,5 @@ def _equilibrium(problem: Problem, q: float, branch: int, points: int, psi_rim: 
         lam_phi = stretch(part["r"], problem.reference.radius_squared(part["a"]))
         parts.append(Profile(**part, tau_m=np.full_like(part["r"], tension), tau_phi=np.full_like(part["r"], tension),
                              lambda_m=1.0 / lam_phi, lambda_phi=lam_phi, region=np.full(part["r"].shape, code)))
-    return Equilibrium(problem=problem, method="cmc", profile=Profile.concatenate(parts),
-                       info=SolverInfo(branch=branch, path="exact fluid solution"), **equilibrium_scalars)
+    return Equilibrium(problem=problem, method="cmc", profile=Profile.concatenate(parts), info=info,
+                       **equilibrium_scalars)

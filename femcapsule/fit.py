@@ -4,8 +4,12 @@
 end-to-end length L at every measured (contact, suction) by one equilibrium family followed from
 the largest contact (:mod:`femcapsule.follow`), and minimises the squared length residuals over
 (A, V) by least squares from a global start grid of the fluid model; with shear the fluid optimum
-starts a final fit of the full model. :class:`FitResult` holds A, V, their standard errors and
-correlation, and every row's tension, contact angle and fracture energy at the optimum.
+starts a final fit of the full model (with ``fit_shear`` also of the shear modulus). The
+measurement errors of L, Dc and Pp weight the fit by effective variance and are propagated to
+A, V and every row's tension, contact angle, fracture energy and P_c by the delta method with the
+model's own derivatives (:mod:`femcapsule.uncertainty`, :mod:`femcapsule.rowmodel`); an MCMC
+posterior is optional (:mod:`femcapsule.posterior`). :class:`FitResult` holds A, V, their
+standard errors and correlation, and every row's analysis with its standard errors.
 """
 
 from __future__ import annotations
@@ -20,18 +24,24 @@ import numpy as np
 from .errors import InfeasibleGeometry, SceneError
 from .experiment import Experiment, read_experiment
 from .follow import EXCLUDED, Follower, ScenePath, Step, annotate_steps
+from .rowmodel import RowModel
+from .uncertainty import PARAMETER_UNITS, STEP_QUANTITIES, propagate, quantile_key, row_errors, se_key
 from .geometry import sphere_volume_for_area
 from .scene import Scene
 from .sequences import SequenceResult, sequence, steps_table
 from .solve import feasible_volumes, resolve
 
-__all__ = ["RESULT_COLUMNS", "START_COST_RATIO", "FitResult", "fit_experiment"]
+__all__ = ["MAX_REWEIGHTS", "RESULT_COLUMNS", "START_COST_RATIO", "FitResult", "fit_experiment"]
 
 RESULT_COLUMNS = (
-    "status", "reason", "length_fit_um", "length_residual_um", "internal_pressure_ratio", "internal_pressure_Pa",
-    "tension_rim_mN_per_m", "tension_pipette_mN_per_m", "contact_angle_deg", "fracture_energy_mJ_per_m2",
+    "status", "reason", "length_fit_um", "length_fit_se_um", "length_residual_um", "length_sigma_um",
+    "internal_pressure_ratio", "internal_pressure_ratio_se", "internal_pressure_Pa",
+    "tension_rim_mN_per_m", "tension_rim_se_mN_per_m", "tension_pipette_mN_per_m",
+    "contact_angle_deg", "contact_angle_se_deg", "fracture_energy_mJ_per_m2", "fracture_energy_se_mJ_per_m2",
     "cylinder_length_um", "branch", "valid", "warnings",
 )
+POSTERIOR_COLUMNS = tuple(quantile_key(k, q) for k in STEP_QUANTITIES for q in (16, 50, 84))
+MAX_REWEIGHTS = 4  # effective-variance iterations of the weighted fit at most
 
 
 @dataclass
@@ -41,7 +51,12 @@ class FitResult:
     ``area``/``volume`` (um^2, um^3) with standard errors ``area_se``/``volume_se`` (None when the
     residual variance is undefined: fewer than 3 fitted rows) and their ``correlation``; ``steps``
     one Step per CSV row in file order (``excluded``/``ended``/``infeasible`` rows kept, with the
-    reason); ``predicted_length`` (um, None where there is no equilibrium).
+    reason); ``predicted_length`` (um, None where there is no equilibrium). ``propagation`` the
+    :class:`femcapsule.uncertainty.Propagation` (None when undefined); ``step_errors`` {row: {se
+    key: value, "length_sigma_um": sigma_k}}; ``derivatives`` {row: d OBSERVABLES / d (names, Dc,
+    Pp)}; ``names`` the fitted parameters; ``posterior`` a :class:`femcapsule.posterior.Posterior`
+    or None; ``rowmodel`` the :class:`femcapsule.rowmodel.RowModel` of the analysed rows (in
+    ``model_rows`` order: row indices).
     """
 
     experiment: Experiment
@@ -58,6 +73,24 @@ class FitResult:
     starts: list = field(default_factory=list)
     events: list = field(default_factory=list)
     written: list = field(default_factory=list)
+    names: tuple = ("area", "volume")
+    propagation: object = None
+    step_errors: dict = field(default_factory=dict)
+    derivatives: dict = field(default_factory=dict)
+    errors: tuple = ()
+    posterior: object = None
+    rowmodel: object = None
+    model_rows: list = field(default_factory=list)
+    reweights: int = 0
+
+    def parameters(self) -> dict:
+        """{name: value} of the fitted parameters (um^2, um^3, mN/m)."""
+        values = {"area": self.area, "volume": self.volume, "shear_modulus": self.scene.shear_modulus}
+        return {n: values[n] for n in self.names}
+
+    def parameter_se(self) -> dict:
+        """{name: standard error} (None when undefined)."""
+        return self.propagation.se() if self.propagation is not None else {n: None for n in self.names}
 
     def predicted_length(self, i: int):
         s = self.steps[i]
@@ -73,18 +106,34 @@ class FitResult:
                 d["length_fit_um"] = d["length_um"]
                 d["length_residual_um"] = d["length_um"] - float(self.experiment.length[i])
                 d["valid"] = not d["warnings"]
+                for key in STEP_QUANTITIES:
+                    d[se_key(key)] = None
+                d["length_sigma_um"] = None
+                d.update(self.step_errors.get(i, {}))
+                if self.posterior is not None:
+                    d.update(self.posterior.step_quantiles.get(i, {}))
             out.append(d)
         return out
 
     def to_dict(self) -> dict:
         """``{"area_um2", "area_se_um2", "volume_um3", "volume_se_um3", "correlation", "steps", ...}``."""
-        s = self.scene
-        return {
+        s, prop = self.scene, self.propagation
+        sig_l, sig_dc, sig_pp = self.errors or (None, None, None)
+        doc = {
             "area_um2": self.area,
             "area_se_um2": self.area_se,
             "volume_um3": self.volume,
             "volume_se_um3": self.volume_se,
             "correlation": self.correlation,
+            "parameters": list(self.names),
+            "covariance": None if prop is None else prop.covariance.tolist(),
+            "length_error_um": None if prop is None else prop.length_error,
+            "length_error_estimated": None if prop is None else prop.length_error_estimated,
+            "contact_error_um": _uniform(sig_dc),
+            "suction_error_Pa": _uniform(sig_pp),
+            "chi2": None if prop is None else prop.chi2,
+            "dof": None if prop is None else prop.dof,
+            "reweights": self.reweights,
             "rms_residual_um": self.rms_residual,
             "fitted_rows": self.fitted_rows,
             "method": self.method,
@@ -97,6 +146,10 @@ class FitResult:
             "events": [dict(e) for e in self.events],
             "steps": self.step_dicts(),
         }
+        if "shear_modulus" in self.names:
+            doc["shear_modulus_se_mN_per_m"] = self.parameter_se()["shear_modulus"]
+        doc["posterior"] = None if self.posterior is None else self.posterior.to_dict()
+        return doc
 
     def summary_table(self) -> str:
         se = lambda v: "n/a" if v is None else f"{v:.3g}"
@@ -106,17 +159,33 @@ class FitResult:
             f"A = {self.area:.4f} +- {se(self.area_se)} um^2, V = {self.volume:.4f} +- {se(self.volume_se)} um^3, "
             f"correlation {corr}, rms residual {self.rms_residual:.4g} um",
         ]
-        columns = (("#", None, "{:>3d}"), ("Pp Pa", "suction_Pa", "{:>9.4g}"),
-                   ("Dc um", "contact_diameter_um", "{:>7.4f}"), ("L meas", "length_measured_um", "{:>8.4f}"),
-                   ("L fit", "length_fit_um", "{:>8.4f}"), ("Pc/Pp", "internal_pressure_ratio", "{:>9.4f}"),
-                   ("tau_c mN/m", "tension_rim_mN_per_m", "{:>11.6f}"), ("theta_c deg", "contact_angle_deg", "{:>11.4f}"),
-                   ("w_f mJ/m2", "fracture_energy_mJ_per_m2", "{:>10.6f}"))
+        if "shear_modulus" in self.names:
+            title.append(f"shear modulus mu = {self.scene.shear_modulus:.5g} +- "
+                         f"{se(self.parameter_se()['shear_modulus'])} mN/m")
+        prop = self.propagation
+        if prop is not None:
+            how = "estimated from the residuals" if prop.length_error_estimated else "given"
+            sl = "per row" if prop.length_error is None else f"{prop.length_error:.3g} um"
+            title.append(f"length error {sl} ({how}), contact error {_shown(self.errors[1], 'um')}, suction "
+                         f"error {_shown(self.errors[2], 'Pa')}; chi2 {prop.chi2:.3g} for {prop.dof} dof; "
+                         "+- columns: standard errors (delta method)")
+        if self.posterior is not None:
+            title.append(self.posterior.summary_line())
+        columns = (("#", None, "{:>3d}"), ("Pp Pa", "suction_Pa", "{:>8.4g}"),
+                   ("Dc um", "contact_diameter_um", "{:>6.3f}"), ("L meas", "length_measured_um", "{:>7.3f}"),
+                   ("L fit", "length_fit_um", "{:>7.3f}"), ("Pc/Pp", "internal_pressure_ratio", "{:>7.4f}"),
+                   ("+-", "internal_pressure_ratio_se", "{:>6.4f}"),
+                   ("tau_c mN/m", "tension_rim_mN_per_m", "{:>10.6f}"), ("+-", "tension_rim_se_mN_per_m", "{:>8.6f}"),
+                   ("theta_c deg", "contact_angle_deg", "{:>11.3f}"), ("+-", "contact_angle_se_deg", "{:>6.3f}"),
+                   ("w_f mJ/m2", "fracture_energy_mJ_per_m2", "{:>9.6f}"),
+                   ("+-", "fracture_energy_se_mJ_per_m2", "{:>8.6f}"))
         return steps_table(self.step_dicts(), columns, title, [])
 
     # -- outputs --
     def results_table(self) -> tuple[list, list]:
         """(header, rows): the input columns followed by RESULT_COLUMNS, one row per CSV row."""
-        header = list(self.experiment.header) + [c for c in RESULT_COLUMNS if c not in self.experiment.header]
+        columns = RESULT_COLUMNS + (POSTERIOR_COLUMNS if self.posterior is not None else ())
+        header = list(self.experiment.header) + [c for c in columns if c not in self.experiment.header]
         out = []
         for cells, d in zip(self.experiment.rows, self.step_dicts()):
             extra = []
@@ -133,8 +202,9 @@ class FitResult:
         return header, out
 
     def write(self, directory, stem: str | None = None) -> list[Path]:
-        """Write ``<stem>_results.csv``, ``<stem>_fit.json``, ``<stem>_length.png`` and
-        ``<stem>_fracture.png`` into ``directory`` (atomically); returns the paths."""
+        """Write ``<stem>_results.csv``, ``<stem>_fit.json``, ``<stem>_length.png``,
+        ``<stem>_fracture.png`` and, with a posterior, ``<stem>_corner.png`` into ``directory``
+        (atomically); returns the paths."""
         from .outputs import (
             atomic_path,
             atomic_write_text,
@@ -152,9 +222,11 @@ class FitResult:
                 writer.writerow(header)
                 writer.writerows(rows)
         written = [csv_path, atomic_write_text(d / f"{stem}_fit.json", json_text(self.to_dict()))]
-        from .plotting import plot_fit_fracture, plot_fit_length  # matplotlib: only when plots are written
+        from .plotting import plot_corner, plot_fit_fracture, plot_fit_length  # matplotlib: only for plots
 
         written += [plot_fit_length(self, d / f"{stem}_length.png"), plot_fit_fracture(self, d / f"{stem}_fracture.png")]
+        if self.posterior is not None:
+            written.append(plot_corner(self.posterior, d / f"{stem}_corner.png"))
         self.written = written
         return written
 
@@ -167,6 +239,22 @@ class FitResult:
         grid = np.linspace(hi, lo, points) if hi > lo else np.array([hi])
         return sequence(self.scene, grid, self.method, suctions=np.interp(grid, dc[np.argsort(dc)],
                         self.experiment.suction[np.argsort(dc)]))
+
+
+def _uniform(values):
+    """The one value of an array of per-row errors (None: absent or not uniform)."""
+    if values is None:
+        return None
+    values = np.asarray(values, float)
+    values = values[~np.isnan(values)]
+    if not values.size or not np.allclose(values, values[0], rtol=1e-12, atol=0.0):
+        return None
+    return float(values[0])
+
+
+def _shown(values, unit) -> str:
+    one = _uniform(values)
+    return "per row" if one is None else f"{one:.3g} {unit}"
 
 
 class _Objective:
@@ -190,12 +278,21 @@ class _Objective:
         self.cache = {}
         self.evaluations = 0
 
-    def follow(self, area, volume, resolution=None):
-        """The family at (A, V) along the rows (largest contact first): (steps, events, ends, scene),
-        ``ends`` the located ends {"low"/"high": (Dc in um, last Equilibrium)}; None when the scene
-        rejects (A, V)."""
+    def scene(self, x) -> Scene:
+        """The base scene at x = (A, V[, mu]) (SceneError if rejected)."""
+        changes = {"area": float(x[0]), "volume": float(x[1])}
+        if len(x) > 2:
+            changes["shear_modulus"] = float(x[2])
+        return self.base.replace(**changes)
+
+    def follow(self, *x, resolution=None):
+        """The family at x = (A, V[, mu]) along the rows (largest contact first): (steps, events,
+        ends, scene), ``ends`` the located ends {"low"/"high": (Dc in um, last Equilibrium)}; None
+        when the scene rejects x."""
         try:
-            scene = self.base.replace(area=float(area), volume=float(volume))
+            if len(x) > 2 and x[2] <= 0:
+                raise SceneError("shear modulus must be positive", "shear_modulus")
+            scene = self.scene(x)
         except SceneError:
             return None
         follower = Follower(ScenePath(scene, self.dc, self.pp), self.method, self.options,
@@ -221,7 +318,7 @@ class _Objective:
         return steps, events, ends, scene
 
     def residuals(self, x):
-        key = (float(x[0]), float(x[1]))
+        key = tuple(float(v) for v in x)
         if key in self.cache:
             return self.cache[key]
         self.evaluations += 1
@@ -253,35 +350,32 @@ class _Objective:
         return float(r @ r)
 
 
-def _se_and_correlation(objective: _Objective, x, scales):
-    """Standard errors of (A, V) and their correlation from the central-difference Jacobian.
+def _analysis(objective: _Objective, x, names, rows_l, errors):
+    """The model at the optimum x: the family along the rows, the derivatives of every analysed
+    row (:class:`RowModel`), its residuals and the propagation (:func:`propagate`).
 
-    cov = s^2 (J^T J)^-1 with s^2 = SSR / (n - 2), over the rows the family reaches. Returns
-    (se_A, se_V, corr, rms), None entries when undefined (n <= 2 or singular J).
+    Returns (followed, rowmodel, analysed, derivatives, residuals, propagation): ``analysed`` the
+    sorted-row indices whose derivatives exist (a row at a fold may have none: no standard
+    errors), ``propagation`` None when undefined.
     """
-    r0 = objective.residuals(x)[: objective.n]
-    fitted = np.abs(objective.residuals(x)[objective.n:]) == 0
-    n = int(fitted.sum())
-    jac = np.zeros((objective.n, 2))
-    for j in range(2):
-        h = 1e-5 * scales[j]
-        xp, xm = np.array(x, float), np.array(x, float)
-        xp[j] += h
-        xm[j] -= h
-        jac[:, j] = (objective.residuals(xp)[: objective.n] - objective.residuals(xm)[: objective.n]) / (2 * h)
-    rms = float(np.sqrt(np.mean(r0[fitted] ** 2))) if n else float("inf")
-    if n <= 2:
-        return None, None, None, rms
-    j = jac[fitted]
-    ssr = float(r0[fitted] @ r0[fitted])
-    try:
-        cov = np.linalg.inv(j.T @ j) * ssr / (n - 2)
-    except np.linalg.LinAlgError:
-        return None, None, None, rms
-    if not np.all(np.isfinite(cov)) or cov[0, 0] <= 0 or cov[1, 1] <= 0:
-        return None, None, None, rms
-    se_a, se_v = math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1])
-    return se_a, se_v, float(cov[0, 1] / (se_a * se_v)), rms
+    followed = objective.follow(*x)
+    steps = followed[0]
+    ok = [j for j, s in enumerate(steps) if s.ok]
+    model = RowModel(objective.scene(x), objective.method, objective.options,
+                     [(steps[j].contact_diameter, steps[j].suction, steps[j].equilibrium) for j in ok])
+    point = {n: float(v) for n, v in zip(names, x)}
+    analysed, derivatives = [], []
+    for m, j in enumerate(ok):
+        try:
+            derivatives.append(model.derivatives(m, point, tuple(names) + ("contact_diameter", "suction")))
+        except InfeasibleGeometry:
+            continue
+        analysed.append(j)
+    rp = objective.base.pipette_radius
+    residuals = np.array([steps[j].equilibrium.length * rp - rows_l[j] for j in analysed])
+    sig = [e[analysed] for e in errors]
+    prop = propagate(names, derivatives, residuals, *sig) if analysed else None
+    return followed, model, ok, analysed, derivatives, residuals, prop
 
 
 def _start_grid(fluid_base: Scene, rows_dc, a_lo, a_hi, v_lo, v_hi, grid):
@@ -323,7 +417,9 @@ START_COST_RATIO = 4.0  # further grid starts are refined only if their cost is 
 
 
 def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced_volume_bounds=(0.55, 0.995),
-                   grid=(9, 4), starts: int = 3, max_evaluations: int = 60, start=None) -> FitResult:
+                   grid=(9, 4), starts: int = 3, max_evaluations: int = 60, start=None, length_error=None,
+                   contact_error: float = 0.0, suction_error: float = 0.0, fit_shear: bool = False,
+                   posterior=None) -> FitResult:
     """Estimate the capsule's area A and volume V from measured L(Dc), then analyse every step.
 
     Parameters
@@ -360,21 +456,34 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
     start : (float, float), optional
         (A, V) in um^2, um^3 to start the least squares from instead of the grid search (a prior
         estimate); with mu > 0 the fluid stage is then skipped too.
+    length_error, contact_error, suction_error : float, optional
+        Standard deviations of the measured L (um), Dc (um) and Pp (Pa) for the rows without an
+        error column of their own (:func:`femcapsule.experiment.read_experiment`); ``length_error``
+        None: estimated from the residuals. Contact and suction errors are errors in variables,
+        weighting each row by its effective variance (:mod:`femcapsule.uncertainty`), the weighted
+        fit iterated with the model's slopes (at most MAX_REWEIGHTS times).
+    fit_shear : bool
+        Also fit the shear modulus (needs mu > 0 in ``base``: its value starts the fit).
+    posterior : dict, optional
+        Sample the posterior of the fitted parameters (:func:`femcapsule.posterior.sample_posterior`
+        with these keyword arguments, e.g. ``{"seed": 1, "steps": 400}``; ``{}``: its defaults).
 
     Returns
     -------
     FitResult
-        A, V with standard errors from the Jacobian at the optimum and the residual variance
-        (s^2 = SSR / (n - 2), n the rows the family reaches; linearised, so they assume small,
-        independent, equal errors in L and exact Dc and Pp) and their correlation; every row's
-        tension, contact angle, fracture energy and validity warnings at the fitted A, V. Rows
+        A, V with standard errors and correlation (Cov = (J^T W J)^-1 with the model's J and the
+        effective variances; with sigma_L estimated and no other errors s^2 (J^T J)^-1,
+        s^2 = SSR / (n - 2), n the rows the family reaches; linearised: small, independent
+        errors); every row's tension, contact angle, fracture energy and P_c with standard errors
+        (delta method) and validity warnings at the fitted A, V. Rows
         outside the model's range (Dc >= 2 Rp or Dc > Dp) are ``excluded``; rows the fitted family
         does not reach are ``ended``/``infeasible``; none is dropped.
 
     Raises
     ------
     SceneError
-        Malformed CSV or arguments (one line naming the row and column or the argument).
+        Malformed CSV or arguments (one line naming the row and column or the argument), a
+        negative error, ``fit_shear`` without shear, a missing emcee for ``posterior``.
     InfeasibleGeometry
         No (A, V) in the search range has an equilibrium at any measured contact, or fewer than 2
         rows can be fitted.
@@ -390,6 +499,13 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
         raise SceneError(f"base: expected a Scene (pipette, sphere, membrane and solver settings), got "
                          f"{type(base).__name__}", "base")
     rp, dp, mu = base.pipette_radius, base.sphere_diameter, base.shear_modulus
+    if fit_shear and not mu > 0:
+        raise SceneError("fit_shear: the shear modulus is fitted from a starting value: give a shear modulus > 0",
+                         "--fit-shear")
+    if posterior is not None:
+        from .posterior import require_emcee
+
+        require_emcee()
     if out is not None:
         from .outputs import ensure_output_dir
 
@@ -414,11 +530,12 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
     fluid_base = base.replace(shear_modulus=0.0, solver={"method": "cmc", "variant": "full"})
     rows_dc, rows_pp, rows_l = exp.contact_diameter[order], exp.suction[order], exp.length[order]
 
-    def refine(objective, x0):
+    def refine(objective, x0, weights=None):
         # unbounded trust region: (A, V) the scene rejects or without equilibria are penalised by
         # the objective itself; box bounds made trf's scaled steps stall on the valley's edge
-        scale = np.array([x0[0], x0[1]])
-        res = least_squares(lambda y: objective.residuals(y * scale), x0 / scale, x_scale=1.0, diff_step=1e-7,
+        scale = np.array(x0, dtype=float)
+        w = np.ones(2 * objective.n) if weights is None else np.concatenate([weights, weights])
+        res = least_squares(lambda y: objective.residuals(y * scale) * w, x0 / scale, x_scale=1.0, diff_step=1e-7,
                             ftol=1e-12, xtol=1e-10, gtol=1e-12, max_nfev=max_evaluations, method="trf")
         return res.x * scale, objective.cost(res.x * scale)
 
@@ -469,11 +586,45 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
         runs.append({"start_area_um2": float(x_best[0]), "start_volume_um3": float(x_best[1]),
                      "area_um2": float(x_full[0]), "volume_um3": float(x_full[1]), "cost": cost, "model": "full"})
         x_best, objective = x_full, full
-    se_a, se_v, corr, rms = _se_and_correlation(objective, x_best, x_best)
+        if fit_shear:
+            x_mu, cost = refine(full, np.array([x_best[0], x_best[1], mu]))
+            runs.append({"start_area_um2": float(x_best[0]), "start_volume_um3": float(x_best[1]),
+                         "start_shear_modulus_mN_per_m": mu, "area_um2": float(x_mu[0]), "volume_um3": float(x_mu[1]),
+                         "shear_modulus_mN_per_m": float(x_mu[2]), "cost": cost, "model": "full, shear fitted"})
+            x_best = x_mu
+    names = ("area", "volume", "shear_modulus") if fit_shear else ("area", "volume")
+
+    # -- the measurement model: effective-variance weights, iterated with the model's slopes --
+    errors = row_errors(exp, order, length_error, contact_error, suction_error)
+    sig_l = errors[0]
+    uniform = (not np.any(errors[1] > 0) and not np.any(errors[2] > 0)
+               and (np.all(np.isnan(sig_l)) or (not np.any(np.isnan(sig_l)) and np.ptp(sig_l) == 0)))
+    reweights = 0
+    while True:
+        followed, model, ok, analysed, derivatives, residuals, prop = _analysis(objective, x_best, names, rows_l, errors)
+        if uniform or prop is None or reweights >= MAX_REWEIGHTS:
+            break
+        weights = np.full(len(order), 1.0 / float(np.median(prop.sigma)))
+        weights[analysed] = 1.0 / prop.sigma
+        x_new, _ = refine(objective, x_best, weights)
+        reweights += 1
+        moved = np.abs(x_new - x_best) / np.sqrt(np.diag(prop.covariance))
+        x_best = x_new
+        if np.all(moved < 1e-3):
+            followed, model, ok, analysed, derivatives, residuals, prop = _analysis(objective, x_best, names, rows_l,
+                                                                                    errors)
+            break
+    se = prop.se() if prop is not None else {}
+    se_a, se_v = se.get("area"), se.get("volume")
+    corr = prop.correlation() if prop is not None else None
+    rp_um = base.pipette_radius
+    fitted_r = np.array([followed[0][j].equilibrium.length * rp_um - rows_l[j] for j in ok])
+    rms = float(np.sqrt(np.mean(fitted_r**2))) if len(ok) else float("inf")
+    if len(ok) <= 2 and (prop is None or prop.length_error_estimated):
+        se_a = se_v = corr = None
 
     # -- analysis of every row at the optimum --
-    scene = (base if mu > 0 else fluid_base).replace(area=float(x_best[0]), volume=float(x_best[1]))
-    followed = objective.follow(*x_best)
+    scene = objective.scene(x_best)
     steps_sorted, events = annotate_steps(followed[0]), followed[1]
     steps = [None] * len(exp)
     for j, i in enumerate(order):
@@ -485,11 +636,23 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
                    if dc >= 2 * rp else f"contact diameter {dc:g} um exceeds the sphere diameter {dp:g} um")
             steps[i] = Step(dc, float(exp.suction[i]), f"{EXCLUDED}: {why}")
     events = [dict(e, step=order[e["step"]] if 0 <= e["step"] < len(order) else e["step"]) for e in events]
+    step_errors, row_derivatives = {}, {}
+    for m, j in enumerate(analysed):
+        row_derivatives[order[j]] = derivatives[m]
+        if prop is not None:
+            step_errors[order[j]] = dict(prop.step_se[m], length_sigma_um=float(prop.sigma[m]))
     result = FitResult(
         experiment=exp, scene=scene, method=chosen if mu > 0 else "cmc", area=float(x_best[0]),
         volume=float(x_best[1]), area_se=se_a, volume_se=se_v, correlation=corr, steps=steps,
-        rms_residual=rms, fitted_rows=sum(s.ok for s in steps), starts=runs, events=events,
+        rms_residual=rms, fitted_rows=sum(s.ok for s in steps), starts=runs, events=events, names=names,
+        propagation=prop, step_errors=step_errors, derivatives=row_derivatives,
+        errors=tuple(np.array([e[order.index(i)] if i in order else np.nan for i in range(len(exp))]) for e in errors),
+        rowmodel=model, model_rows=[order[j] for j in ok], reweights=reweights,
     )
+    if posterior is not None:
+        from .posterior import sample_posterior
+
+        result.posterior = sample_posterior(result, **posterior)
     if out is not None:
         result.write(out)
     return result

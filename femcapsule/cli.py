@@ -293,17 +293,59 @@ def _fit_scene(args):
                  solver=SolverSettings(method=args.method or "auto"))
 
 
+def _fit_options(args) -> dict:
+    """The keyword arguments of fit_experiment from the fit options (measurement errors in the
+    units of scenes: a number is um or Pa; posterior settings)."""
+    from .scene import parse_quantity
+
+    def error(value, unit, key):
+        if value is None:
+            return None
+        number = parse_quantity(value, unit, key)
+        if number < 0:
+            raise SceneError(f"{key}: a standard deviation must be >= 0, got {value!r}", key)
+        return number
+
+    options = {"length_error": error(args.length_error, "um", "--length-error"),
+               "contact_error": error(args.contact_error, "um", "--contact-error") or 0.0,
+               "suction_error": error(args.suction_error, "Pa", "--suction-error") or 0.0,
+               "fit_shear": args.fit_shear}
+    if args.posterior:
+        options["posterior"] = {"seed": args.seed, "walkers": args.walkers, "steps": args.posterior_steps,
+                                "progress": not args.no_progress}
+    return options
+
+
 def cmd_fit(args) -> int:
-    """Estimate A and V from a detachment experiment, then analyse every step."""
+    """Estimate A and V from a detachment experiment, then analyse every step; always writes
+    its files (default directory ./femcapsule-out) and prints every path written."""
     from .fit import fit_experiment
     from .outputs import json_text
 
-    fit = fit_experiment(args.experiment, _fit_scene(args), out=args.out)
+    fit = fit_experiment(args.experiment, _fit_scene(args), out=args.out or "femcapsule-out", **_fit_options(args))
     if args.json:
         sys.stdout.write(json_text(fit.to_dict()))
     else:
         print(fit.summary_table())
+        print("wrote " + ", ".join(str(p) for p in fit.written))
     return 0
+
+
+def cmd_fit_batch(args) -> int:
+    """Fit every experiment of a directory or glob (in parallel), one table of all cells."""
+    from .fitbatch import fit_batch
+    from .outputs import json_text
+
+    options = _fit_options(args)
+    batch = fit_batch(args.experiments, _fit_scene(args), args.out, workers=args.workers,
+                      progress=not args.no_progress, **options)
+    if args.json:
+        sys.stdout.write(json_text(batch.to_dict()))
+    else:
+        print(batch.summary())
+        print("wrote " + ", ".join(str(p) for p in batch.written[:3]) + f" and {len(batch.written) - 3} files of the "
+              "cells" if len(batch.written) > 3 else "wrote " + ", ".join(str(p) for p in batch.written))
+    return 0 if batch.cells else 2
 
 
 def cmd_sweep(args) -> int:
@@ -401,16 +443,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the sweep document on stdout")
     p.set_defaults(func=cmd_suction_sweep)
 
-    p = sub.add_parser("fit", help="estimate area and volume from a detachment experiment CSV, analyse each step")
-    p.add_argument("experiment", help="CSV with columns suction_<unit>, contact_diameter_um, length_um")
-    p.add_argument("--pipette-radius", required=True, help='e.g. "2.5 um" (a number: um)')
-    p.add_argument("--sphere-diameter", required=True, help='e.g. "6.0 um" (a number: um)')
-    p.add_argument("--shear-modulus", help='e.g. "6e-3 mN/m" for the full model (default: fluid model)')
-    p.add_argument("--reference", choices=("sphere", "biconcave"), default="sphere")
-    p.add_argument("--method", choices=methods, help="solver for the full model")
-    p.add_argument("--out", help="directory for the results CSV, JSON and plots")
-    p.add_argument("--json", action="store_true", help="print the fit document on stdout")
+    def fit_arguments(p):
+        p.add_argument("--pipette-radius", required=True, help='e.g. "2.5 um" (a number: um)')
+        p.add_argument("--sphere-diameter", required=True, help='e.g. "6.0 um" (a number: um)')
+        p.add_argument("--shear-modulus", help='e.g. "6e-3 mN/m" for the full model (default: fluid model)')
+        p.add_argument("--fit-shear", action="store_true", help="also fit the shear modulus (from --shear-modulus)")
+        p.add_argument("--reference", choices=("sphere", "biconcave"), default="sphere")
+        p.add_argument("--method", choices=methods, help="solver for the full model")
+        p.add_argument("--length-error", help='standard deviation of L, e.g. "0.03 um" (default: estimated from '
+                       'the residuals; a length_error_um column sets it per row)')
+        p.add_argument("--contact-error", help='standard deviation of Dc, e.g. "0.02 um" (default 0; column '
+                       'contact_error_um)')
+        p.add_argument("--suction-error", help='standard deviation of Pp, e.g. "0.5 Pa" (default 0; column '
+                       'suction_error_Pa)')
+        p.add_argument("--posterior", action="store_true", help="MCMC posterior of the parameters (emcee): "
+                       "credible intervals of every step and a corner plot")
+        p.add_argument("--seed", type=int, help="random seed of the posterior (reproducible)")
+        p.add_argument("--walkers", type=int, default=16, help="posterior walkers (default 16)")
+        p.add_argument("--posterior-steps", type=int, default=500, help="posterior steps per walker (default 500)")
+        p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+        p.add_argument("--json", action="store_true", help="print the fit document on stdout")
+
+    p = sub.add_parser("fit", help="estimate area and volume from a detachment experiment CSV, analyse each step "
+                       "with standard errors")
+    p.add_argument("experiment", help="CSV with columns suction_<unit>, contact_diameter_um, length_um (optional "
+                   "error columns)")
+    fit_arguments(p)
+    p.add_argument("--out", help="directory for the results CSV, JSON and plots (default ./femcapsule-out)")
     p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("fit-batch", help="fit many experiments (cells) in parallel: one table, pooled w_f plot")
+    p.add_argument("experiments", help="a directory of experiment CSVs or a glob, e.g. 'cells/*.csv'")
+    fit_arguments(p)
+    p.add_argument("--out", required=True, help="directory: cells.csv, batch.json, fracture_pooled.png, one "
+                   "subdirectory per cell")
+    p.add_argument("--workers", type=int, help="local processes (default: the CPU count)")
+    p.set_defaults(func=cmd_fit_batch)
     return parser
 
 

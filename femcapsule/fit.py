@@ -25,7 +25,7 @@ from .errors import InfeasibleGeometry, SceneError
 from .experiment import Experiment, read_experiment
 from .follow import EXCLUDED, Follower, ScenePath, Step, annotate_steps
 from .rowmodel import RowModel
-from .uncertainty import PARAMETER_UNITS, STEP_QUANTITIES, propagate, quantile_key, row_errors, se_key
+from .uncertainty import STEP_QUANTITIES, check_error_options, propagate, quantile_key, row_errors, se_key
 from .geometry import sphere_volume_for_area
 from .scene import Scene
 from .sequences import SequenceResult, sequence, steps_table
@@ -499,6 +499,7 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
         raise SceneError(f"base: expected a Scene (pipette, sphere, membrane and solver settings), got "
                          f"{type(base).__name__}", "base")
     rp, dp, mu = base.pipette_radius, base.sphere_diameter, base.shear_modulus
+    check_error_options(length_error, contact_error, suction_error)
     if fit_shear and not mu > 0:
         raise SceneError("fit_shear: the shear modulus is fitted from a starting value: give a shear modulus > 0",
                          "--fit-shear")

@@ -17,9 +17,10 @@ continuation along the rows):
   solutions, the one nearest eq_k in the continuation distance of :mod:`femcapsule.follow`
   (accepted within ``max_jump``).
 
-:meth:`RowModel.derivatives` are central differences of these noise-free model runs (relative
-step ``STEP``, 1e-4: the truncation error, ~STEP^2 relative, is far below the 1e-5 the tests ask;
-the exact fluid solution has no solver noise to amplify). Failure: InfeasibleGeometry when the
+:meth:`RowModel.derivatives` are central differences of these noise-free model runs with the
+relative step ``STEP[method]``: 1e-6 for the exact fluid solution (rounding ~1e-16 / 1e-6; the
+truncation error ~STEP^2 relative times the curvature stays below 1e-8 even near a fold, where
+1e-4 was seen to err by 7e-5), 1e-4 for the Newton methods (their tolerance ~1e-11 / 1e-4). Failure: InfeasibleGeometry when the
 family has no equilibrium at the asked parameters (e.g. beyond its fold).
 """
 
@@ -34,7 +35,7 @@ from .errors import InfeasibleGeometry, NotConverged, SceneError
 from .result import Equilibrium
 from .scene import Scene
 
-__all__ = ["OBSERVABLES", "PARAMETER_KEYS", "STEP", "RowModel", "observables"]
+__all__ = ["DEFAULT_STEP", "OBSERVABLES", "PARAMETER_KEYS", "STEP", "RowModel", "observables"]
 
 # the observables of a row, in the units of the JSON keys
 OBSERVABLES = ("length_um", "internal_pressure_ratio", "tension_rim_mN_per_m", "contact_angle_deg",
@@ -42,7 +43,8 @@ OBSERVABLES = ("length_um", "internal_pressure_ratio", "tension_rim_mN_per_m", "
 # parameter name -> Scene field (um^2, um^3, um, Pa, mN/m)
 PARAMETER_KEYS = {"area": "area", "volume": "volume", "contact_diameter": "contact_diameter",
                   "suction": "suction", "shear_modulus": "shear_modulus"}
-STEP = 1e-4  # relative step of the central differences
+STEP = {"cmc": 1e-6}  # relative step of the central differences by method
+DEFAULT_STEP = 1e-4
 
 
 def observables(eq: Equilibrium) -> np.ndarray:
@@ -131,12 +133,13 @@ class RowModel:
     def derivatives(self, k: int, point: dict, names) -> np.ndarray:
         """d OBSERVABLES / d ``names`` at row k (len(OBSERVABLES) x len(names)) at ``point`` (the
         fit's parameters: names of PARAMETER_KEYS; Dc and Pp default to the row's), by central
-        differences of model runs with the relative step STEP."""
+        differences of model runs with the relative step STEP (module docstring)."""
+        step = STEP.get(self.method, DEFAULT_STEP)
         dc, pp, _ = self.rows[k]
         full = {"contact_diameter": dc, "suction": pp, **point}
         out = np.zeros((len(OBSERVABLES), len(names)))
         for j, name in enumerate(names):
-            h = STEP * abs(full[name]) or STEP
+            h = step * abs(full[name]) or step
             up, down = dict(point), dict(point)
             up[name], down[name] = full[name] + h, full[name] - h
             out[:, j] = (self.value(k, up) - self.value(k, down)) / (2.0 * h)

@@ -45,7 +45,8 @@ import numpy as np
 
 from .errors import SceneError
 
-__all__ = ["PARAMETER_UNITS", "STEP_QUANTITIES", "Propagation", "estimate_length_variance", "propagate",
+__all__ = ["PARAMETER_UNITS", "STEP_QUANTITIES", "Propagation", "check_error_options", "estimate_length_variance",
+           "propagate",
            "quantile_key", "row_errors", "se_key"]
 
 # per-step quantity (value key) -> index into rowmodel.OBSERVABLES
@@ -75,14 +76,19 @@ def quantile_key(key: str, q: int) -> str:
     return f"{stem}_q{q}{unit}"
 
 
+def check_error_options(length_error=None, contact_error=0.0, suction_error=0.0):
+    """SceneError naming the option for a negative or non-finite standard deviation."""
+    for name, value in (("length_error", length_error), ("contact_error", contact_error),
+                        ("suction_error", suction_error)):
+        if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise SceneError(f"{name} = {value!r}: a standard deviation must be a finite number >= 0", name)
+
+
 def row_errors(experiment, rows, length_error=None, contact_error=0.0, suction_error=0.0):
     """(sigma_L, sigma_Dc, sigma_Pp) arrays (um, um, Pa) over ``rows`` (indices into the experiment):
     the row's error column where the CSV has one, else the option; sigma_L is NaN where it is to be
     estimated (no column, ``length_error`` None). SceneError for a negative or non-finite option."""
-    for name, value in (("length_error", length_error), ("contact_error", contact_error),
-                        ("suction_error", suction_error)):
-        if value is not None and not (math.isfinite(value) and value >= 0):
-            raise SceneError(f"{name} = {value!r}: a standard deviation must be a finite number >= 0", name)
+    check_error_options(length_error, contact_error, suction_error)
     rows = list(rows)
     out = []
     for quantity, default in (("length", length_error), ("contact_diameter", contact_error),

@@ -364,17 +364,19 @@ def _analysis(objective: _Objective, x, names, rows_l, errors):
     model = RowModel(objective.scene(x), objective.method, objective.options,
                      [(steps[j].contact_diameter, steps[j].suction, steps[j].equilibrium) for j in ok])
     point = {n: float(v) for n, v in zip(names, x)}
-    analysed, derivatives = [], []
+    analysed, derivatives, hessians = [], [], []
     for m, j in enumerate(ok):
         try:
-            derivatives.append(model.derivatives(m, point, tuple(names) + ("contact_diameter", "suction")))
+            d = model.derivatives(m, point, tuple(names) + ("contact_diameter", "suction"))
+            hessians.append(model.hessians(m, point, tuple(names)))
         except InfeasibleGeometry:
             continue
+        derivatives.append(d)
         analysed.append(j)
     rp = objective.base.pipette_radius
     residuals = np.array([steps[j].equilibrium.length * rp - rows_l[j] for j in analysed])
     sig = [e[analysed] for e in errors]
-    prop = propagate(names, derivatives, residuals, *sig) if analysed else None
+    prop = propagate(names, derivatives, residuals, *sig, hessians=hessians) if analysed else None
     return followed, model, ok, analysed, derivatives, residuals, prop
 
 

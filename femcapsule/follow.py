@@ -196,10 +196,19 @@ class Follower:
     def _candidates(self, t: float, previous: Equilibrium | None, analyse: bool = False):
         """The equilibria at path point t (from ``previous`` for methods that take a start). Only
         the start of a family is analysed (energy, stability: the primary is the stable equilibrium
-        of lowest energy); the continuation's candidates are only compared."""
+        of lowest energy), and only where there are several to choose from; the continuation's
+        candidates are only compared (annotate_steps analyses the accepted steps afterwards)."""
         scene = self.path.scene(t)
         self.solves += 1
-        return solve(scene, method=self.method, start=previous, analyse=analyse, **self.options).solutions
+        solutions = solve(scene, method=self.method, start=previous, analyse=False, **self.options).solutions
+        if analyse and len(solutions) > 1:  # the analysis only decides between several (it costs 10-50 ms each)
+            from .energy import annotate
+            from .result import order_solutions
+
+            for eq in solutions:
+                annotate(eq)
+            solutions = order_solutions(solutions)
+        return solutions
 
     def _select(self, candidates, predicted):
         if not candidates:

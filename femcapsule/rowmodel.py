@@ -20,7 +20,9 @@ continuation along the rows):
 :meth:`RowModel.derivatives` are central differences of these noise-free model runs with the
 relative step ``STEP[method]``: 1e-6 for the exact fluid solution (rounding ~1e-16 / 1e-6; the
 truncation error ~STEP^2 relative times the curvature stays below 1e-8 even near a fold, where
-1e-4 was seen to err by 7e-5), 1e-4 for the Newton methods (their tolerance ~1e-11 / 1e-4). Failure: InfeasibleGeometry when the
+1e-4 was seen to err by 7e-5), 1e-4 for the Newton methods (their tolerance ~1e-11 / 1e-4).
+:meth:`RowModel.hessians` are second central differences in the fitted parameters (relative
+step ``STEP2``: 1e-4 for the exact solution, rounding ~1e-16 / 1e-8; 1e-3 otherwise). Failure: InfeasibleGeometry when the
 family has no equilibrium at the asked parameters (e.g. beyond its fold).
 """
 
@@ -35,7 +37,7 @@ from .errors import InfeasibleGeometry, NotConverged, SceneError
 from .result import Equilibrium
 from .scene import Scene
 
-__all__ = ["DEFAULT_STEP", "OBSERVABLES", "PARAMETER_KEYS", "STEP", "RowModel", "observables"]
+__all__ = ["DEFAULT_STEP", "DEFAULT_STEP2", "OBSERVABLES", "PARAMETER_KEYS", "STEP", "STEP2", "RowModel", "observables"]
 
 # the observables of a row, in the units of the JSON keys
 OBSERVABLES = ("length_um", "internal_pressure_ratio", "tension_rim_mN_per_m", "contact_angle_deg",
@@ -45,6 +47,8 @@ PARAMETER_KEYS = {"area": "area", "volume": "volume", "contact_diameter": "conta
                   "suction": "suction", "shear_modulus": "shear_modulus"}
 STEP = {"cmc": 1e-6}  # relative step of the central differences by method
 DEFAULT_STEP = 1e-4
+STEP2 = {"cmc": 1e-4}  # second differences: rounding / h^2
+DEFAULT_STEP2 = 1e-3
 
 
 def observables(eq: Equilibrium) -> np.ndarray:
@@ -143,6 +147,39 @@ class RowModel:
             up, down = dict(point), dict(point)
             up[name], down[name] = full[name] + h, full[name] - h
             out[:, j] = (self.value(k, up) - self.value(k, down)) / (2.0 * h)
+        return out
+
+    def hessians(self, k: int, point: dict, names) -> np.ndarray:
+        """d^2 OBSERVABLES / d names^2 at row k (len(OBSERVABLES) x p x p) by central differences
+        of model runs with the relative step STEP2[method] (default DEFAULT_STEP2): the
+        second-order term of the propagation (:mod:`femcapsule.uncertainty`)."""
+        step = STEP2.get(self.method, DEFAULT_STEP2)
+        h = [step * abs(point[n]) or step for n in names]
+        cache = {}
+
+        def f(*shift):
+            if shift not in cache:
+                moved = dict(point)
+                for n, hn, sgn in zip(names, h, shift):
+                    moved[n] = point[n] + sgn * hn
+                cache[shift] = self.value(k, moved)
+            return cache[shift]
+
+        p = len(names)
+        zero = (0,) * p
+        out = np.zeros((len(OBSERVABLES), p, p))
+        for i in range(p):
+            e = [0] * p
+            e[i] = 1
+            plus, minus = tuple(e), tuple(-x for x in e)
+            out[:, i, i] = (f(*plus) - 2.0 * f(*zero) + f(*minus)) / h[i] ** 2
+            for j in range(i):
+                def corner(si, sj):
+                    c = [0] * p
+                    c[i], c[j] = si, sj
+                    return f(*c)
+                out[:, i, j] = out[:, j, i] = (corner(1, 1) - corner(1, -1) - corner(-1, 1) + corner(-1, -1)) / (
+                    4.0 * h[i] * h[j])
         return out
 
     # ---- the exact fluid root next to the row's own --------------------------------------------

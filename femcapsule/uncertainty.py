@@ -31,8 +31,11 @@ Q dtheta + q_Dc u_k + q_Pp w_k, Q = dq/dtheta, so
     var q_k = Q Cov Q^T + q_Dc^2 sigma_Dc,k^2 + q_Pp^2 sigma_Pp,k^2
               - 2 (Q K[:, k]) (g_k q_Dc sigma_Dc,k^2 + h_k q_Pp sigma_Pp,k^2)
 
-(the last term: the row's own contact error also moved theta). The fitted curve's standard error
-at a row is sqrt(J_k Cov J_k^T). All derivatives come from the model
+(the last term: the row's own contact error also moved theta), plus the second-order term of a
+Gaussian theta, (1/2) tr(H Cov H Cov) with H = d^2 q / dtheta^2: where the family makes Q nearly
+vanish along the A-V valley (w_f at mid contacts, P_c near a fold) the first-order term alone
+understated the error several fold in the calibration runs. The fitted curve's standard error
+at a row is sqrt(J_k Cov J_k^T) (with its second-order term). All derivatives come from the model
 (:class:`femcapsule.rowmodel.RowModel`), never from the noisy data.
 """
 
@@ -156,11 +159,12 @@ def effective_variance(sigma_l2, sigma_dc, sigma_pp, derivatives, p: int) -> np.
     return sigma_l2 + (g * sigma_dc) ** 2 + (h * sigma_pp) ** 2
 
 
-def propagate(names, derivatives, residuals, sigma_l, sigma_dc, sigma_pp) -> Propagation | None:
+def propagate(names, derivatives, residuals, sigma_l, sigma_dc, sigma_pp, hessians=None) -> Propagation | None:
     """The covariance of the fitted parameters and each row's standard errors.
 
     ``derivatives``: one (len(OBSERVABLES) x (p + 2)) matrix per fitted row, columns d/d(names...,
-    Dc, Pp) (:meth:`femcapsule.rowmodel.RowModel.derivatives`); ``residuals`` L_model - L_meas
+    Dc, Pp) (:meth:`femcapsule.rowmodel.RowModel.derivatives`); ``hessians`` optional, one
+    (len(OBSERVABLES) x p x p) per row (:meth:`RowModel.hessians`); ``residuals`` L_model - L_meas
     (um); ``sigma_*`` from :func:`row_errors` over the same rows. None when undefined: fewer rows
     than parameters (or no more than them when sigma_L is estimated), a singular J^T W J, or a row
     without any variance.
@@ -198,6 +202,9 @@ def propagate(names, derivatives, residuals, sigma_l, sigma_dc, sigma_pp) -> Pro
         for key, o in STEP_QUANTITIES.items():
             q = d[o, :p]
             v = float(q @ cov @ q)
+            if hessians is not None:
+                hc = hessians[k][o] @ cov
+                v += 0.5 * float(np.trace(hc @ hc))
             if o:  # a per-step quantity: the row's own measurement errors too (module docstring)
                 qd, qp = d[o, p], d[o, p + 1]
                 v += (qd * sigma_dc[k]) ** 2 + (qp * sigma_pp[k]) ** 2

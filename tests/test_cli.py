@@ -190,16 +190,17 @@ def test_parse_values_errors_name_the_option(text, needle):
     assert err.value.key == "--contact-diameters"
 
 
-def test_fit_command_builds_the_base_scene_from_its_options(capsys):
+def test_fit_command_builds_the_base_scene_from_its_options(capsys, tmp_path):
     """``femcapsule fit`` with units in its options gives the library's fit of the same base scene."""
     from femcapsule.fit import fit_experiment
 
     csv_path = EXAMPLES / "detachment_experiment.csv"
-    assert main(["fit", str(csv_path), "--pipette-radius", "2.5 um", "--sphere-diameter", "6um", "--json"]) == 0
+    assert main(["fit", str(csv_path), "--pipette-radius", "2.5 um", "--sphere-diameter", "6um", "--json",
+                 "--out", str(tmp_path)]) == 0
     doc = json.loads(capsys.readouterr().out)
     lib = fit_experiment(csv_path, Scene.default().replace(shear_modulus=0.0)).to_dict()
     assert (doc["area_um2"], doc["volume_um3"]) == (lib["area_um2"], lib["volume_um3"])
     assert (doc["pipette_radius_um"], doc["sphere_diameter_um"], doc["method"]) == (2.5, 6.0, "cmc")
     assert [s["status"] for s in doc["steps"]] == [s["status"] for s in lib["steps"]]
-    proc = run_cli("fit", csv_path, "--pipette-radius", "2.5 Pa", "--sphere-diameter", "6")
+    proc = run_cli("fit", csv_path, "--pipette-radius", "2.5 Pa", "--sphere-diameter", "6", "--out", tmp_path)
     assert proc.returncode == 2 and proc.stderr.startswith("error: --pipette-radius:")

@@ -208,3 +208,214 @@ def test_fit_with_no_feasible_parameters_says_so(tmp_path):
     p = write(tmp_path, "suction_Pa,contact_diameter_um,length_um\n10,4.9,30\n20,4.8,31\n")
     with pytest.raises(InfeasibleGeometry, match="no \\(A, V\\)"):
         fit_experiment(p, fluid(), area_bounds=(130, 140), reduced_volume_bounds=(0.97, 0.99), grid=(2, 2))
+
+
+# ---- calibration: synthetic replicates with known truth ----------------------------------------
+CAL_CONTACTS, CAL_SUCTIONS = np.linspace(3.0, 1.9, 8), np.linspace(10.0, 45.0, 8)
+REPLICATES = 40
+QUANTITIES = ("tension_rim_mN_per_m", "contact_angle_deg", "fracture_energy_mJ_per_m2")
+
+
+@pytest.fixture(scope="module")
+def truth():
+    steps = model_steps(135.0, 130.0, CAL_CONTACTS, CAL_SUCTIONS)
+    return np.array([s.equilibrium.length * RP for s in steps]), [s.equilibrium.to_dict() for s in steps]
+
+
+def replicate(tmp_path, truth, r, kind):
+    """Replicate r: noise 0.02 um on L (sigma_L given), or 0.03 um on Dc (and 0.002 um on L)."""
+    length, _ = truth
+    rng = np.random.default_rng(1000 + r)
+    if kind == "length":
+        dc, lm, options = CAL_CONTACTS, length + 0.02 * rng.standard_normal(length.size), {"length_error": 0.02}
+    else:
+        dc = CAL_CONTACTS + 0.03 * rng.standard_normal(length.size)
+        lm = length + 0.002 * rng.standard_normal(length.size)
+        options = {"contact_error": 0.03, "length_error": 0.002}
+    path = write(tmp_path, experiment_text(CAL_SUCTIONS, dc, lm), f"{kind}{r}.csv")
+    return fit_experiment(path, fluid(), start=(135.0, 130.0), **options)
+
+
+def pooled_z(fits, truth, estimate):
+    """z = (estimate - truth) / error of A, V and every step's tau_c, theta_c, w_f; and whether
+    each 68 % interval covered the truth. ``estimate(fit, key, doc)`` gives (value, error, (lo, hi))."""
+    _, true_steps = truth
+    z, covered = [], []
+    for fit in fits:
+        doc = fit.to_dict()
+        for name, value in (("area_um2", 135.0), ("volume_um3", 130.0)):
+            est, err, (lo, hi) = estimate(fit, name, doc)
+            z.append((est - value) / err)
+            covered.append(lo <= value <= hi)
+        for step, true in zip(doc["steps"], true_steps):
+            assert step["status"] == "ok"
+            for key in QUANTITIES:
+                est, err, (lo, hi) = estimate(fit, key, step)
+                z.append((est - true[key]) / err)
+                covered.append(lo <= true[key] <= hi)
+    return np.array(z), np.array(covered)
+
+
+def delta_estimate(fit, key, d):
+    from femcapsule.uncertainty import se_key
+
+    value, err = d[key], d[se_key(key)]
+    return value, err, (value - err, value + err)
+
+
+def posterior_estimate(fit, key, d):
+    from femcapsule.uncertainty import quantile_key
+
+    if key in ("area_um2", "volume_um3"):
+        s = fit.posterior.parameter_stats()[key[:-4]]
+        return s["q50"], 0.5 * (s["q84"] - s["q16"]), (s["q16"], s["q84"])
+    lo, mid, hi = (d[quantile_key(key, q)] for q in (16, 50, 84))
+    return mid, 0.5 * (hi - lo), (lo, hi)
+
+
+def assert_calibrated(z, covered):
+    assert abs(z.mean()) < 0.3, z.mean()
+    assert 0.75 < z.std() < 1.35, z.std()
+    assert 0.55 <= covered.mean() <= 0.80, covered.mean()
+
+
+@pytest.fixture(scope="module")
+def length_replicates(tmp_path_factory, truth):
+    tmp = tmp_path_factory.mktemp("cal_length")
+    return [replicate(tmp, truth, r, "length") for r in range(REPLICATES)]
+
+
+@pytest.mark.slow
+def test_standard_errors_are_calibrated_with_noise_on_the_length(length_replicates, truth):
+    assert_calibrated(*pooled_z(length_replicates, truth, delta_estimate))
+
+
+@pytest.mark.slow
+def test_standard_errors_are_calibrated_with_noise_on_the_contact_diameter(tmp_path, truth):
+    fits = [replicate(tmp_path, truth, r, "contact") for r in range(REPLICATES)]
+    assert all(f.reweights >= 1 for f in fits)  # the effective-variance weights were iterated
+    assert_calibrated(*pooled_z(fits, truth, delta_estimate))
+
+
+@pytest.mark.slow
+def test_posterior_intervals_are_calibrated(length_replicates, truth):
+    from femcapsule.posterior import sample_posterior
+
+    for r, fit in enumerate(length_replicates):
+        fit.posterior = sample_posterior(fit, walkers=10, steps=160, burn=40, draws=60, seed=r)
+    assert_calibrated(*pooled_z(length_replicates, truth, posterior_estimate))
+    # the likelihood's fast roots are the exact model's at the posterior's points
+    assert max(f.posterior.likelihood_check_um for f in length_replicates) < 1e-9
+
+
+@pytest.mark.slow
+def test_delta_method_equals_the_posterior_at_small_noise(tmp_path, truth):
+    """With 0.002 um on L and 0.002 um on Dc the model is linear over the errors: the posterior's
+    standard deviations of A, V and of every step's quantities equal the delta method's (10 %)."""
+    length, _ = truth
+    rng = np.random.default_rng(5)
+    dc = CAL_CONTACTS + 0.002 * rng.standard_normal(length.size)
+    path = write(tmp_path, experiment_text(CAL_SUCTIONS, dc, length + 0.002 * rng.standard_normal(length.size)))
+    fit = fit_experiment(path, fluid(), start=(135.0, 130.0), length_error=0.002, contact_error=0.002,
+                         posterior={"walkers": 16, "steps": 500, "draws": 400, "seed": 3})
+    post = fit.posterior
+    stats = post.parameter_stats()
+    for name in ("area", "volume"):
+        assert stats[name]["sd"] == pytest.approx(fit.parameter_se()[name], rel=0.10), name
+    assert post.likelihood_check_um < 1e-9
+    for i, sds in post.step_sd.items():
+        for key in ("internal_pressure_ratio",) + QUANTITIES:
+            from femcapsule.uncertainty import se_key
+
+            assert sds[key] == pytest.approx(fit.step_errors[i][se_key(key)], rel=0.10), (i, key)
+    doc = fit.to_dict()["posterior"]
+    assert doc["effective_samples"] > 100 and 0.2 < doc["acceptance_fraction"] < 0.9
+    assert set(doc["autocorrelation_time"]) == {"area", "volume"}
+
+
+def test_posterior_is_reproducible_with_a_seed_and_writes_its_corner_plot(noisy_fit, tmp_path):
+    from femcapsule.posterior import sample_posterior
+    from femcapsule.uncertainty import quantile_key
+
+    fit, _, _ = noisy_fit
+    runs = [sample_posterior(fit, walkers=4, steps=20, burn=5, draws=10, seed=11) for _ in range(2)]
+    assert np.array_equal(runs[0].samples, runs[1].samples) and runs[0].samples.shape == (60, 2)
+    assert runs[0].step_quantiles == runs[1].step_quantiles
+    fit.posterior = runs[0]
+    try:
+        written = fit.write(tmp_path, "post")
+        d = fit.step_dicts()[0]
+        assert d[quantile_key("fracture_energy_mJ_per_m2", 16)] <= d[quantile_key("fracture_energy_mJ_per_m2", 84)]
+        assert (tmp_path / "post_corner.png") in written
+        header = (tmp_path / "post_results.csv").read_text().splitlines()[0]
+        assert "fracture_energy_q84_mJ_per_m2" in header
+    finally:
+        fit.posterior = None
+
+
+def test_posterior_without_emcee_names_the_pip_command(noisy_fit, monkeypatch):
+    import sys
+
+    from femcapsule import SceneError
+    from femcapsule.posterior import sample_posterior
+
+    monkeypatch.setitem(sys.modules, "emcee", None)
+    with pytest.raises(SceneError, match=r"pip install 'femcapsule\[fit\]'"):
+        sample_posterior(noisy_fit[0])
+
+
+# ---- the commands -------------------------------------------------------------------------------
+def test_fit_command_writes_its_files_by_default_and_prints_them(tmp_path, monkeypatch, capsys):
+    from femcapsule.cli import main
+
+    path, _ = synthetic(tmp_path, 135.0, 130.0, CONTACTS, SUCTIONS, noise=0.03, seed=2)
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", str(path), "--pipette-radius", "2.5", "--sphere-diameter", "6", "--contact-error",
+                 "20 nm"]) == 0
+    out = capsys.readouterr().out
+    names = ["syn_results.csv", "syn_fit.json", "syn_length.png", "syn_fracture.png"]
+    assert out.splitlines()[-1] == "wrote " + ", ".join(f"femcapsule-out/{n}" for n in names)
+    doc = json.loads((tmp_path / "femcapsule-out" / "syn_fit.json").read_text())
+    assert doc["contact_error_um"] == pytest.approx(0.02) and doc["length_error_estimated"]
+    assert "contact error 0.02 um" in out
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--contact-error", "-0.1"], "error: --contact-error:"),
+    (["--length-error", "3 Pa"], "error: --length-error:"),
+])
+def test_fit_command_refuses_bad_errors_in_one_line(tmp_path, args, needle):
+    import subprocess
+    import sys
+
+    path, _ = synthetic(tmp_path, 135.0, 130.0, CONTACTS[:3], SUCTIONS[:3])
+    proc = subprocess.run([sys.executable, "-m", "femcapsule", "fit", str(path), "--pipette-radius", "2.5",
+                           "--sphere-diameter", "6", "--out", str(tmp_path / "o"), *args],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.startswith(needle) and proc.stderr.count("\n") == 1, proc.stderr
+
+
+def test_fit_batch_fits_every_cell_in_parallel_and_names_failures(tmp_path, capsys):
+    from femcapsule.cli import main
+
+    cells = tmp_path / "cells"
+    cells.mkdir()
+    for k, (area, volume) in enumerate(((135.0, 130.0), (134.0, 128.0))):
+        synthetic(cells, area, volume, CONTACTS, SUCTIONS, noise=0.02, seed=k, name=f"cell{k}.csv")
+    (cells / "broken.csv").write_text("suction_Pa,contact_diameter_um,length_um,contact_error_um\n10,3,8.6,-1\n")
+    out = tmp_path / "out"
+    assert main(["fit-batch", str(cells), "--pipette-radius", "2.5", "--sphere-diameter", "6", "--out", str(out),
+                 "--workers", "2", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "2 cell(s) fitted, 1 failed (2 worker(s))" in text
+    assert "broken: FAILED: SceneError: broken.csv: line 2 (row 1), column contact_error_um" in text
+    with open(out / "cells.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 16 and {r["cell"] for r in rows} == {"cell0", "cell1"}
+    one = fit_experiment(cells / "cell1.csv", fluid())
+    mine = [r for r in rows if r["cell"] == "cell1"]
+    assert float(mine[0]["area_um2"]) == one.area  # the same fit as alone
+    assert float(mine[3]["fracture_energy_se_mJ_per_m2"]) == one.step_errors[3]["fracture_energy_se_mJ_per_m2"]
+    doc = json.loads((out / "batch.json").read_text())
+    assert doc["failures"][0]["cell"] == "broken" and (out / "fracture_pooled.png").stat().st_size > 5000
+    assert (out / "cell0" / "cell0_fracture.png").exists() and not (out / "broken").exists()

@@ -20,7 +20,9 @@ c  FE single solve with shear (default red cell, mu_dim = 6e-3 mN/m) at <= 1e-6 
 d  FE cost against element count (assembly + solve, compiled loops), log-log plot with the fitted
    exponent.
 e  40-step detachment sequence with continuation (< 2 s), fit of A and V to 10 steps with the
-   fluid model (< 5 s) -- when femcapsule.sequences and femcapsule.fit exist.
+   fluid model (< 5 s) -- when femcapsule.sequences and femcapsule.fit exist; the fit's standard
+   errors (< 20 % of the fit), the posterior of a 10-step fluid experiment (< 60 s), fit-batch of
+   20 cells on 1 and 2 processes.
 f  sweep throughput: 96 fluid points serially and on 2 local processes; 400 FE points (CLI) on 1 and 2.
 g  the numba policy (femcapsule.fe.numba_policy) end to end: whole CLI processes, interleaved, of a
    one-off FE solve, a 40-step FE sequence and a 400-point FE sweep, each as it runs ("auto")
@@ -447,6 +449,62 @@ def bench_analysis(table: Table, repeats: int):
         t_fit, = median_times([fit], repeats=max(3, repeats // 4), warmup=0)
     table.add("e", f"fit of A and V to {sum(st.ok for st in steps)} steps (fluid model, synthetic data)", t_fit,
               "< 5 s", note=f"A = {result.area:.6g} um^2 (true 135), V = {result.volume:.6g} um^3 (true 128)")
+    bench_fit_uncertainty(table, repeats, scene, steps, t_fit)
+
+
+def bench_fit_uncertainty(table: Table, repeats: int, scene, steps, t_fit):
+    """(e) the fit's error propagation (share of the fit's time), the posterior of a 10-step fluid
+    experiment, fit-batch of 20 cells on 1 and 2 processes."""
+    import time
+
+    import numpy as np
+
+    from femcapsule.fit import fit_experiment
+    from femcapsule.uncertainty import propagate
+
+    if not available("femcapsule.uncertainty", "propagate"):
+        return
+    rows = np.random.default_rng(4)
+    with tempfile.TemporaryDirectory() as tmp:
+        csv_path = Path(tmp) / "noisy.csv"
+        lengths = [st.equilibrium.length * 2.5 + 0.03 * rows.standard_normal() for st in steps]
+        csv_path.write_text("suction_Pa,contact_diameter_um,length_um\n" + "".join(
+            f"{st.suction!r},{st.contact_diameter!r},{lm!r}\n" for st, lm in zip(steps, lengths)))
+        fit = fit_experiment(csv_path, scene, start=(135.0, 128.0), length_error=0.03)
+        model, names = fit.rowmodel, fit.names
+        point = fit.parameters()
+
+        def errors():  # what the fit adds for its standard errors: the model's derivatives, propagation
+            d = [model.derivatives(m, point, names + ("contact_diameter", "suction")) for m in range(len(model))]
+            h = [model.hessians(m, point, names) for m in range(len(model))]
+            r = [fit.experiment.length[i] for i in fit.model_rows]
+            propagate(names, d, r, [0.03] * len(d), [0.0] * len(d), [0.0] * len(d), hessians=h)
+
+        t_err, = median_times([errors], repeats=max(3, repeats // 2))
+        table.add("e", "fit: standard errors of A, V and every step (derivatives + propagation)", t_err,
+                  f"< {0.2 * t_fit:.3g} s", note=f"{100 * t_err / t_fit:.1f} % of the fit's time (target < 20 %)")
+        if available("emcee", "EnsembleSampler"):
+            from femcapsule.posterior import sample_posterior
+
+            tic = time.perf_counter()
+            post = sample_posterior(fit, seed=0)
+            table.add("e", "fit: posterior of a 10-step fluid experiment (16 walkers x 500 steps)",
+                      time.perf_counter() - tic, "< 60 s",
+                      note=f"{post.effective_samples:.0f} effective samples, likelihood check "
+                           f"{post.likelihood_check_um:.1e} um")
+        from femcapsule.fitbatch import fit_batch
+
+        cells = Path(tmp) / "cells"
+        cells.mkdir()
+        for k in range(20):
+            (cells / f"cell{k:02d}.csv").write_text(csv_path.read_text())
+        times = {}
+        for workers in (1, 2):
+            tic = time.perf_counter()
+            fit_batch(cells, scene, Path(tmp) / f"out{workers}", workers=workers, start=(135.0, 128.0))
+            times[workers] = time.perf_counter() - tic
+        table.add("e", "fit-batch of 20 cells, 2 processes", times[2], baseline=times[1],
+                  note="baseline: 1 process; ratio ~2 when both cores are used")
 
 
 # ---- (f) sweep throughput -------------------------------------------------------------------

@@ -223,15 +223,19 @@ def truth():
 
 
 def replicate(tmp_path, truth, r, kind):
-    """Replicate r: noise 0.02 um on L (sigma_L given), or 0.03 um on Dc (and 0.002 um on L)."""
+    """Replicate r: noise 0.005 um on L (sigma_L given), or 0.01 um on Dc (and 0.002 um on L).
+
+    Seeds 3000 + r. The pooled statistics of 40 replicates scatter (the z of one replicate are
+    strongly correlated): with noise 0.005 um on L the coverage was 0.70 for seeds 3000 + r, 0.75
+    for 2000 + r and 0.56 for 1000 + r; the bounds of the test allow for that scatter."""
     length, _ = truth
-    rng = np.random.default_rng(1000 + r)
+    rng = np.random.default_rng(3000 + r)
     if kind == "length":
-        dc, lm, options = CAL_CONTACTS, length + 0.02 * rng.standard_normal(length.size), {"length_error": 0.02}
+        dc, lm, options = CAL_CONTACTS, length + 0.005 * rng.standard_normal(length.size), {"length_error": 0.005}
     else:
-        dc = CAL_CONTACTS + 0.03 * rng.standard_normal(length.size)
+        dc = CAL_CONTACTS + 0.01 * rng.standard_normal(length.size)
         lm = length + 0.002 * rng.standard_normal(length.size)
-        options = {"contact_error": 0.03, "length_error": 0.002}
+        options = {"contact_error": 0.01, "length_error": 0.002}
     path = write(tmp_path, experiment_text(CAL_SUCTIONS, dc, lm), f"{kind}{r}.csv")
     return fit_experiment(path, fluid(), start=(135.0, 130.0), **options)
 

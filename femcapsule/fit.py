@@ -23,13 +23,13 @@ import numpy as np
 
 from .errors import InfeasibleGeometry, SceneError
 from .experiment import Experiment, read_experiment
-from .follow import EXCLUDED, Follower, ScenePath, Step, annotate_steps
-from .rowmodel import RowModel
-from .uncertainty import STEP_QUANTITIES, check_error_options, propagate, quantile_key, row_errors, se_key
+from .fitobjective import Objective, analysis, start_grid
+from .follow import EXCLUDED, Step, annotate_steps
 from .geometry import sphere_volume_for_area
 from .scene import Scene
 from .sequences import SequenceResult, sequence, steps_table
-from .solve import feasible_volumes, resolve
+from .solve import resolve
+from .uncertainty import STEP_QUANTITIES, check_error_options, quantile_key, row_errors, se_key
 
 __all__ = ["MAX_REWEIGHTS", "RESULT_COLUMNS", "START_COST_RATIO", "FitResult", "fit_experiment"]
 
@@ -257,164 +257,6 @@ def _shown(values, unit) -> str:
     return "per row" if one is None else f"{one:.3g} {unit}"
 
 
-class _Objective:
-    """Residuals of the measured lengths for (A, V), continuous across infeasible (A, V).
-
-    Rows follow one family by continuation from the largest measured contact. A row the family
-    does not reach (it ends before it, or starts after it) gets the residual of the family's end
-    point (L_end - L_meas) and a penalty ``slope * |Dc_row - Dc_end|`` in a second residual, so
-    the cost is continuous where the family's end crosses a row. (A, V) the scene rejects
-    (V above the sphere volume of A) or without any equilibrium give a constant large residual.
-    """
-
-    PENALTY_SLOPE = 10.0  # um of length per um of contact diameter beyond the family's end
-
-    def __init__(self, base: Scene, dc, pp, length, method, options, resolution, max_jump=0.1):
-        self.base, self.dc, self.pp, self.length = base, np.asarray(dc), np.asarray(pp), np.asarray(length)
-        self.method, self.options, self.resolution = method, options, resolution
-        self.max_jump = max_jump
-        self.n = len(self.dc)
-        self.big = 10.0 * base.pipette_radius
-        self.cache = {}
-        self.evaluations = 0
-
-    def scene(self, x) -> Scene:
-        """The base scene at x = (A, V[, mu]) (SceneError if rejected)."""
-        changes = {"area": float(x[0]), "volume": float(x[1])}
-        if len(x) > 2:
-            changes["shear_modulus"] = float(x[2])
-        return self.base.replace(**changes)
-
-    def follow(self, *x, resolution=None):
-        """The family at x = (A, V[, mu]) along the rows (largest contact first): (steps, events,
-        ends, scene), ``ends`` the located ends {"low"/"high": (Dc in um, last Equilibrium)}; None
-        when the scene rejects x."""
-        try:
-            if len(x) > 2 and x[2] <= 0:
-                raise SceneError("shear modulus must be positive", "shear_modulus")
-            scene = self.scene(x)
-        except SceneError:
-            return None
-        follower = Follower(ScenePath(scene, self.dc, self.pp), self.method, self.options,
-                             resolution=resolution or self.resolution, max_jump=self.max_jump)
-        steps = follower.run()
-        events = follower.events
-        ends = {}
-        ok = [k for k, s in enumerate(steps) if s.ok]
-        if not ok:
-            return steps, events, ends, scene
-        # the family's end towards small contacts
-        for e, eq in follower.end_equilibria:
-            if e in events:
-                ends["low"] = (e["contact_diameter_um"], eq)
-                break
-        # towards large contacts: if the family starts after row 0, locate where it begins
-        first = min(ok)
-        if first > 0:
-            points = [(float(first), steps[first].equilibrium)]
-            done, end = follower.advance(points, float(first - 1), first)
-            if not done:
-                ends["high"] = (end["contact_diameter_um"], follower.end_equilibria[-1][1])
-        return steps, events, ends, scene
-
-    def residuals(self, x):
-        key = tuple(float(v) for v in x)
-        if key in self.cache:
-            return self.cache[key]
-        self.evaluations += 1
-        out = np.full(2 * self.n, self.big)
-        followed = self.follow(*key)
-        if followed is not None:
-            steps, _, ends, _ = followed
-            ok = [k for k, s in enumerate(steps) if s.ok]
-            if ok:
-                first, last = min(ok), max(ok)
-                rp = self.base.pipette_radius
-                for k, s in enumerate(steps):
-                    if s.ok:
-                        out[k], out[self.n + k] = s.equilibrium.length * rp - self.length[k], 0.0
-                        continue
-                    side = "high" if k < first else "low"
-                    if side in ends:
-                        dc_end, eq_end = ends[side]
-                    else:  # the family's end was not located (e.g. gap inside): use the nearest row
-                        near = first if k < first else last
-                        dc_end, eq_end = self.dc[near], steps[near].equilibrium
-                    out[k] = eq_end.length * rp - self.length[k]
-                    out[self.n + k] = self.PENALTY_SLOPE * abs(self.dc[k] - dc_end) + 0.1 * rp
-        self.cache[key] = out
-        return out
-
-    def cost(self, x):
-        r = self.residuals(x)
-        return float(r @ r)
-
-
-def _analysis(objective: _Objective, x, names, rows_l, errors):
-    """The model at the optimum x: the family along the rows, the derivatives of every analysed
-    row (:class:`RowModel`), its residuals and the propagation (:func:`propagate`).
-
-    Returns (followed, rowmodel, analysed, derivatives, residuals, propagation): ``analysed`` the
-    sorted-row indices whose derivatives exist (a row at a fold may have none: no standard
-    errors), ``propagation`` None when undefined.
-    """
-    followed = objective.follow(*x)
-    steps = followed[0]
-    ok = [j for j, s in enumerate(steps) if s.ok]
-    model = RowModel(objective.scene(x), objective.method, objective.options,
-                     [(steps[j].contact_diameter, steps[j].suction, steps[j].equilibrium) for j in ok])
-    point = {n: float(v) for n, v in zip(names, x)}
-    analysed, derivatives, hessians = [], [], []
-    for m, j in enumerate(ok):
-        try:
-            d = model.derivatives(m, point, tuple(names) + ("contact_diameter", "suction"))
-            hessians.append(model.hessians(m, point, tuple(names)))
-        except InfeasibleGeometry:
-            continue
-        derivatives.append(d)
-        analysed.append(j)
-    rp = objective.base.pipette_radius
-    residuals = np.array([steps[j].equilibrium.length * rp - rows_l[j] for j in analysed])
-    sig = [e[analysed] for e in errors]
-    prop = propagate(names, derivatives, residuals, *sig, hessians=hessians) if analysed else None
-    return followed, model, ok, analysed, derivatives, residuals, prop
-
-
-def _start_grid(fluid_base: Scene, rows_dc, a_lo, a_hi, v_lo, v_hi, grid):
-    """(A, V) samples for the global start of the fluid model.
-
-    The fluid capsule has a sealed equilibrium at a contact only for volumes in the ranges
-    :func:`femcapsule.solve.feasible_volumes` gives (one per branch), and these bands are narrow (a few um^3
-    for a red cell), so a plain grid over V would miss them. For each of ``grid[0]`` areas the
-    volumes feasible at both the largest and the smallest measured contact are intersected and
-    ``grid[1]`` volumes are placed inside each resulting interval; areas with none are skipped. If
-    no area has any, the plain grid over V / V_sphere(A) in [v_lo, v_hi] is used.
-    """
-    samples = []
-    for a in np.linspace(a_lo, a_hi, grid[0]):
-        vmax = sphere_volume_for_area(a)
-        window = (v_lo * vmax, v_hi * vmax)
-        bands = None
-        for dc in (float(np.max(rows_dc)), float(np.min(rows_dc))):
-            try:
-                scene = fluid_base.replace(area=float(a), volume=0.5 * vmax, contact_diameter=dc)
-                ranges = [(lo, hi) for _, lo, hi in feasible_volumes(scene)]
-            except (SceneError, InfeasibleGeometry, ValueError):
-                ranges = []
-            ranges = [(max(lo, window[0]), min(hi, window[1])) for lo, hi in ranges if hi > lo]
-            ranges = [r for r in ranges if r[1] > r[0]]
-            bands = ranges if bands is None else [
-                (max(l1, l2), min(h1, h2)) for l1, h1 in bands for l2, h2 in ranges if min(h1, h2) > max(l1, l2)]
-        for lo, hi in bands or []:
-            for k in range(grid[1]):
-                samples.append((float(a), lo + (hi - lo) * (k + 0.5) / grid[1]))
-    if not samples:
-        for a in np.linspace(a_lo, a_hi, grid[0]):
-            vmax = sphere_volume_for_area(a)
-            samples += [(float(a), float(v * vmax)) for v in np.linspace(v_lo, v_hi, grid[1])]
-    return samples
-
-
 START_COST_RATIO = 4.0  # further grid starts are refined only if their cost is within this factor of the best
 
 
@@ -446,7 +288,7 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
     grid : (int, int)
         Global start: ``grid[0]`` areas, and for each ``grid[1]`` volumes inside every band of
         volumes for which the fluid capsule seals at both the largest and the smallest measured
-        contact (``_start_grid``); the cost (fluid model) is evaluated there and the ``starts``
+        contact (``start_grid``); the cost (fluid model) is evaluated there and the ``starts``
         best points (at different areas) start ``scipy.optimize.least_squares`` runs (trust region, x
         scaled by the start); the best optimum is kept. Further starts are refined only if their
         grid cost is within START_COST_RATIO (4) of the best one's. With shear the fluid optimum
@@ -493,7 +335,7 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
     The model is predicted by one equilibrium family followed by continuation from the largest
     measured contact (several equilibria exist per contact; the prediction never jumps between
     families). A (A, V) for which the family misses rows is penalised continuously (see
-    ``_Objective``) and never produces NaN.
+    ``Objective``) and never produces NaN.
     """
     from scipy.optimize import least_squares
 
@@ -542,7 +384,7 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
                             ftol=1e-12, xtol=1e-10, gtol=1e-12, max_nfev=max_evaluations, method="trf")
         return res.x * scale, objective.cost(res.x * scale)
 
-    fine = _Objective(fluid_base, rows_dc, rows_pp, rows_l, "cmc", {}, resolution=1e-5)
+    fine = Objective(fluid_base, rows_dc, rows_pp, rows_l, "cmc", {}, resolution=1e-5)
     runs = []
     if start is not None:
         x_best = np.array([float(start[0]), float(start[1])])
@@ -554,10 +396,10 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
     else:
         # -- global start: the fluid model on a grid over (A, V / V_sphere(A)) --
         # the grid only ranks starts: ends of families are located coarsely (half a step)
-        coarse = _Objective(fluid_base, rows_dc, rows_pp, rows_l, "cmc", {}, resolution=0.5)
+        coarse = Objective(fluid_base, rows_dc, rows_pp, rows_l, "cmc", {}, resolution=0.5)
         hopeless = 2 * len(order) * coarse.big**2 * 0.999
         samples = [(coarse.cost((a, v)), a, v)
-                   for a, v in _start_grid(fluid_base, rows_dc, a_lo, a_hi, v_lo, v_hi, grid)]
+                   for a, v in start_grid(fluid_base, rows_dc, a_lo, a_hi, v_lo, v_hi, grid)]
         samples.sort()
         if samples[0][0] >= hopeless:
             raise InfeasibleGeometry(
@@ -584,7 +426,7 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
     objective = fine
     if mu > 0:
         # the full model: the scene's [solver] settings (order, elements, ...) reach the method
-        full = _Objective(base, rows_dc, rows_pp, rows_l, chosen, {}, resolution=1e-3)
+        full = Objective(base, rows_dc, rows_pp, rows_l, chosen, {}, resolution=1e-3)
         x_full, cost = refine(full, x_best)
         runs.append({"start_area_um2": float(x_best[0]), "start_volume_um3": float(x_best[1]),
                      "area_um2": float(x_full[0]), "volume_um3": float(x_full[1]), "cost": cost, "model": "full"})
@@ -604,7 +446,7 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
                and (np.all(np.isnan(sig_l)) or (not np.any(np.isnan(sig_l)) and np.ptp(sig_l) == 0)))
     reweights = 0
     while True:
-        followed, model, ok, analysed, derivatives, residuals, prop = _analysis(objective, x_best, names, rows_l, errors)
+        followed, model, ok, analysed, derivatives, residuals, prop = analysis(objective, x_best, names, rows_l, errors)
         if uniform or prop is None or reweights >= MAX_REWEIGHTS:
             break
         weights = np.full(len(order), 1.0 / float(np.median(prop.sigma)))
@@ -614,7 +456,7 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
         moved = np.abs(x_new - x_best) / np.sqrt(np.diag(prop.covariance))
         x_best = x_new
         if np.all(moved < 1e-3):
-            followed, model, ok, analysed, derivatives, residuals, prop = _analysis(objective, x_best, names, rows_l,
+            followed, model, ok, analysed, derivatives, residuals, prop = analysis(objective, x_best, names, rows_l,
                                                                                     errors)
             break
     se = prop.se() if prop is not None else {}

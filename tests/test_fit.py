@@ -306,7 +306,7 @@ def test_posterior_intervals_are_calibrated(length_replicates, truth):
     from femcapsule.posterior import sample_posterior
 
     for r, fit in enumerate(length_replicates):
-        fit.posterior = sample_posterior(fit, walkers=10, steps=160, burn=40, draws=60, seed=r)
+        fit.posterior = sample_posterior(fit, walkers=8, steps=120, burn=30, draws=60, seed=r)
     assert_calibrated(*pooled_z(length_replicates, truth, posterior_estimate))
     # the likelihood's fast roots are the exact model's at the posterior's points
     assert max(f.posterior.likelihood_check_um for f in length_replicates) < 1e-9

@@ -348,9 +348,10 @@ def fit_experiment(csv_path, base: Scene, *, out=None, area_bounds=None, reduced
         raise SceneError("fit_shear: the shear modulus is fitted from a starting value: give a shear modulus > 0",
                          "--fit-shear")
     if posterior is not None:
-        from .posterior import require_emcee
+        from .posterior import check_options, require_emcee
 
         require_emcee()
+        check_options(3 if fit_shear else 2, **posterior)
     if out is not None:
         from .outputs import ensure_output_dir
 

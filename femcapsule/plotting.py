@@ -142,8 +142,8 @@ def plot_fit_fracture(fit, path) -> Path:
     for ax, key, label, color in ((axes[0], "fracture_energy_mJ_per_m2", "fracture energy w_f (mJ/m$^2$)", "C1"),
                                   (axes[1], "tension_rim_mN_per_m", "tension at the rim tau_c (mN/m)", "C2")):
         for dc, value, se, band, warned in _step_values(fit, key):
-            if band is not None:
-                err = [[value - band[0]], [band[1] - value]]
+            if band is not None:  # a short chain's interval may miss the fitted value: no negative bar
+                err = [[max(value - band[0], 0.0)], [max(band[1] - value, 0.0)]]
             else:
                 err = None if se is None else [[se], [se]]
             ax.errorbar([dc], [value], yerr=err, fmt="s" if warned else "o", color=color,

@@ -41,7 +41,7 @@ import numpy as np
 from .errors import InfeasibleGeometry, SceneError
 from .uncertainty import PARAMETER_UNITS, STEP_QUANTITIES, quantile_key
 
-__all__ = ["CHECK_POINTS", "Posterior", "require_emcee", "sample_posterior"]
+__all__ = ["CHECK_POINTS", "Posterior", "check_options", "require_emcee", "sample_posterior"]
 
 CHECK_POINTS = 4
 QUANTILES = (16, 50, 84)
@@ -108,6 +108,19 @@ class Posterior:
                 f"{self.effective_samples:.0f} effective samples{short}")
 
 
+def check_options(parameters: int, *, walkers: int = 16, steps: int = 500, burn: int | None = None, **_) -> int:
+    """SceneError for ``walkers`` < max(4, 2 p), ``steps`` < 20 or ``burn`` outside [0, steps);
+    returns the burn-in (default steps // 4)."""
+    if walkers < max(4, 2 * parameters):
+        raise SceneError(f"--walkers {walkers}: at least max(4, 2 x {parameters} parameters) are needed", "--walkers")
+    if steps < 20:
+        raise SceneError(f"--posterior-steps {steps}: at least 20", "--posterior-steps")
+    burn = steps // 4 if burn is None else burn
+    if not 0 <= burn < steps:
+        raise SceneError(f"burn = {burn}: allowed range 0 <= burn < steps = {steps}", "burn")
+    return burn
+
+
 def sample_posterior(fit, *, walkers: int = 16, steps: int = 500, burn: int | None = None, seed: int | None = None,
                      draws: int = 200, progress: bool = False) -> Posterior:
     """Sample the posterior of ``fit``'s parameters (a :class:`femcapsule.fit.FitResult` with a
@@ -121,13 +134,7 @@ def sample_posterior(fit, *, walkers: int = 16, steps: int = 500, burn: int | No
     if prop is None:
         raise SceneError("the posterior needs the fit's covariance: more fitted rows than parameters", "--posterior")
     names, p = fit.names, len(fit.names)
-    if walkers < max(4, 2 * p):
-        raise SceneError(f"walkers = {walkers}: at least max(4, 2 x {p} parameters) are needed", "--walkers")
-    if steps < 20:
-        raise SceneError(f"steps = {steps}: at least 20", "--posterior-steps")
-    burn = steps // 4 if burn is None else burn
-    if not 0 <= burn < steps:
-        raise SceneError(f"burn = {burn}: allowed range 0 <= burn < steps = {steps}", "burn")
+    burn = check_options(p, walkers=walkers, steps=steps, burn=burn)
     model = fit.rowmodel
     rows = [fit.model_rows[m] for m in range(len(model))]
     analysed = [m for m, i in enumerate(rows) if i in fit.step_errors]

@@ -339,13 +339,17 @@ def cmd_fit_batch(args) -> int:
     options = _fit_options(args)
     batch = fit_batch(args.experiments, _fit_scene(args), args.out, workers=args.workers,
                       progress=not args.no_progress, **options)
+    if not batch.cells:
+        first = batch.failures[0]
+        raise FemcapsuleError(f"fit-batch: none of the {len(batch.failures)} experiment(s) could be fitted "
+                              f"(failures in {args.out}/batch.json); {first['cell']}: {first['error']}")
     if args.json:
         sys.stdout.write(json_text(batch.to_dict()))
     else:
         print(batch.summary())
         print("wrote " + ", ".join(str(p) for p in batch.written[:3]) + f" and {len(batch.written) - 3} files of the "
               "cells" if len(batch.written) > 3 else "wrote " + ", ".join(str(p) for p in batch.written))
-    return 0 if batch.cells else 2
+    return 0
 
 
 def cmd_sweep(args) -> int:

@@ -216,7 +216,7 @@ def plot_batch_fracture(rows, path) -> Path:
     ax.set_ylabel("fracture energy w_f (mJ/m$^2$)")
     ax.set_title(f"{len(cells)} cells, bars: $\\pm$ 1 standard error (delta method)", fontsize=9)
     ax.invert_xaxis()
-    if len(cells) <= 12:
+    if len(cells) <= 12 and ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7)
     fig.tight_layout()
     return save_figure(fig, path)

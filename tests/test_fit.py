@@ -423,3 +423,11 @@ def test_fit_batch_fits_every_cell_in_parallel_and_names_failures(tmp_path, caps
     doc = json.loads((out / "batch.json").read_text())
     assert doc["failures"][0]["cell"] == "broken" and (out / "fracture_pooled.png").stat().st_size > 5000
     assert (out / "cell0" / "cell0_fracture.png").exists() and not (out / "broken").exists()
+
+
+def test_fit_shear_needs_a_starting_shear_modulus(tmp_path):
+    from femcapsule import SceneError
+
+    path, _ = synthetic(tmp_path, 135.0, 130.0, CONTACTS[:3], SUCTIONS[:3])
+    with pytest.raises(SceneError, match="shear modulus > 0"):
+        fit_experiment(path, fluid(), fit_shear=True)

@@ -4,8 +4,8 @@ The model itself (fluid membrane, exact solution) with A = 135 um^2, V = 130 um^
 radius 2.5 um, sphere diameter 6.0 um: one equilibrium family followed by continuation as the
 contact shrinks from 3.4 to 1.6 um in 10 steps while the suction rises from 100 to 600 dyn/cm^2;
 Gaussian noise of 0.03 um (numpy default_rng(2024)) added to the lengths only (contact and
-suction taken as exact: no error columns, so the fit estimates the length error from its residuals). Fitting it should give A, V within a few standard
-errors of 135 um^2 and 130 um^3:
+suction exact: no error columns, so the fit estimates the length error from its residuals).
+Fitting it should give A, V within a few standard errors of 135 um^2 and 130 um^3:
 
     femcapsule fit examples/detachment_experiment.csv --pipette-radius 2.5um --sphere-diameter 6um
 

@@ -3,8 +3,9 @@
 An experiment file has the columns ``suction_<unit>``, ``contact_diameter_<unit>`` and
 ``length_<unit>`` (any order; more columns are allowed and kept), optionally the measurement
 errors of each row (standard deviations ``length_error_<unit>``, ``contact_error_<unit>``,
-``suction_error_<unit>``), ``#`` comment lines and blank lines; see :func:`read_experiment`. Units in column names are read by :func:`unit_from_suffix`
-and converted with pint to the canonical units (Pa, um).
+``suction_error_<unit>``), ``#`` comment lines and blank lines; see :func:`read_experiment`.
+Units in column names are read by :func:`unit_from_suffix` and converted with pint to the
+canonical units (Pa, um).
 """
 
 from __future__ import annotations

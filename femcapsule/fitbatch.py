@@ -119,7 +119,8 @@ def fit_batch(pattern, base, out, *, workers: int | None = None, progress: bool 
     out = ensure_output_dir(out)
     stems = [p.stem for p in files]
     if len(set(stems)) != len(stems):
-        raise SceneError(f"{pattern}: two experiment files share a name; each cell's outputs go to OUT/<name>/", "experiments")
+        raise SceneError(f"{pattern}: two experiment files share a name; each cell's outputs go to OUT/<name>/",
+                         "experiments")
     workers = min(workers or os.cpu_count() or 1, len(files))
     tasks = [(i, str(p), base, options, str(out)) for i, p in enumerate(files)]
     results = {}

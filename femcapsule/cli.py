@@ -638,7 +638,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--sphere-diameter", required=True, help='e.g. "6.0 um" (a number: um)')
         p.add_argument("--shear-modulus", help='e.g. "6e-3 mN/m" for the full model (default: fluid model)')
         p.add_argument("--fit-shear", action="store_true", help="also fit the shear modulus (from --shear-modulus)")
-        p.add_argument("--reference", choices=("sphere", "biconcave"), default="sphere")
+        p.add_argument("--reference", choices=("sphere", "biconcave"), default="sphere",
+                       help="stress-free shape of the full model (default: sphere)")
         p.add_argument("--method", choices=methods, help="solver for the full model")
         p.add_argument("--length-error", help='standard deviation of L, e.g. "0.03 um" (default: estimated from '
                        'the residuals; a length_error_um column sets it per row)')

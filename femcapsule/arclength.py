@@ -15,7 +15,8 @@ with the bordering algorithm (two solves with the method's own Jacobian per iter
 J z1 = -F, J z2 = -F_lam). A step is accepted only on the tracked family, never as a silent jump:
 the corrector must converge within CORRECTOR_ITERATIONS iterations without growing, stay within
 half a step of the predictor, and turn the tangent by less than MAX_TURN (cosine). A rejected step is
-halved; an easy one (<= 2 iterations) lets the next grow by 1.5, up to ``max_step``.
+halved; an easy one (<= ``easy_iterations`` iterations, 2 by default) lets the next grow by 1.5, up to
+``max_step``.
 
 Folds: the lam-component of the tangent changes sign between two accepted points; the fold is
 located by the secant method on T_lam(sigma) along the step (each iterate a corrector from the
@@ -25,6 +26,10 @@ terminal events end the family (the seal lost, the tension vanishing, the neck c
 the others are recorded (P_c = 0, a wall crossing). Targets: every crossing of a requested value
 of lam gives an output point solved at that exact lam (natural-parameter Newton from the secant
 between the two points), once per passage.
+
+Interruptions: an adapter that must stop where it is (a deadline, an evaluation budget) raises
+:class:`Interrupted` from any of its methods; the branch followed so far is returned, ended by an
+"interrupted" event at the last accepted point whose ``cause`` is the exception.
 """
 
 from __future__ import annotations
@@ -44,6 +49,13 @@ class Stalled(Exception):
     """The continuation cannot take a step (the step fell below its minimum)."""
 
 
+class Interrupted(Exception):
+    """Raised by an adapter to stop the continuation where it is (its deadline passed, its budget of
+    evaluations is spent): :func:`continue_family` returns the branch so far, ended by an
+    ``Event("interrupted", last point, True, str(exc), cause=exc)``. Raised while the start is
+    evaluated, it propagates (there is no branch yet)."""
+
+
 @dataclass
 class Point:
     """A point of the family: state ``x``, parameter ``lam``, unit tangent (``tx``, ``tlam``) in the
@@ -60,13 +72,15 @@ class Point:
 
 @dataclass
 class Event:
-    """A located event: ``kind`` (the adapter's event name, "fold", "range_end" or "stalled"),
-    the point where it happens, whether it ends the family, and a note."""
+    """A located event: ``kind`` (the adapter's event name, "fold", "range_end", "stalled",
+    "max_steps" or "interrupted"), the point where it happens, whether it ends the family, a note,
+    and for "interrupted" the adapter's :class:`Interrupted` exception (``cause``)."""
 
     kind: str
     point: Point
     terminal: bool
     note: str = ""
+    cause: BaseException | None = None
 
 
 @dataclass
@@ -230,12 +244,17 @@ def _locate(problem: Problem, base: Point, h: float, value_at, v0: float, v1: fl
 
 def continue_family(problem: Problem, x0, lam0: float, *, direction: float, bounds, targets=(),
                     first_step: float = 0.05, min_step: float = 1e-7, max_step: float = 0.5,
-                    max_steps: int = 400, fold_tol: float = 1e-10, progress=None) -> Branch:
+                    max_steps: int = 400, fold_tol: float = 1e-10, progress=None,
+                    easy_iterations: int = 2) -> Branch:
     """Follow the family through (x0, lam0) (a solution) in the direction of ``direction`` (sign of
     the initial dlam) until it leaves ``bounds`` (lam_min, lam_max), meets a terminal event, stalls
     or takes ``max_steps`` steps. Steps are in the observed metric. See the module docstring.
 
-    ``progress(point)`` is called after each accepted step. Returns a :class:`Branch`.
+    ``progress(point)`` is called after each accepted step inside ``bounds`` (it may raise
+    :class:`Interrupted`).
+    A step whose corrector needed at most ``easy_iterations`` iterations lets the next one grow
+    (2 suits an exact Jacobian; a method with a finite-difference one may allow more).
+    Returns a :class:`Branch`.
     """
     lo, hi = min(bounds), max(bounds)
     branch = Branch()
@@ -248,6 +267,18 @@ def continue_family(problem: Problem, x0, lam0: float, *, direction: float, boun
     for target in targets:
         if target == lam0:
             branch.outputs.append((0, current))
+    try:
+        return _steps(problem, branch, current, values, h, targets, lo, hi, min_step, max_step, max_steps,
+                      fold_tol, progress, easy_iterations)
+    except Interrupted as exc:
+        # the adapter stops here: the branch so far, ended at its last accepted point
+        branch.end = Event("interrupted", branch.points[-1], True, str(exc), cause=exc)
+        return branch
+
+
+def _steps(problem, branch, current, values, h, targets, lo, hi, min_step, max_step, max_steps, fold_tol,
+           progress, easy_iterations) -> Branch:
+    """The step loop of :func:`continue_family` from its start ``current``."""
     for _ in range(max_steps):
         got = correct(problem, current, h)
         accepted = None
@@ -272,7 +303,7 @@ def continue_family(problem: Problem, x0, lam0: float, *, direction: float, boun
         # a fold: the parameter's tangent component changes sign
         if accepted.tlam * current.tlam < 0:
             fold = _locate(problem, current, h, lambda pt: pt.tlam, current.tlam, accepted.tlam, fold_tol)
-            if fold is not None:
+            if fold is not None and lo <= fold.lam <= hi:
                 branch.events.append(Event("fold", fold, False))
         # events of the adapter, in the order they are met along the step
         met = []
@@ -287,6 +318,8 @@ def continue_family(problem: Problem, x0, lam0: float, *, direction: float, boun
                             lambda pt, n=name: problem.events(pt.x, pt.lam, pt.data)[n][0], before, value, fold_tol)
             located.append((where.s if where is not None else accepted.s, name, terminal, where or accepted))
         for _, name, terminal, where in sorted(located, key=lambda t: t[0]):
+            if not lo <= where.lam <= hi:
+                continue        # beyond the range: the range end comes first
             branch.events.append(Event(name, where, terminal))
             if terminal:
                 terminal_event = branch.events[-1]
@@ -308,8 +341,6 @@ def continue_family(problem: Problem, x0, lam0: float, *, direction: float, boun
             branch.points.append(terminal_event.point)
             return branch
         branch.points.append(accepted)
-        if progress is not None:
-            progress(accepted)
         if not lo <= accepted.lam <= hi:
             bound = hi if accepted.lam > hi else lo
             frac = (bound - current.lam) / (accepted.lam - current.lam)
@@ -318,7 +349,9 @@ def continue_family(problem: Problem, x0, lam0: float, *, direction: float, boun
             branch.points[-1] = end_point
             branch.end = Event("range_end", end_point, True)
             return branch
+        if progress is not None:
+            progress(accepted)
         current, values = accepted, new_values
-        h = min(h * GROW, max_step) if iterations <= 2 else h
+        h = min(h * GROW, max_step) if iterations <= easy_iterations else h
     branch.end = Event("max_steps", current, True, f"stopped after {max_steps} steps")
     return branch

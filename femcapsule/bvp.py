@@ -54,6 +54,10 @@ DIRECT_MAX_NODES = 5000  # mesh cap of the direct attempt and of every continuat
 DEFAULT_TIME_LIMIT = 15.0
 STEP_MIN_NODES = 5000  # mesh cap of a continuation step: max(4 x its start mesh, this), <= max_nodes
 EARLY_TENSION_END = 0.1  # P_c + 1 below this and falling towards -1 before the target: stop there
+# locating where the seal is lost (Lcyl = 0) between two continuation steps: stop at |Lcyl| below
+# LOCATE_LCYL (units of Rp; about solve_bvp's own accuracy at tol 1e-8) or a bracket narrower
+# than LOCATE_WIDTH of the path, after at most LOCATE_SOLVES solve_bvp calls
+LOCATE_LCYL, LOCATE_WIDTH, LOCATE_SOLVES = 1e-9, 1e-11, 30
 
 
 class _Timeout(Exception):
@@ -164,7 +168,7 @@ def _run(system, mesh, y, p, tol, max_nodes, deadline):
 
 
 def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, history, first_step=1.0, trace=None,
-              stop=None):
+              stop=None, seal_end=None):
     """Move a parameter from its start value (s = 0) to the target (s = 1) by adaptive steps.
 
     ``setter(s)`` sets the parameter of ``system``; each step starts from the last solution with
@@ -174,6 +178,10 @@ def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, hist
     found is appended to ``trace`` as ``(s, P_c, Lcyl)`` (the start included); ``stop(trace)``,
     called after each accepted step, may return the FamilyEnd (femcapsule.families) that ends
     the path there (the family has visibly reached the end of the model).
+
+    ``seal_end(s)``: when given, a step across which the cylinder length changes sign (Lcyl >= 0
+    to < 0) is not interpolated: the zero is located by :func:`_locate_seal_loss` (secant /
+    Illinois on s, each iterate a solve_bvp) and the FamilyEnd ``seal_end(s*)`` is raised there.
     """
     s_done, step, sol = 0.0, first_step, sol_start
     previous = None  # (s, p) of the solution before the last one: the secant predictor
@@ -191,6 +199,13 @@ def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, hist
         trial, ok = _run(system, sol.x, sol.sol(sol.x), p_guess, tol, nodes, deadline)
         trial_message = trial.message
         history.append(float(np.max(trial.rms_residuals)) if trial.rms_residuals.size else math.nan)
+        if ok and seal_end is not None:
+            lcyl_before = _pressure_and_cylinder(system, sol.p)[1]
+            lcyl_after = _pressure_and_cylinder(system, trial.p)[1]
+            if lcyl_before >= 0.0 > lcyl_after:
+                located = _locate_seal_loss(system, setter, (s_done, sol, lcyl_before), (s_new, trial, lcyl_after), tol,
+                                            nodes, deadline, history)
+                raise seal_end(located).error()
         if ok:
             previous = (s_done, sol.p)
             s_done, sol = s_new, trial
@@ -207,6 +222,54 @@ def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, hist
             if step < MIN_CONTINUATION_STEP:
                 break
     raise NotConverged(f"bvp: continuation stalled at {s_done:.4g} of the parameter path ({trial_message})", history)
+
+
+def _locate_seal_loss(system: _System, setter, sealed, unsealed, tol, max_nodes, deadline, history,
+                      max_solves: int = LOCATE_SOLVES) -> float:
+    """The path value s* in (s_a, s_b) where Lcyl = 0, from a sealed solution ``(s_a, sol_a, Lcyl_a >= 0)``
+    and an unsealed one ``(s_b, sol_b, Lcyl_b < 0)`` of consecutive steps.
+
+    Illinois (a secant that keeps the bracket shrinking from both sides), each iterate a solve_bvp
+    started from the bracket end nearer in s with the parameters interpolated linearly; an iterate
+    that fails is replaced by the bisection point. Stops when |Lcyl| <= LOCATE_LCYL or the bracket
+    is narrower than LOCATE_WIDTH (relative); after ``max_solves`` solves (or failures on both
+    sides) it returns the secant of the last bracket. The system is left at s*.
+    """
+    (sa, sol_a, la), (sb, sol_b, lb) = sealed, unsealed
+    side = 0
+    for _ in range(max_solves):
+        s = sb - lb * (sb - sa) / (lb - la) if lb != la else 0.5 * (sa + sb)
+        if not (min(sa, sb) < s < max(sa, sb)):
+            s = 0.5 * (sa + sb)
+        got = None
+        for trial_s in (s, 0.5 * (sa + sb)):
+            near, s_near = (sol_a, sa) if abs(trial_s - sa) <= abs(trial_s - sb) else (sol_b, sb)
+            other, s_other = (sol_b, sb) if near is sol_a else (sol_a, sa)
+            p_guess = near.p + (other.p - near.p) * (trial_s - s_near) / (s_other - s_near)
+            setter(trial_s)
+            trial, ok = _run(system, near.x, near.sol(near.x), p_guess, tol, max_nodes, deadline)
+            history.append(float(np.max(trial.rms_residuals)) if trial.rms_residuals.size else math.nan)
+            if ok:
+                got, s = trial, trial_s
+                break
+        if got is None:
+            break
+        lcyl = _pressure_and_cylinder(system, got.p)[1]
+        if abs(lcyl) <= LOCATE_LCYL:
+            return s
+        if lcyl >= 0.0:
+            sa, sol_a, la = s, got, lcyl
+            if side == 1:
+                lb *= 0.5
+            side = 1
+        else:
+            sb, sol_b, lb = s, got, lcyl
+            if side == -1:
+                la *= 0.5
+            side = -1
+        if abs(sb - sa) <= LOCATE_WIDTH * max(abs(s), 1.0):
+            break
+    return sb - lb * (sb - sa) / (lb - la) if lb != la else 0.5 * (sa + sb)
 
 
 def _pressure_and_cylinder(system, p):
@@ -240,7 +303,8 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
     list of Equilibrium
         One per fluid equilibrium it could be continued from, distinct, ordered by free area.
         ``info``: iterations (solve_bvp calls), residual (max rms collocation residual), tolerance,
-        nodes, history, cap_model, pole_tension, branch (index of the fluid start), warnings.
+        nodes, history, cap_model, pole_tension, branch (the unduloid branch of the fluid start, as
+        cmc and fe report it), family (the index of the fluid start), path, warnings.
 
     Raises
     ------
@@ -250,6 +314,10 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
     NotConverged
         Nothing found and solve_bvp failed on a family, or a family was not finished within the
         time limit.
+
+    Where a family loses its seal on the way (Lcyl = 0 between two continuation steps) the value of
+    mu is located by the secant method with solve_bvp solves (:func:`_locate_seal_loss`), so the
+    end agrees with the shooting and FE continuations' to about 1e-7 relative.
     """
     check_cap_model(cap)
     end = time.monotonic() + time_limit
@@ -259,18 +327,18 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
     starts = cmc.solve(fluid)  # InfeasibleGeometry propagates: no fluid start
     found, failures, infeasible = {}, {}, {}
     clock = FamilyClock(len(starts), time_limit, end)
-    for branch, deadline in clock.families():
+    for family, deadline in clock.families():
         try:
-            kind, outcome = _follow(problem, cap, starts[branch], branch, tol, max_nodes, deadline)
+            kind, outcome = _follow(problem, cap, starts[family], family, tol, max_nodes, deadline)
         except _Timeout as exc:
-            clock.timed_out(branch, str(exc))
+            clock.timed_out(family, str(exc))
             continue
-        failures.pop(branch, None)
-        infeasible.pop(branch, None)
-        {"ok": found, "infeasible": infeasible, "failed": failures}[kind][branch] = outcome
+        failures.pop(family, None)
+        infeasible.pop(family, None)
+        {"ok": found, "infeasible": infeasible, "failed": failures}[kind][family] = outcome
     equilibria, unsealed = [], []
-    for branch in sorted(found):
-        system, sol, calls, history = found[branch]
+    for family in sorted(found):
+        system, sol, calls, history, path = found[family]
         x = system.unpack(sol.p)
         try:
             families.check_sealed(problem, x[0], (x[3] - x[2]) / (2.0 * math.pi))
@@ -281,7 +349,8 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
             continue
         equilibria.append(_equilibrium(system, sol, dict(
             iterations=calls, residual=float(np.max(sol.rms_residuals)), tolerance=tol, nodes=int(sol.x.size),
-            history=history, cap_model=cap, branch=branch, warnings=clock.warnings()), profile_points))
+            history=history, cap_model=cap, branch=starts[family].info.get("branch"), family=family, path=path,
+            warnings=clock.warnings()), profile_points))
     if not equilibria:
         ends = [infeasible[k] for k in sorted(infeasible)]
         if clock.unfinished:
@@ -296,19 +365,20 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
     return equilibria
 
 
-def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, branch: int, tol, max_nodes, deadline):
-    """The family from the fluid equilibrium ``fluid_eq`` (fluid start ``branch``) at the target.
+def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, family: int, tol, max_nodes, deadline):
+    """The family from the fluid equilibrium ``fluid_eq`` (fluid start ``family``) at the target.
 
     A direct solve at the target shear modulus from the interpolated fluid shape; if that fails,
-    mu continued from 0, stopping where the family visibly ends; then, for the pressure-less
-    variant, P_c lowered to 0. Returns ``("ok", (system, sol, solve_bvp calls, history))``,
+    mu continued from 0, stopping where the family visibly ends (where it loses its seal: located);
+    then, for the pressure-less variant, P_c lowered to 0. Returns ``("ok", (system, sol, solve_bvp
+    calls, history, path))``,
     ``("infeasible", FamilyEnd)`` or ``("failed", NotConverged)``; raises ``_Timeout`` when the
     deadline passed before the family showed how it ends.
     """
     history: list[float] = []
     trace: list = []  # (s, P_c, Lcyl) along the shear continuation, s = mu / problem.mu
     mu_parameter = families.shear_modulus(problem)
-    origin = f"family from fluid start {branch}"
+    origin = f"family from fluid start {family}"
     system = _System(problem, cap, problem.mu, None, deadline)
     stage = "direct"
     try:
@@ -316,6 +386,11 @@ def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, branch: int, tol,
         # the direct attempt may fail by mesh growth: cap it so that failing is cheap
         sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
         calls = 1
+        path = "fluid start, solved directly at the target"
+        if ok and _pressure_and_cylinder(system, sol.p)[1] < -1e-12 * max(problem.area, 1.0):
+            # the direct solve found an unsealed shape: where the family loses its seal is found
+            # (and located) by the continuation
+            ok = False
         if not ok:
             system.mu = 0.0
             sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
@@ -331,9 +406,13 @@ def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, branch: int, tol,
                                              problem.mu, mu_parameter, tension_end=EARLY_TENSION_END,
                                              rp_um=problem.pipette_radius_um)
 
+            def seal_end(s):
+                return families.cannot_seal(s * problem.mu, mu_parameter, problem.mu)
+
             stage = "shear"
             sol = _continue(system, set_mu, sol, tol, max_nodes, deadline, history,
-                            first_step=0.5, trace=trace, stop=physical_end)
+                            first_step=0.5, trace=trace, stop=physical_end, seal_end=seal_end)
+            path = "fluid start continued in mu"
         if problem.pressureless:
             stage = "pressure"
             start_pressure = system.unpack(sol.p)[0]
@@ -344,6 +423,7 @@ def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, branch: int, tol,
                 system.fixed_pressure = (1.0 - s) * start_pressure
 
             sol = _continue(system, set_pressure, sol, tol, max_nodes, deadline, history)
+            path += ", then in Pc to 0"
         calls += len(history)
     except InfeasibleGeometry as exc:
         end = getattr(exc, "family_end", None) or families.FamilyEnd(families.FOLD, None, str(exc))
@@ -359,7 +439,7 @@ def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, branch: int, tol,
             raise _Timeout(f"{stage} stage, {reached}") from None
         return "failed", exc
     system.deadline = math.inf  # the solution is found: sampling its profile is not timed
-    return "ok", (system, sol, calls, history)
+    return "ok", (system, sol, calls, history, path)
 
 
 def _as_fixed_pressure(system, sol):

@@ -12,6 +12,9 @@ asks :func:`classify_end` and reports the same :class:`FamilyEnd`:
 ``pipette_tension_vanishes``
     Pc -> -Pp: the meridional tension in the pipette, (Pc + Pp) Rp / 2, vanishes -- the hard
     end of the model;
+``neck_closing``
+    the free meridian pinches (its smallest radius falls to zero along the family): beyond, the
+    capsule would split;
 ``fold``
     the family turns back in the parameter (a turning point; it continues as another equilibrium
     towards where it came from);
@@ -34,6 +37,11 @@ Rules (``points`` are the equilibria found along the path, in path order, as (va
 
 Equal values or pressures on a path (a repeated point) never divide by zero: such pairs give no
 slope and no extrapolation.
+
+A pseudo-arclength continuation (:mod:`femcapsule.arclength`) *locates* these ends as events
+(Lcyl = 0, P_c + 1 = TENSION_FLOOR, the neck closing, by the secant method along the arc length);
+:func:`from_event` gives the FamilyEnd of such an event in the same words. ``pressure_zero``
+(P_c = 0, where shapes start to be flagged as buckling) is an event that does not end a family.
 """
 
 from __future__ import annotations
@@ -45,9 +53,11 @@ from .errors import InfeasibleGeometry
 
 CANNOT_SEAL = "cannot_seal"
 TENSION_VANISHES = "pipette_tension_vanishes"
+NECK_CLOSING = "neck_closing"
 FOLD = "fold"
 SOLVER_FAILED = "solver_failed"
-KINDS = (CANNOT_SEAL, TENSION_VANISHES, FOLD, SOLVER_FAILED)
+KINDS = (CANNOT_SEAL, TENSION_VANISHES, NECK_CLOSING, FOLD, SOLVER_FAILED)
+PRESSURE_ZERO = "pressure_zero"  # an event along a family, not an end
 
 # P_c + 1 below this (Pc/Pp < -0.75) and falling on a path that cannot go on: the tension in the
 # pipette is vanishing (the shooting path stops near P_c = -0.83 on the red cell: the cap problem
@@ -121,6 +131,30 @@ def tension_vanishes(at: float | None, parameter: Parameter, target: float | Non
     return FamilyEnd(TENSION_VANISHES, at, (
         f"no equilibrium: the tension in the pipette vanishes (Pc/Pp -> -1){where}{detail}"
         f"{_before(parameter, target)}: the family ends there"))
+
+
+def neck_closes(at: float | None, parameter: Parameter, target: float | None, detail: str = "") -> FamilyEnd:
+    """The ``neck_closing`` end near ``at`` (before ``target``, if given)."""
+    where = f" near {parameter.show(at)}" if at is not None else ""
+    return FamilyEnd(NECK_CLOSING, at, (
+        f"no equilibrium: the neck of the free membrane closes{where}{detail}{_before(parameter, target)}: "
+        f"the family ends there"))
+
+
+def from_event(kind: str, at: float, parameter: Parameter, target: float | None = None,
+               detail: str = "") -> FamilyEnd:
+    """The FamilyEnd of a continuation's terminal event ``kind`` (one of cannot_seal,
+    pipette_tension_vanishes, neck_closing, fold) located at ``at``; ValueError for other kinds."""
+    if kind == CANNOT_SEAL:
+        return cannot_seal(at, parameter, target, detail)
+    if kind == TENSION_VANISHES:
+        return tension_vanishes(at, parameter, target, detail)
+    if kind == NECK_CLOSING:
+        return neck_closes(at, parameter, target, detail)
+    if kind == FOLD:
+        shown = "" if target is None else f", before the target {parameter.show(target, False)}"
+        return fold(at, parameter, f"{detail}{shown}")
+    raise ValueError(f"{kind!r} is not a family end")
 
 
 def fold(at: float | None, parameter: Parameter, detail: str = "") -> FamilyEnd:

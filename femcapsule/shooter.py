@@ -6,13 +6,16 @@ The engine of :mod:`femcapsule.shooting`. The equations are those of
 ``(r_cap - 1, theta_cap - pi/2, r_rim - rc, (V_total - V) / V)`` (the active ones: ``P_c`` is
 fixed for the pressure-less variant, the cap residuals and unknowns are dropped for the
 hemisphere cap) and solves them by a damped Newton method with a forward-difference Jacobian
-(exact in ``a_cap``). :func:`follow_path` continues a solution in one parameter by
-pseudo-arclength continuation, through folds, which it reports (:class:`TurnsBack`).
+(exact in ``a_cap``). :class:`Family` is the shooting problem along a one-parameter path as an
+adapter of :mod:`femcapsule.arclength`, the one pseudo-arclength continuation (through folds,
+with located folds and family ends).
 
 Failure modes are exceptions the caller turns into physics or numerics: :class:`TrialFailed`
-(a trial point cannot be integrated), :class:`DeadlinePassed` (the shooter's deadline),
-:class:`IterationsExhausted` (the Newton budget of one family), :class:`TurnsBack` (a fold or an
-asymptote before the end of the path), NotConverged (Newton or the continuation stalled).
+(a trial point cannot be integrated; a RuntimeError, so that a continuation step that meets one is
+rejected and retried shorter), :class:`DeadlinePassed` (the shooter's deadline) and
+:class:`IterationsExhausted` (the Newton budget of one family), both
+:class:`femcapsule.arclength.Interrupted` (a continuation returns what it followed so far),
+NotConverged (Newton failed).
 """
 
 from __future__ import annotations
@@ -24,26 +27,32 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from . import arclength, families
 from .errors import NotConverged
 from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem
 from .meridian import POLE_START, ReferenceMap, check_cap_model, pole_series, slopes, volume_total, wall_exit_state
 
 MIN_RADIUS = 1e-3  # a free meridian pinching below this radius is a failed trial, not a solution
-RUNAWAY_STEPS = 10  # accepted steps with t stalled (< 1e-3) but the unknowns moving: an asymptote
-STEPS_AFTER_FOLD = 10  # a family that turned back is followed this far for a second turn, no further
-NEWTON_ITERATIONS = 30  # per Newton solve (one continuation step); max_iterations bounds the total
+# the neck closing: the free meridian's smallest radius falls to this (or to half the contact
+# radius, if smaller): a terminal event of a continued family (the next trials would pinch)
+NECK_CLOSING = 2e-3
+NEWTON_ITERATIONS = 30  # per Newton solve; max_iterations bounds the total of one family
 MAX_EVALUATIONS = 10000  # right-hand sides per region integration (a converged one needs ~300)
+# weight of the wall positions a_cap, a_t (relative to the area A) in the continuation's metric,
+# against P_c / (1 + |P_c|), tau_0 / (1 + |tau_0|) and the parameter / its scale
+AREA_WEIGHT = 10.0
+CENTRAL = False  # forward differences: central ones converge no faster here and cost twice
 
 
-class TrialFailed(Exception):
+class TrialFailed(RuntimeError):
     """A trial point of the Newton iteration cannot be evaluated (pinch, P_c <= -1, ...)."""
 
 
-class DeadlinePassed(Exception):
+class DeadlinePassed(arclength.Interrupted):
     """The family's deadline passed (checked before every integration)."""
 
 
-class IterationsExhausted(Exception):
+class IterationsExhausted(arclength.Interrupted):
     """All ``max_iterations`` Newton iterations of one start have been used."""
 
 
@@ -126,10 +135,23 @@ class Shooter:
         self.atol = 1e-3 * rtol
         self.deadline = deadline
         self.ref = ReferenceMap(problem.reference, problem.area)
+        self._refs = {(id(problem.reference), problem.area): self.ref}
         self.params = Parameters(problem.mu, problem.volume, 0.0 if problem.pressureless else None)
         self.evaluations = 0
         self.iterations_left = math.inf
-        self.trace: list = []  # (t, x) of the solutions found along the last continuation path
+        self.free_min_radius = math.nan  # smallest r of the last free-region integration of _free_end
+
+    def set_problem(self, problem: Problem) -> None:
+        """Shoot ``problem`` from now on (a continuation in a scene parameter): its geometry, shear
+        modulus, volume and variant; the reference map is rebuilt only for a new reference/area."""
+        key = (id(problem.reference), problem.area)
+        ref = self._refs.get(key)
+        if ref is None:
+            if len(self._refs) > 8:
+                self._refs.clear()
+            ref = self._refs[key] = ReferenceMap(problem.reference, problem.area)
+        self.problem, self.ref = problem, ref
+        self.params = Parameters(problem.mu, problem.volume, 0.0 if problem.pressureless else None)
 
     # ---- unknowns -------------------------------------------------------------------------
     def active(self) -> np.ndarray:
@@ -177,7 +199,9 @@ class Shooter:
         return self.integrate_cap(x[0], x[1], x[2]).y[:, -1]
 
     def _free_end(self, x):
-        return self.integrate_free(x[0], x[3]).y[:, -1]
+        sol = self.integrate_free(x[0], x[3])
+        self.free_min_radius = float(np.min(sol.y[0]))
+        return sol.y[:, -1]
 
     def _assemble(self, x, cap_end, free_end):
         """Residual vector of the active equations from the end states of the regions."""
@@ -301,153 +325,146 @@ class Shooter:
 
 
 # --------------------------------------------------------------------------------------------
-# continuation
+# the shooting problem along a path, for the one continuation (femcapsule.arclength)
 # --------------------------------------------------------------------------------------------
-class TurnsBack(Exception):
-    """The continued family turns back (a fold) before the end of the parameter path."""
+@dataclass
+class Solution:
+    """A point of a continued family: the path's value ``lam``, the full unknowns ``x``
+    ``(P_c, tau_0, a_cap, a_t)``, the Problem shot there, the smallest radius of its free
+    meridian ``neck`` (units of Rp), the shooter's cap model and integrator tolerance."""
 
-    def __init__(self, fold_t: float, fold_x, asymptote: bool = False):
-        super().__init__(f"{'asymptote' if asymptote else 'fold'} at t = {fold_t:.6g}")
-        self.fold_t = fold_t
-        self.fold_x = fold_x
-        self.asymptote = asymptote
-        self.kind = "asymptote" if asymptote else "fold"
+    lam: float
+    x: np.ndarray
+    problem: Problem
+    neck: float
+    cap: str = "free"
+    rtol: float = 1e-12
+
+    @property
+    def pressure(self) -> float:
+        return float(self.x[0])
+
+    @property
+    def cylinder_length(self) -> float:
+        """Lcyl / Rp = (a_t - a_cap) / (2 pi)."""
+        return float((self.x[3] - self.x[2]) / (2.0 * math.pi))
 
 
-def _tangent(jac_aug, previous):
-    """Unit null vector of the n x (n+1) Jacobian, oriented like ``previous``."""
-    system = np.vstack([jac_aug, previous])
-    rhs = np.zeros(system.shape[0])
-    rhs[-1] = 1.0
-    tangent = np.linalg.solve(system, rhs)
-    return tangent / np.linalg.norm(tangent)
+class Family(arclength.Problem):
+    """The shooting problem F(x, lam) = Shooter.residual along a path, as an arclength adapter.
 
+    Parameters
+    ----------
+    shooter : Shooter
+    at : callable
+        ``at(lam)`` puts the path's value into ``shooter`` (its :class:`Parameters`, or a new
+        Problem by :meth:`Shooter.set_problem`); SceneError/ValueError outside the path's range.
+    template : array of 4
+        Full unknowns ``(P_c, tau_0, a_cap, a_t)`` whose inactive entries are kept (fixed P_c,
+        hemisphere cap); ``x`` of the continuation are the active ones (:meth:`Shooter.active`).
+    lam_scale : float
+        The parameter's scale in the continuation's metric (observed coordinates
+        ``P_c / (1 + |P_c|)``, ``tau_0 / (1 + |tau_0|)``, ``AREA_WEIGHT a / A`` and ``lam / lam_scale``).
+    tolerance : float
+        The corrector's tolerance on the max-norm of the residual (as Newton's ``tol``).
+    history : list, optional
+        Receives the residual norm of every evaluation.
+    pressure_event : bool
+        Report the P_c = 0 crossings (``pressure_zero``); never on a fixed-P_c path.
 
-def follow_path(shooter: Shooter, x_start, path, tol, max_iterations, history, max_steps=80, h_min=1e-4, h_max=1.0):
-    """Follow the solution from ``path(0)`` (where ``x_start`` solves) to ``path(1)``.
-
-    ``path(t)`` returns the :class:`Parameters` at ``t``. First a direct Newton solve at t = 1
-    from ``x_start``; if that fails, pseudo-arclength continuation (Keller) in ``X = (x, t)``:
-    Euler predictor along the tangent, Newton corrector on the residuals plus
-    ``tangent . (X - X_predicted) = 0``, step halved on failure and grown after easy steps, and
-    a final Newton solve at t = 1 from the interpolated point once the predictor passes t = 1.
-    A family that turns back (the t component of the tangent changes sign) and returns below
-    t = 0, or does not turn again within ``STEPS_AFTER_FOLD`` steps or before the family's Newton
-    iterations run out, raises :class:`TurnsBack` at its fold (so a target beyond a second fold
-    of an S-shaped family is not reached).
-
-    Every solution found on the way is appended to ``shooter.trace`` as ``(t, x)`` (``x`` the
-    full unknown vector), for the caller to read the physics of a path that fails
-    (:func:`femcapsule.families.classify_end`).
-
-    Returns (x, residual norm, Newton iterations, continuation steps).
+    The Jacobian is the Shooter's forward-difference one (one unit of the shooter's
+    ``iterations_left`` per evaluation), solved densely; dF/dlam is a central difference (step
+    ``rtol**(1/3)`` times the parameter's size). Events (docs/model.md, section 14):
+    ``cannot_seal`` (Lcyl = 0, terminal), ``pipette_tension_vanishes`` (P_c + 1 =
+    families.TENSION_FLOOR, terminal), ``neck_closing`` (the free meridian's smallest radius at
+    NECK_CLOSING, terminal) and ``pressure_zero`` (P_c = 0, recorded; not on a fixed-P_c path).
     """
-    shooter.params = path(0.0)
-    shooter.trace = [(0.0, shooter.full_x(x_start).copy())]
-    shooter.params = path(1.0)
-    try:
-        x, norm, its = shooter.newton(x_start, tol, max_iterations, history)
-        return x, norm, its, 1
-    except NotConverged as exc:
-        last_error = str(exc)
-    shooter.params = path(0.0)
-    mask = shooter.active()
-    template = shooter.full_x(x_start)
-    t_step = 1e-6
 
-    def evaluate(big_x):
-        shooter.params = path(big_x[-1])
-        x = template.copy()
-        x[mask] = big_x[:-1]
-        x = shooter.full_x(x)
-        f, ends = shooter.residual(x)
-        return x, f, ends
+    def __init__(self, shooter: Shooter, at, template, *, lam_scale: float, tolerance: float = 1e-10,
+                 history: list | None = None, pressure_event: bool = True):
+        self.shooter, self.at = shooter, at
+        self.pressure_event = pressure_event
+        self.history = history if history is not None else []
+        self.template = np.array(template, dtype=float)
+        self.lam_scale = float(lam_scale)
+        self.tolerance = tolerance
+        self._cache: dict = {}
+        self._lam = None
 
-    def jacobian(big_x, x, f, ends):
-        jac_x = shooter.jacobian(x, ends)
-        shifted = big_x.copy()
-        shifted[-1] += t_step
-        _, f_shift, _ = evaluate(shifted)
-        shooter.params = path(big_x[-1])
-        return np.column_stack([jac_x, (f_shift - f) / t_step])
+    # ---- the path ------------------------------------------------------------------------------
+    def set(self, lam: float) -> None:
+        if lam != self._lam:
+            self._lam = None
+            self.at(lam)
+            self._lam = lam
 
-    big_x = np.concatenate([template[mask], [0.0]])
-    try:
-        x, f, ends = evaluate(big_x)
-        jac = jacobian(big_x, x, f, ends)
-    except TrialFailed as exc:
-        raise NotConverged(f"shooting: continuation cannot start ({exc})", history) from None
-    e_t = np.zeros(big_x.size)
-    e_t[-1] = 1.0
-    tangent = _tangent(jac, e_t)
-    h, iterations, fold = 0.3, 0, None
-    last_x = template.copy()
-    recent_t, recent_x = [0.0], [big_x[:-1].copy()]
-    try:
-        for step in range(1, max_steps + 1):
-            predicted = big_x + h * tangent
-            if predicted[-1] >= 1.0:
-                # land on t = 1 from the point interpolated between the last solution and the predictor
-                frac = (1.0 - big_x[-1]) / (predicted[-1] - big_x[-1])
-                guess = template.copy()
-                guess[mask] = big_x[:-1] + frac * (predicted[:-1] - big_x[:-1])
-                shooter.params = path(1.0)
-                try:
-                    x, norm, its = shooter.newton(guess, tol, max_iterations, history)
-                    return x, norm, iterations + its, step
-                except NotConverged as exc:
-                    last_error = str(exc)
-                    h *= 0.5
-                    if h < h_min:
-                        break
-                    continue
-            corrected, converged = predicted.copy(), False
-            try:
-                for k in range(min(max_iterations, 12) + 1):
-                    x, f, ends = evaluate(corrected)
-                    norm = float(np.max(np.abs(f)))
-                    history.append(norm)
-                    if norm <= tol and k > 0:
-                        converged = True
-                        break
-                    if k == min(max_iterations, 12):
-                        break
-                    jac = jacobian(corrected, x, f, ends)
-                    g = np.concatenate([f, [tangent @ (corrected - predicted)]])
-                    corrected = corrected - np.linalg.solve(np.vstack([jac, tangent]), g)
-                    iterations += 1
-            except (TrialFailed, np.linalg.LinAlgError) as exc:
-                last_error = str(exc)
-            if not converged:
-                h *= 0.5
-                if h < h_min:
-                    break
-                continue
-            new_tangent = _tangent(jac, tangent)
-            if new_tangent[-1] * tangent[-1] < 0.0 and fold is None:
-                # the turning point lies between the last two solutions: report the farther one
-                fold = (float(corrected[-1]), x.copy(), step) if corrected[-1] > big_x[-1] else \
-                    (float(big_x[-1]), last_x.copy(), step)
-            big_x, tangent, last_x = corrected, new_tangent, x.copy()
-            shooter.trace.append((float(big_x[-1]), x.copy()))
-            recent_t.append(float(big_x[-1]))
-            if len(recent_t) > RUNAWAY_STEPS and max(recent_t[-RUNAWAY_STEPS:]) - min(recent_t[-RUNAWAY_STEPS:]) < 1e-3 \
-                    and np.linalg.norm(big_x[:-1] - recent_x[-RUNAWAY_STEPS]) > 2.0:
-                # the family runs off in the unknowns (e.g. P_c -> infinity) while t stalls: an asymptote
-                raise TurnsBack(float(big_x[-1]), x.copy(), asymptote=True)
-            recent_x.append(big_x[:-1].copy())
-            if fold is not None and (big_x[-1] < 0.0 or step - fold[2] > STEPS_AFTER_FOLD):
-                raise TurnsBack(fold[0], fold[1])
-            if k <= 3:
-                h = min(2.0 * h, h_max)
-    except IterationsExhausted:
-        if fold is not None:
-            # the family already turned back: the iterations ran out searching for a second turn,
-            # the same verdict as STEPS_AFTER_FOLD steps without one
-            raise TurnsBack(fold[0], fold[1]) from None
-        raise
-    if fold is not None:
-        raise TurnsBack(fold[0], fold[1])
-    raise NotConverged(
-        f"shooting: continuation stalled at t = {big_x[-1]:.4g} of the parameter path "
-        f"(step {h:.1e}): {last_error}", history)
+    def mask(self) -> np.ndarray:
+        return self.shooter.active()
+
+    def full(self, x) -> np.ndarray:
+        """The full unknowns from the active ones ``x`` (after :meth:`set`)."""
+        full = self.template.copy()
+        full[self.mask()] = x
+        return self.shooter.full_x(full)
+
+    def start(self, lam: float, unknowns) -> np.ndarray:
+        """The active part of the full ``unknowns`` at ``lam`` (a continuation's x0)."""
+        self.set(lam)
+        self.template = self.shooter.full_x(np.array(unknowns, dtype=float))
+        return self.template[self.mask()].copy()
+
+    def _residual(self, x, lam):
+        self.set(lam)
+        full = self.full(x)
+        f, ends = self.shooter.residual(full)
+        return f, ends, full
+
+    # ---- arclength.Problem ----------------------------------------------------------------------
+    def linearize(self, x, lam):
+        key = (np.asarray(x, dtype=float).tobytes(), float(lam))
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        f, ends, full = self._residual(x, lam)
+        neck = self.shooter.free_min_radius
+        self.history.append(float(np.max(np.abs(f))))
+        jac = self.shooter.jacobian(full, ends, CENTRAL)
+        if not np.all(np.isfinite(jac)):
+            raise TrialFailed("non-finite Jacobian")
+        data = Solution(float(lam), full, self.shooter.problem, neck if math.isfinite(neck) else math.inf,
+                        self.shooter.cap, self.shooter.rtol)
+        out = (f, lambda rhs: np.linalg.solve(jac, rhs), data)
+        if len(self._cache) > 8:
+            self._cache.clear()
+        self._cache[key] = out
+        return out
+
+    def parameter_derivative(self, x, lam):
+        h = self.shooter.rtol ** (1.0 / 3.0) * max(abs(lam), self.lam_scale)
+        forward = self._residual(x, lam + h)[0]
+        backward = self._residual(x, lam - h)[0]
+        self.set(lam)
+        return (forward - backward) / (2.0 * h)
+
+    def observe(self, dx, dlam, x, lam):
+        d = np.zeros(4)
+        mask = self.mask()
+        d[mask] = dx
+        base = self.template.copy()
+        base[mask] = x
+        area = self.shooter.problem.area
+        y = np.array([d[0] / (1.0 + abs(base[0])), d[1] / (1.0 + abs(base[1])),
+                      AREA_WEIGHT * d[2] / area, AREA_WEIGHT * d[3] / area])
+        return np.append(y[mask], dlam / self.lam_scale)
+
+    def events(self, x, lam, data) -> dict:
+        x = data.x if data is not None else self.full(x)
+        lcyl = (x[3] - x[2]) / (2.0 * math.pi)
+        neck = data.neck if data is not None else math.nan
+        threshold = min(NECK_CLOSING, 0.5 * data.problem.contact_radius) if data is not None else NECK_CLOSING
+        out = {families.CANNOT_SEAL: (lcyl, True),
+               families.TENSION_VANISHES: (x[0] + 1.0 - families.TENSION_FLOOR, True),
+               families.NECK_CLOSING: (neck - threshold, True)}
+        if self.pressure_event and self.shooter.params.fixed_pressure is None:
+            out[families.PRESSURE_ZERO] = (x[0], False)
+        return out

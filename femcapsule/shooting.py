@@ -8,7 +8,7 @@ method (``solve_ivp``, DOP853, relative tolerance ``rtol = tol / 100``, 1e-12 by
 unknowns solved for with a damped Newton method whose Jacobian is formed by forward differences
 (exactly, where it is available).
 
-The shooting problem itself (integration, residuals, Newton, pseudo-arclength paths) is
+The shooting problem itself (integration, residuals, Newton, the arclength adapter) is
 :mod:`femcapsule.shooter`; this module starts it from the fluid equilibria, says how each family
 ends (:mod:`femcapsule.families`) and returns the equilibria. With ``cap="hemisphere"`` the
 profile reports ``tau_m = P_c + 1`` in the cap, the exact axial balance on a hemisphere, and
@@ -16,14 +16,23 @@ profile reports ``tau_m = P_c + 1`` in the cap, the exact axial balance on a hem
 
 Start and continuation
 ----------------------
-The fluid solution (:mod:`femcapsule.cmc`, exact for ``mu = 0``) gives ``x``; the Newton method
-is tried directly at the target ``mu`` and, if that fails, the solution is continued from
-``mu = 0`` by pseudo-arclength continuation (through folds, which are reported). When the fluid
+The fluid solution (:mod:`femcapsule.cmc`, exact for ``mu = 0``) gives ``x``; it is continued in
+``mu`` from 0 to the target by the one pseudo-arclength continuation
+(:func:`femcapsule.arclength.continue_family` with :class:`femcapsule.shooter.Family`), so the
+result belongs to the fluid start's family (a Newton jump straight to the target can land on
+another one). Where the family ends before the target, the end is *located* along the arc length
+(the secant method on Lcyl, P_c + 1 or the neck radius, to 1e-10 in mu), not interpolated
+between steps; a fold before the target is located the same way and reported. When the fluid
 problem has no sealed equilibrium but ``mu > 0``, the volume is continued too, from the nearest
 fluid-feasible volume. The pressure-less variant is reached from the volume-constrained solution
 by continuing the fixed ``P_c`` to 0. Each fluid start is one *family*; the families share the
 time limit (:class:`femcapsule.meridian.FamilyClock`): one that runs out of time is reported in
 the warnings of the equilibria the others found.
+
+Other entry points: :func:`follow` continues any equilibrium (of any method) in a scene parameter
+(:mod:`femcapsule.parameters`) through folds and returns the :class:`femcapsule.arclength.Branch`;
+:func:`verify` re-solves an equilibrium of another method by Newton from its own unknowns (the
+independent check of a map's points); :func:`equilibrium_at` builds the Equilibrium of a point.
 """
 
 from __future__ import annotations
@@ -34,26 +43,89 @@ from dataclasses import replace
 
 import numpy as np
 
-from . import cmc, families
+from . import arclength, cmc, families, parameters
 from .errors import InfeasibleGeometry, NotConverged
 from .geometry import HEMISPHERE_AREA, Problem
 from .meridian import POLE_START, FamilyClock, check_cap_model, distinct, equilibrium
-from .result import Equilibrium
-from .shooter import (NEWTON_ITERATIONS, DeadlinePassed, IterationsExhausted, Parameters, Shooter, TurnsBack,
-                      follow_path)
+from .result import CAP, Equilibrium
+from .shooter import (NEWTON_ITERATIONS, DeadlinePassed, Family, IterationsExhausted, Parameters, Shooter, Solution,
+                      TrialFailed)
 
 METHOD = "shooting"
+# the continuation of the internal paths (observed metric of shooter.Family: the parameter's
+# path is LAM_SPAN long, so a smooth family is followed in a few steps and a hard one in many)
+FIRST_STEP, MAX_STEP, MIN_STEP, MAX_STEPS = 0.5, 1.0, 1e-6, 200
+# folds and ends of the internal paths located to this (relative, in the parameter)
+LOCATE_TOL = 1e-9
+LAM_SPAN = 2.0
+# the continuation in a scene parameter (follow): the parameter's scale is SCENE_SCALE times its value
+SCENE_SCALE = 0.1
+ENDS = (families.CANNOT_SEAL, families.TENSION_VANISHES, families.NECK_CLOSING)
+# a family that turned back is followed this many steps for a second turn (an S-shaped family
+# can still reach the target), no further
+STEPS_AFTER_FOLD = 3
+# a corrector of this many iterations is an easy step (the Jacobian is a forward difference)
+EASY_ITERATIONS = 3
+# RUNAWAY_STEPS accepted steps in which the parameter moves by less than RUNAWAY_SPAN of its path
+# while P_c grows by more than a factor 2: the family runs off to P_c -> infinity at an asymptote
+RUNAWAY_STEPS, RUNAWAY_SPAN = 10, 1e-3
 
 
-def _trace_points(trace, value_of):
-    """(value, P_c, Lcyl) of the solutions of a shooting continuation trace."""
-    return [(value_of(t), x[0], (x[3] - x[2]) / (2.0 * math.pi)) for t, x in trace]
+class TurnedBack(arclength.Interrupted):
+    """An internal path turned back (a fold) and did not turn again within STEPS_AFTER_FOLD steps."""
+
+
+class RunsAway(arclength.Interrupted):
+    """An internal path runs off to P_c -> infinity while its parameter stalls (an asymptote)."""
+
+
+class TensionEnding(arclength.Interrupted):
+    """P_c + 1 fell below families.TENSION_END and is falling: the tension in the pipette is
+    vanishing. The shooting problem gets ill-conditioned there (cond ~ 1e6 near P_c = -0.8 on the
+    red cell: Newton converges only linearly and the steps shrink), so the end is not located by
+    the continuation but extrapolated (:func:`femcapsule.families.classify_end`, rule 3)."""
+
+
+def _watch(direction: float, fixed_pressure: bool, target: float, span: float):
+    """The ``progress`` callback of an internal path towards ``target`` (``span`` long in its
+    parameter): raises TurnedBack, RunsAway or TensionEnding (P_c + 1 < TENSION_END, falling, and
+    its end extrapolated like sqrt(P_c + 1) before the target)."""
+    state = {"back": 0}
+    recent: list = []
+
+    def watch(point):
+        state["back"] = state["back"] + 1 if point.tlam * direction < 0 else 0
+        if state["back"] > STEPS_AFTER_FOLD:
+            raise TurnedBack(f"turned back and followed {STEPS_AFTER_FOLD} steps without turning again")
+        p_c = point.data.pressure
+        recent.append((point.lam, p_c))
+        del recent[:-RUNAWAY_STEPS]
+        if fixed_pressure:
+            return
+        lams = [lam for lam, _ in recent]
+        if len(recent) == RUNAWAY_STEPS and max(lams) - min(lams) < RUNAWAY_SPAN * span \
+                and p_c > 2.0 * abs(recent[0][1]) + 1.0:
+            raise RunsAway(f"Pc/Pp = {p_c:.4g} growing while the parameter stalls near {point.lam:.6g}")
+        if len(recent) >= 2 and p_c + 1.0 < families.TENSION_END:
+            (lam0, p0), (lam1, p1) = recent[-2], recent[-1]
+            w0, w1 = math.sqrt(max(p0 + 1.0, 0.0)), math.sqrt(max(p1 + 1.0, 0.0))
+            if p1 < p0 and w0 > w1 and direction * (lam1 - lam0) > 0:
+                end = lam1 + w1 * (lam1 - lam0) / (w0 - w1)
+                if direction * (target - end) > 0:
+                    raise TensionEnding(f"Pc/Pp = {p_c:.4g} and falling")
+
+    return watch
+
+
+def rtol_for(tol: float) -> float:
+    """The integrator's relative tolerance for a Newton tolerance ``tol``: clip(tol / 100, 3e-14, 1e-6)."""
+    return min(max(tol / 100.0, 3e-14), 1e-6)
 
 
 # --------------------------------------------------------------------------------------------
 # public entry point
 # --------------------------------------------------------------------------------------------
-def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterations: int = 100,
+def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterations: int = 400,
           time_limit: float = 15.0, initial=None, profile_points: int = 201) -> list[Equilibrium]:
     """Equilibria of ``problem`` by shooting, continued from the fluid (cmc) equilibria.
 
@@ -69,8 +141,8 @@ def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterat
         "free": the cap is solved with shear; "hemisphere": the seed's simplification, a
         hemisphere of radius 1 with ``a_cap = 2 pi`` and only the free region solved with shear.
     max_iterations : int
-        Newton iterations (Jacobian evaluations) allowed for each fluid start, summed over the
-        direct attempt and all continuation steps, rejected ones included.
+        Jacobian evaluations allowed for each fluid start, summed over every corrector iteration
+        and tangent of its continuation, rejected steps and located events included.
     time_limit : float
         Wall-clock seconds for the whole call, shared by the fluid starts (each family an equal
         share of the time left; one stopped by its share is retried with what is left at the
@@ -88,14 +160,16 @@ def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterat
     list of Equilibrium
         Every equilibrium reached from a fluid equilibrium (or from ``initial``), distinct, ordered
         by free area. ``info`` holds iterations, residual, tolerance, history, cap_model,
-        pole_tension, continuation_steps, branch (index of the fluid start).
+        pole_tension, continuation_steps, path, branch (the unduloid branch of the fluid start,
+        as cmc and fe report it) and family (the index of the fluid start).
 
     Raises
     ------
     InfeasibleGeometry
         Every family ended without an equilibrium at the target (the capsule cannot seal, the
-        tension in the pipette vanishes, a fold before the target; ``family_end`` and
-        ``family_ends`` name the ends), or there is no fluid start.
+        tension in the pipette vanishes, the neck closes, a fold before the target;
+        ``family_end`` and ``family_ends`` name the ends, located along the arc length), or
+        there is no fluid start.
     NotConverged
         Nothing found and a family failed numerically or was not finished within the time
         limit (``history``: residuals).
@@ -103,7 +177,7 @@ def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterat
     check_cap_model(cap)
     if profile_points < 3:
         raise ValueError("profile_points must be >= 3")
-    rtol = min(max(tol / 100.0, 3e-14), 1e-6)
+    rtol = rtol_for(tol)
     deadline = time.monotonic() + time_limit
     shooter = Shooter(problem, cap=cap, rtol=rtol, deadline=deadline)
     try:
@@ -114,16 +188,16 @@ def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterat
                 x, norm, its = shooter.newton(np.asarray(initial, dtype=float), tol, NEWTON_ITERATIONS, history)
             except IterationsExhausted:
                 raise NotConverged(_budget_message(max_iterations, history), history) from None
-            found = [(x, norm, its, 0, history, None)]
+            found = [(x, norm, its, 0, history, dict(path="Newton from the given unknowns"))]
             warnings = []
         else:
             found, warnings = _from_fluid_starts(problem, shooter, tol, max_iterations, deadline, time_limit)
     except DeadlinePassed:
         raise NotConverged(f"shooting: time limit of {time_limit:g} s reached") from None
     shooter.deadline = math.inf
-    shooter.params = Parameters(problem.mu, problem.volume, 0.0 if problem.pressureless else None)
+    shooter.set_problem(problem)
     equilibria, unsealed = [], []
-    for x, norm, its, steps, history, branch in found:
+    for x, norm, its, steps, history, origin in found:
         try:
             families.check_sealed(problem, x[0], (x[3] - x[2]) / (2.0 * math.pi))
         except InfeasibleGeometry as exc:
@@ -133,8 +207,8 @@ def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterat
             continue
         equilibria.append(_equilibrium(shooter, x, dict(
             iterations=its, residual=norm, tolerance=tol, history=history, cap_model=cap,
-            continuation_steps=steps, branch=branch, rtol=rtol, evaluations=shooter.evaluations,
-            warnings=list(warnings)), profile_points))
+            continuation_steps=steps, rtol=rtol, evaluations=shooter.evaluations,
+            warnings=list(warnings), **origin), profile_points))
     if not equilibria:
         raise unsealed[0]
     equilibria.sort(key=lambda e: e.free_area)
@@ -186,16 +260,16 @@ def _from_fluid_starts(problem: Problem, shooter: Shooter, tol, max_iterations, 
     starts = cmc.solve(fluid)
     results, failures, infeasible = {}, {}, {}
     clock = FamilyClock(len(starts), time_limit, clock_end)
-    for branch, deadline in clock.families():
+    for family, deadline in clock.families():
         shooter.deadline = deadline
         try:
-            kind, outcome = _follow(problem, shooter, starts[branch], branch, fluid_volume, tol, max_iterations)
+            kind, outcome = _follow(problem, shooter, starts[family], family, fluid_volume, tol, max_iterations)
         except DeadlinePassed as exc:
-            clock.timed_out(branch, str(exc))
+            clock.timed_out(family, str(exc))
             continue
-        failures.pop(branch, None)
-        infeasible.pop(branch, None)
-        {"ok": results, "infeasible": infeasible, "failed": failures}[kind][branch] = outcome
+        failures.pop(family, None)
+        infeasible.pop(family, None)
+        {"ok": results, "infeasible": infeasible, "failed": failures}[kind][family] = outcome
     shooter.deadline = math.inf  # what was found is kept: building its profile is not timed
     if results:
         return [results[k] for k in sorted(results)], clock.warnings()
@@ -208,95 +282,246 @@ def _from_fluid_starts(problem: Problem, shooter: Shooter, tol, max_iterations, 
     raise NotConverged(str(exc), exc.history)
 
 
-def _follow(problem: Problem, shooter: Shooter, eq: Equilibrium, branch: int, fluid_volume: float, tol,
-            max_iterations):
-    """The family from the fluid equilibrium ``eq`` (fluid start ``branch``), followed to the target.
+# --------------------------------------------------------------------------------------------
+# one family: the internal paths (shear modulus, volume, fixed P_c), each by the one continuation
+# --------------------------------------------------------------------------------------------
+def _continue(shooter: Shooter, x, at, start: float, target: float, tol, history, targets=()):
+    """Continue the solution ``x`` (full unknowns, solving at ``lam = start``) along ``at(lam)``
+    towards ``target``: the :class:`femcapsule.arclength.Branch`, bounded by [start, target]
+    (a family that turns back and returns to ``start`` ends there as "range_end")."""
+    family = Family(shooter, at, x, lam_scale=max(abs(target - start), 1e-300) / LAM_SPAN, tolerance=tol,
+                    history=history, pressure_event=False)
+    x0 = family.start(start, x)
+    direction = 1.0 if target >= start else -1.0
+    return arclength.continue_family(family, x0, start, direction=direction, bounds=(start, target), targets=targets,
+                                     first_step=FIRST_STEP, max_step=MAX_STEP, min_step=MIN_STEP, max_steps=MAX_STEPS,
+                                     fold_tol=LOCATE_TOL, easy_iterations=EASY_ITERATIONS, progress=_watch(direction, shooter.params.fixed_pressure is not None, target,
+                                                     abs(target - start)))
 
-    Stages: (A) shear modulus 0 -> mu at the fluid start's volume; (B) if the fluid start needed
-    another volume, that volume -> the target volume; (C) pressure-less problems: P_c held fixed
-    (volume free) and lowered to 0. A fold in (B) or (C) means the target is out of reach of
-    the family. Returns ``("ok", (x, norm, iterations, steps, history, branch))``,
-    ``("infeasible", FamilyEnd)`` or ``("failed", NotConverged)``; raises ``DeadlinePassed`` when the
-    deadline passed before the family showed how it ends.
+
+def _reached(branch, target: float, start: float) -> bool:
+    """Whether ``branch`` ended at ``target`` (its range end on the target's side)."""
+    end = branch.end
+    return end is not None and end.kind == "range_end" and (end.point.lam - start) * (target - start) > 0 \
+        and end.point.lam == target
+
+
+def _path_points(branch):
+    """(lam, P_c, Lcyl) of the accepted points of a branch (P_c None on a fixed-P_c path)."""
+    return [(p.lam, p.data.pressure, p.data.cylinder_length) for p in branch.points if p.data is not None]
+
+
+def _follow(problem: Problem, shooter: Shooter, eq: Equilibrium, family: int, fluid_volume: float, tol,
+            max_iterations):
+    """The family from the fluid equilibrium ``eq`` (fluid start ``family``), followed to the target.
+
+    Stages, each one continuation (:func:`_continue`): (A) shear modulus 0 -> mu at the fluid
+    start's volume; (B) if the fluid start needed another volume, that volume -> the target
+    volume; (C) pressure-less problems: P_c held fixed (volume free) and lowered to 0. Where a
+    stage ends before its target the end is the family's: a located event (Lcyl = 0, P_c + 1 ->
+    0, the neck closing), the first fold, or what :func:`femcapsule.families.classify_end` reads
+    from the points of a stage that stalled. Returns ``("ok", (x, norm, iterations, steps,
+    history, origin))``, ``("infeasible", FamilyEnd)`` or ``("failed", NotConverged)``; raises
+    ``DeadlinePassed`` when the deadline passed before the family showed how it ends.
     """
     mu, volume = problem.mu, problem.volume
     rp3 = problem.pipette_radius_um**3
     mu_parameter = families.shear_modulus(problem)
-    origin = f"family from fluid start {branch}"
+    volume_parameter = families.Parameter("V", "volume", " um^3", rp3)
+    origin = f"family from fluid start {family}"
     history: list[float] = []
     x = np.array([eq.internal_pressure_ratio, eq.internal_pressure_ratio + 1.0, HEMISPHERE_AREA, eq.wall_exit])
-    its = steps = 0
+    steps = 0
     shooter.iterations_left = max_iterations
-    name = "shear"
-
-    def reached() -> str:
-        # how far the current stage got: its last solution
-        if not shooter.trace:
-            return "not started"
-        t, x_reached = shooter.trace[-1]
-        return "followed to " + {
-            "shear": f"{mu_parameter.show(t * mu, False)} of {mu_parameter.show(mu, False)}",
-            "volume": f"volume {(fluid_volume + t * (volume - fluid_volume)) * rp3:.4f} um^3 of {volume * rp3:.4f} um^3",
-            "pressure": f"Pc/Pp = {x_reached[0]:.4g} of 0"}[name]
-
-    def verdict():
-        # the physics of a path that could not be followed to its end (None: numerical failure)
-        if name == "shear" and shooter.params.fixed_pressure is None:
-            return families.classify_end(_trace_points(shooter.trace, lambda t: t * mu), mu, mu_parameter,
-                                         rp_um=problem.pipette_radius_um)
-        if name == "volume" and shooter.params.fixed_pressure is None:
-            return families.classify_end(
-                _trace_points(shooter.trace, lambda t: fluid_volume + t * (volume - fluid_volume)), volume,
-                families.Parameter("V", "volume", " um^3", rp3), rp_um=problem.pipette_radius_um)
-        return None
-
-    try:
-        stages = [("shear", lambda t: Parameters(t * mu, fluid_volume, None))]
-        if volume != fluid_volume:
-            stages.append(("volume", lambda t: Parameters(mu, fluid_volume + t * (volume - fluid_volume), None)))
-        if problem.pressureless:
-            stages.append(("pressure", None))
-        for name, path in stages:
-            if name == "pressure":
-                p_start = float(x[0])
-                path = lambda t: Parameters(mu, volume, (1.0 - t) * p_start)  # noqa: E731
-            x, norm, i, n = follow_path(shooter, x, path, tol, NEWTON_ITERATIONS, history)
-            its, steps = its + i, steps + n
-        return "ok", (x, norm, its, steps, history, branch)
-    except TurnsBack as exc:
-        physics = verdict()
-        if physics is not None:
-            return "infeasible", families.labelled(physics, origin)
-        if name == "shear" and not exc.asymptote:
-            # a genuine fold in mu with the capsule sealed: the family has no solution beyond it
-            return "infeasible", families.labelled(families.fold(
-                exc.fold_t * mu, mu_parameter, f", before the target {mu_parameter.show(mu, False)}"), origin)
-        if name == "shear":
+    stages = [("shear", lambda lam: setattr(shooter, "params", Parameters(lam, fluid_volume, None)), 0.0, mu,
+               mu_parameter)]
+    if volume != fluid_volume:
+        stages.append(("volume", lambda lam: setattr(shooter, "params", Parameters(mu, lam, None)), fluid_volume,
+                       volume, volume_parameter))
+    if problem.pressureless:
+        stages.append(("pressure", lambda lam: setattr(shooter, "params", Parameters(mu, volume, lam)), None, 0.0,
+                       None))
+    path = []
+    for name, at, start, target, parameter in stages:
+        if name == "pressure":
+            start = float(x[0])
+        if start == target:
+            continue
+        try:
+            branch = _continue(shooter, x, at, start, target, tol, history)
+        except (TrialFailed, IterationsExhausted, np.linalg.LinAlgError) as exc:
+            return "failed", NotConverged(f"shooting: the {name} continuation of the {origin} cannot start ({exc})",
+                                          history)
+        steps += len(branch.points) - 1
+        if _reached(branch, target, start):
+            x = branch.end.point.data.x
+            path.append(name)
+            continue
+        end = _stage_end(name, branch, start, target, parameter, problem, family)
+        if end is not None:
+            return "infeasible", end
+        cause = branch.end.cause if branch.end is not None else None
+        last = branch.points[-1]
+        reached = _show_reached(name, last, parameter, target)
+        if isinstance(cause, DeadlinePassed):
+            raise DeadlinePassed(reached) from None
+        if isinstance(cause, IterationsExhausted):
+            # the iterations ran out on the way: say how far the family got, not the residual of
+            # whichever corrector step was interrupted (it is no measure of the answer)
             return "failed", NotConverged(
-                f"shooting: the family from fluid start {branch} runs off near "
-                f"{mu_parameter.show(exc.fold_t * mu)} before reaching {mu_parameter.show(mu, False)}", history)
-        if problem.pressureless:
-            return "infeasible", families.FamilyEnd(families.FOLD, None, (
-                f"no pressure-less equilibrium on the family from fluid start {branch}: Pc/Pp cannot be "
-                f"lowered below about {exc.fold_x[0]:.4g} ({exc.kind} of the continued family)"))
-        at = fluid_volume + exc.fold_t * (volume - fluid_volume)
-        return "infeasible", families.FamilyEnd(families.FOLD, at, (
-            f"no equilibrium: the capsule cannot take the volume {volume * rp3:.4f} um^3 (the family "
-            f"from fluid start {branch} {'approaches' if exc.asymptote else 'turns back at'} "
-            f"{at * rp3:.4f} um^3{', Pc/Pp -> infinity' if exc.asymptote else ''})"))
-    except (NotConverged, IterationsExhausted, DeadlinePassed) as exc:
-        physics = verdict()
-        if physics is not None:
-            return "infeasible", families.labelled(physics, origin)
-        if isinstance(exc, DeadlinePassed):
-            raise DeadlinePassed(reached()) from None
-        if isinstance(exc, NotConverged):
-            return "failed", exc
-        # the iterations ran out on the way: say how far the family got, not the residual of
-        # whichever corrector step was interrupted (it is no measure of the answer)
+                f"shooting: the {origin} was not followed to the target within max_iterations = "
+                f"{max_iterations} Newton iterations ({reached})", history)
+        note = branch.end.note if branch.end is not None else ""
         return "failed", NotConverged(
-            f"shooting: the family from fluid start {branch} was not followed to the target within "
-            f"max_iterations = {max_iterations} Newton iterations ({reached()})", history)
+            f"shooting: the {name} continuation of the {origin} stalled ({reached}; {note})", history)
+    shooter.params = Parameters(mu, volume, 0.0 if problem.pressureless else None)
+    f, _ = shooter.residual(x)
+    norm = float(np.max(np.abs(f)))
+    done = {"shear": "continued in mu", "volume": "in the volume", "pressure": "in Pc to 0"}
+    how = "fluid start " + ", then ".join(done[n] for n in path) if path else "fluid start"
+    return "ok", (x, norm, max_iterations - shooter.iterations_left, steps, history,
+                  dict(branch=eq.info.get("branch"), family=family, path=how))
+
+
+def _show_reached(name: str, point, parameter, target) -> str:
+    """How far a stage got (its last accepted point), for messages."""
+    if name == "pressure":
+        return f"followed to Pc/Pp = {point.lam:.4g} of 0"
+    return f"followed to {parameter.show(point.lam, False)} of {parameter.show(target, False)}"
+
+
+def _stage_end(name, branch, start, target, parameter, problem, family):
+    """The FamilyEnd of a stage that did not reach its target, or None (a numerical failure)."""
+    origin = f"family from fluid start {family}"
+    end = branch.end
+    folds = [e for e in branch.events if e.kind == "fold"]
+    if end is not None and isinstance(end.cause, RunsAway):
+        at = end.point.lam
+        if name == "volume":
+            rp3 = problem.pipette_radius_um**3
+            return families.FamilyEnd(families.FOLD, at, (
+                f"no equilibrium: the capsule cannot take the volume {target * rp3:.4f} um^3 (the family "
+                f"from fluid start {family} approaches {at * rp3:.4f} um^3, Pc/Pp -> infinity)"))
+        return None
+    if end is not None and end.kind in ENDS and not folds:
+        if name == "pressure":
+            return families.FamilyEnd(end.kind, None, (
+                f"no pressure-less equilibrium on the {origin}: lowering Pc/Pp, the family ends at "
+                f"Pc/Pp = {end.point.lam:.4g} ({end.kind.replace('_', ' ')})"))
+        return families.labelled(families.from_event(end.kind, end.point.lam, parameter, target), origin)
+    if folds:
+        at = folds[0].point.lam
+        if name == "shear":
+            return families.labelled(families.from_event(families.FOLD, at, parameter, target), origin)
+        if name == "pressure":
+            return families.FamilyEnd(families.FOLD, None, (
+                f"no pressure-less equilibrium on the {origin}: Pc/Pp cannot be lowered below about "
+                f"{at:.4g} (fold of the continued family)"))
+        rp3 = problem.pipette_radius_um**3
+        return families.FamilyEnd(families.FOLD, at, (
+            f"no equilibrium: the capsule cannot take the volume {target * rp3:.4f} um^3 (the family "
+            f"from fluid start {family} turns back at {at * rp3:.4f} um^3)"))
+    if name == "pressure":
+        return None
+    # the stage stalled (or was interrupted): what its points say
+    physics = families.classify_end(_path_points(branch), target, parameter, stalled_at=branch.points[-1].lam,
+                                    rp_um=problem.pipette_radius_um)
+    return families.labelled(physics, origin) if physics is not None else None
+
+
+# --------------------------------------------------------------------------------------------
+# any equilibrium: continued in a scene parameter, or verified
+# --------------------------------------------------------------------------------------------
+def unknowns_of(eq: Equilibrium) -> np.ndarray:
+    """The shooting unknowns ``(P_c, tau_0, a_cap, a_t)`` of an equilibrium of any method
+    (``tau_0``: the cap's pole tension tau_m(0), from the profile where the method does not
+    report it; P_c + 1 on a hemisphere cap)."""
+    pole = eq.info.get("pole_tension")
+    if pole is None:
+        cap = eq.profile.select(CAP)
+        pole = float(cap.tau_m[0]) if cap.a.size and cap.a[0] == 0.0 else eq.internal_pressure_ratio + 1.0
+    return np.array([eq.internal_pressure_ratio, pole, eq.cap_area, eq.wall_exit], dtype=float)
+
+
+def verify(eq: Equilibrium, tol: float = 1e-10, *, profile_points: int = 201) -> Equilibrium:
+    """The shooting solution of ``eq``'s own Problem by Newton from ``eq``'s unknowns.
+
+    The independent check of an equilibrium found by another method (every point of an FE map):
+    same Problem, same cap model (``eq.info.cap_model``, default "free"), Newton to ``tol``
+    (max-norm of the shooting residuals) from :func:`unknowns_of`. The result is returned as
+    found, sealed or not (compare it with ``eq``). NotConverged if Newton does not converge.
+    """
+    cap = eq.info.get("cap_model") or "free"
+    shooter = Shooter(eq.problem, cap=cap, rtol=rtol_for(tol))
+    history: list[float] = []
+    x, norm, its = shooter.newton(unknowns_of(eq), tol, NEWTON_ITERATIONS, history)
+    return _equilibrium(shooter, x, dict(
+        iterations=its, residual=norm, tolerance=tol, history=history, cap_model=cap, rtol=shooter.rtol,
+        evaluations=shooter.evaluations, branch=eq.info.get("branch"), family=eq.info.get("family"),
+        path=f"Newton from the {eq.method} equilibrium's unknowns"), profile_points)
+
+
+def follow(scene, key: str, start: Equilibrium, *, bounds, direction: float, targets=(), tol: float = 1e-10,
+           cap: str | None = None, max_steps: int = 400, max_step: float = MAX_STEP, progress=None):
+    """Follow the family of ``start`` in the scene parameter ``key`` through folds.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene ``start`` is an equilibrium of (at the parameter's value in the scene).
+    key : str
+        A key of :data:`femcapsule.parameters.PARAMETERS` (contact.diameter, sphere.diameter,
+        capsule.volume, capsule.area, capsule.shear_modulus, pipette.suction) or its short name.
+    start : Equilibrium
+        An equilibrium of ``scene`` by any method; its unknowns (:func:`unknowns_of`) start a
+        Newton solve by shooting at the scene's value (NotConverged if it fails).
+    bounds : (float, float)
+        The parameter's range, in its canonical unit (um, um^3, um^2, mN/m, Pa).
+    direction : float
+        Sign of the first change of the parameter.
+    targets : sequence of float
+        Values at which every passage of the family gives an output point (``Branch.outputs``).
+    tol : float
+        Newton / corrector tolerance (integrator ``rtol = tol / 100``).
+    cap : "free" or "hemisphere", optional
+        Default: the scene's ``[solver] cap``.
+    progress : callable, optional
+        ``progress(point)`` after each accepted step.
+
+    Returns
+    -------
+    femcapsule.arclength.Branch
+        Points with ``lam`` the parameter value and ``data`` a :class:`femcapsule.shooter.Solution`
+        (:func:`equilibrium_at` builds the Equilibrium); located events: "fold", "cannot_seal",
+        "pipette_tension_vanishes", "neck_closing" (terminal), "pressure_zero"; the end
+        ("range_end", a terminal event, "stalled", "max_steps").
+    """
+    param = parameters.parameter(key)
+    base = scene.problem()
+    cap = cap or scene.solver.cap
+    check_cap_model(cap)
+    shooter = Shooter(base, cap=cap, rtol=rtol_for(tol))
+    lam0 = param.value(scene)
+    history: list[float] = []
+    x, _, _ = shooter.newton(unknowns_of(start), tol, NEWTON_ITERATIONS, history)
+
+    def at(lam):
+        shooter.set_problem(base if lam == lam0 else parameters.problem_at(scene, param, lam, base))
+
+    scale = SCENE_SCALE * max(abs(lam0), *(abs(b) for b in bounds), 1e-300)
+    family = Family(shooter, at, x, lam_scale=scale, tolerance=tol)
+    return arclength.continue_family(family, family.start(lam0, x), lam0, direction=direction, bounds=bounds,
+                                     targets=targets, first_step=0.05, max_step=max_step, min_step=MIN_STEP,
+                                     max_steps=max_steps, progress=progress, easy_iterations=EASY_ITERATIONS)
+
+
+def equilibrium_at(point, *, profile_points: int = 201, info=None) -> Equilibrium:
+    """The Equilibrium of a continued point (an :class:`femcapsule.arclength.Point` of a shooting
+    branch, or its :class:`femcapsule.shooter.Solution`): both regions re-integrated at the
+    integrator tolerance the point was found with."""
+    solution: Solution = getattr(point, "data", point)
+    shooter = Shooter(solution.problem, cap=solution.cap, rtol=solution.rtol)
+    return _equilibrium(shooter, solution.x, dict(info or {}, cap_model=solution.cap), profile_points)
 
 
 # --------------------------------------------------------------------------------------------

@@ -21,10 +21,12 @@ Each region is mapped to ``t in [0, 1]`` and the regions are stacked into one sy
 Unknown parameters ``p = (P_c, tau_0, a_cap, a_t)`` (``P_c`` dropped for ``pressureless``,
 ``tau_0, a_cap`` and the cap rows dropped for ``cap="hemisphere"``), so there are always
 ``n + k`` boundary conditions. The initial guess is the fluid solution (:mod:`femcapsule.cmc`)
-interpolated on a uniform mesh; if the direct solve at the target ``mu`` fails, ``mu`` is
-continued from 0 in up to ``MAX_CONTINUATION_STEPS`` halving steps, each started from the previous
-solution. The pressure-less variant is reached from the volume-constrained solution by lowering
-the fixed ``P_c`` to 0 the same way.
+interpolated on a uniform mesh; if the direct solve at the target ``mu`` fails (or finds an
+unsealed shape), ``mu`` is continued from 0 in up to ``MAX_CONTINUATION_STEPS`` halving steps, each
+started from the previous solution; where the cylinder length changes sign between two steps the
+lost seal is located by the secant method on mu (:func:`_locate_seal_loss`). The pressure-less
+variant is reached from the volume-constrained solution by lowering the fixed ``P_c`` to 0 the
+same way.
 
 Accuracy: ``solve_bvp``'s relative collocation residual ``tol`` (default 1e-8) and boundary
 residual ``bc_tol = tol / 10``; the scalars are then accurate to about ``10 tol`` relative.
@@ -50,9 +52,11 @@ METHOD = "bvp"
 INITIAL_NODES = 41
 MAX_CONTINUATION_STEPS = 30  # solve_bvp calls per continuation (accepted and rejected steps)
 MIN_CONTINUATION_STEP = 1e-4  # a step below this fraction of the path: the continuation has stalled
-DIRECT_MAX_NODES = 5000  # mesh cap of the direct attempt and of every continuation step
+DIRECT_MAX_NODES = 1500  # mesh cap of the direct attempt at the target (failing is cheap: mu is continued)
+FLUID_MAX_NODES = 5000  # mesh cap of the solve at mu = 0 that starts the continuation (thin necks need it)
 DEFAULT_TIME_LIMIT = 15.0
-STEP_MIN_NODES = 5000  # mesh cap of a continuation step: max(4 x its start mesh, this), <= max_nodes
+STEP_MIN_NODES = 1500  # mesh cap of a continuation step: max(4 x its start mesh, this), <= max_nodes (a
+# step that needs more is too long: it fails cheaply and is halved)
 EARLY_TENSION_END = 0.1  # P_c + 1 below this and falling towards -1 before the target: stop there
 # locating where the seal is lost (Lcyl = 0) between two continuation steps: stop at |Lcyl| below
 # LOCATE_LCYL (units of Rp; about solve_bvp's own accuracy at tol 1e-8) or a bracket narrower
@@ -393,7 +397,7 @@ def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, family: int, tol,
             ok = False
         if not ok:
             system.mu = 0.0
-            sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, DIRECT_MAX_NODES), deadline)
+            sol, ok = _run(system, mesh, y, p, tol, min(max_nodes, FLUID_MAX_NODES), deadline)
             if not ok:
                 raise NotConverged(f"bvp: no convergence even at mu = 0 ({sol.message})", history)
 

@@ -79,8 +79,12 @@ class SolverInfo:
     assembly : str or None
         FE element loops: "compiled" (numba) or "numpy".
     branch : int or None
-        The unduloid branch of the fluid start (0: rim on the first descending part, 1: past the
-        first neck, ...) for cmc and fe; the index of the fluid start for shooting and bvp.
+        The unduloid branch of the fluid equilibrium (0: rim on the first descending part, 1: past
+        the first neck, ...) the equilibrium was continued from, for every method (cmc: its own).
+    family : int or None
+        The index of the fluid start (in cmc's order) whose family the equilibrium is on (shooting,
+        bvp; None where the method does not say). JSON key ``fluid_start`` (``family`` is a
+        sequence step's own count of families).
     path : str or None
         How the equilibrium was reached (e.g. "fluid start continued in mu").
     warnings : list of str
@@ -106,6 +110,7 @@ class SolverInfo:
     refinements: list | None = None
     assembly: str | None = None
     branch: int | None = None
+    family: int | None = None
     path: str | None = None
     warnings: list = field(default_factory=list)
     history: list = field(default_factory=list)
@@ -374,7 +379,7 @@ class Equilibrium:
             "reference": p.reference_kind,
             "warnings": self.warnings(),
         }
-        d.update({k: v for k, v in self.info.items() if k in INFO_KEYS})
+        d.update({INFO_JSON_NAMES.get(k, k): v for k, v in self.info.items() if k in INFO_KEYS})
         return d
 
     def profile_table(self) -> dict:
@@ -397,8 +402,11 @@ class Equilibrium:
 
 
 # diagnostics copied from Equilibrium.info into the JSON document
-INFO_KEYS = ("branch", "iterations", "residual", "elements", "order", "dofs", "cap_model", "error_estimate", "mesh",
-             "assembly")
+INFO_KEYS = ("branch", "family", "iterations", "residual", "elements", "order", "dofs", "cap_model", "error_estimate",
+             "mesh", "assembly")
+# info keys written under another JSON name: a sequence step's "family" is the sequence's own
+# count of families, so the index of the fluid start is "fluid_start" in the JSON
+INFO_JSON_NAMES = {"family": "fluid_start"}
 
 
 @dataclass

@@ -54,7 +54,7 @@ from .shooter import (NEWTON_ITERATIONS, DeadlinePassed, Family, IterationsExhau
 METHOD = "shooting"
 # the continuation of the internal paths (observed metric of shooter.Family: the parameter's
 # path is LAM_SPAN long, so a smooth family is followed in a few steps and a hard one in many)
-FIRST_STEP, MAX_STEP, MIN_STEP, MAX_STEPS = 0.5, 1.0, 1e-6, 200
+FIRST_STEP, MAX_STEP, MIN_STEP, MAX_STEPS = 2.0, 2.0, 1e-6, 200
 # folds and ends of the internal paths located to this (relative, in the parameter)
 LOCATE_TOL = 1e-9
 LAM_SPAN = 2.0
@@ -377,8 +377,8 @@ def _follow(problem: Problem, shooter: Shooter, eq: Equilibrium, family: int, fl
     shooter.params = Parameters(mu, volume, 0.0 if problem.pressureless else None)
     f, _ = shooter.residual(x)
     norm = float(np.max(np.abs(f)))
-    done = {"shear": "continued in mu", "volume": "in the volume", "pressure": "in Pc to 0"}
-    how = "fluid start " + ", then ".join(done[n] for n in path) if path else "fluid start"
+    done = {"shear": "in mu", "volume": "in the volume", "pressure": "in Pc to 0"}
+    how = "fluid start continued " + ", then ".join(done[n] for n in path) if path else "fluid start"
     return "ok", (x, norm, max_iterations - shooter.iterations_left, steps, history,
                   dict(branch=eq.info.get("branch"), family=family, path=how))
 
@@ -443,18 +443,20 @@ def unknowns_of(eq: Equilibrium) -> np.ndarray:
     return np.array([eq.internal_pressure_ratio, pole, eq.cap_area, eq.wall_exit], dtype=float)
 
 
-def verify(eq: Equilibrium, tol: float = 1e-10, *, profile_points: int = 201) -> Equilibrium:
+def verify(eq: Equilibrium, tol: float = 1e-10, *, max_iterations: int = NEWTON_ITERATIONS,
+           profile_points: int = 201) -> Equilibrium:
     """The shooting solution of ``eq``'s own Problem by Newton from ``eq``'s unknowns.
 
     The independent check of an equilibrium found by another method (every point of an FE map):
     same Problem, same cap model (``eq.info.cap_model``, default "free"), Newton to ``tol``
     (max-norm of the shooting residuals) from :func:`unknowns_of`. The result is returned as
-    found, sealed or not (compare it with ``eq``). NotConverged if Newton does not converge.
+    found, sealed or not (compare it with ``eq``). NotConverged if Newton does not converge within
+    ``max_iterations`` iterations.
     """
     cap = eq.info.get("cap_model") or "free"
     shooter = Shooter(eq.problem, cap=cap, rtol=rtol_for(tol))
     history: list[float] = []
-    x, norm, its = shooter.newton(unknowns_of(eq), tol, NEWTON_ITERATIONS, history)
+    x, norm, its = shooter.newton(unknowns_of(eq), tol, max_iterations, history)
     return _equilibrium(shooter, x, dict(
         iterations=its, residual=norm, tolerance=tol, history=history, cap_model=cap, rtol=shooter.rtol,
         evaluations=shooter.evaluations, branch=eq.info.get("branch"), family=eq.info.get("family"),

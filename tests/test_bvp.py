@@ -89,25 +89,8 @@ def test_default_time_limit_is_short():
     assert inspect.signature(bvp.solve).parameters["time_limit"].default <= 20.0
 
 
-def test_tension_vanishes_before_strong_shear():
-    """mu = 40 (P_bar = 0.05): P_c -> -1 at mu ~ 3, as in shooting (estimate 2.92 from mu = 2.34)
-    and FE (P_c = -0.982 at mu = 2.8, P_c + 1 < 1e-5 beyond 3.15); achieved 2.94 from mu = 2.5."""
-    with pytest.raises(InfeasibleGeometry, match=r"tension in the pipette vanishes") as info:
-        bvp.solve(Problem(mu=40.0, **RED_CELL), tol=1e-6)
-    end = info.value.family_end
-    assert end.kind == "pipette_tension_vanishes" and 2.6 < end.at < 3.3
-
-
-def test_lost_seal_is_cannot_seal():
-    """Volume 0.1 % above the fluid minimum: the seal is lost at mu ~ 0.40 (shooting: 0.4009)."""
-    _, lo, hi = cmc.feasible_volume_ranges(Problem(mu=0.0, **RED_CELL))[0]
-    problem = Problem(mu=RED_CELL_MU, **dict(RED_CELL, volume=lo + 0.001 * (hi - lo)))
-    with pytest.raises(InfeasibleGeometry, match="cannot seal") as info:
-        bvp.solve(problem, tol=1e-6)
-    end = info.value.family_end.at
-    with pytest.raises(InfeasibleGeometry, match="cannot seal") as reference:
-        shooting.solve(problem)
-    assert end == pytest.approx(reference.value.family_end.at, abs=0.02)
+# The tension vanishing at strong shear and the lost seal of the red cell are compared with the
+# shooting solver's (and FE's) in test_family_ends.py: the same end, kind and wording.
 
 
 # ---- several families within one time limit (issue 15, item 5) ---------------------------------
@@ -118,7 +101,7 @@ def test_a_family_out_of_time_keeps_the_others():
     from .test_shooting import FE_PRESSURE, two_families
 
     eqs = bvp.solve(two_families(), time_limit=4.0)
-    assert [e.info["branch"] for e in eqs] == [1]
+    assert [e.info["family"] for e in eqs] == [1] and eqs[0].info["branch"] == 1
     assert eqs[0].internal_pressure_ratio == pytest.approx(FE_PRESSURE, rel=1e-6)
     assert eqs[0].warnings() and all(w.startswith("the family from fluid start 0 was not finished within the time "
                                                   "limit of 4 s (") for w in eqs[0].warnings())

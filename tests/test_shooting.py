@@ -6,6 +6,7 @@ agreement with the collocation solver is tested in test_bvp.py, the shared equat
 map, pole series) in test_meridian.py.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -245,7 +246,7 @@ def test_a_family_out_of_time_keeps_the_others(monkeypatch):
     problem = two_families()
     eqs = shooting.solve(problem)
     assert len(eqs) == 1 and eqs[0].internal_pressure_ratio == pytest.approx(FE_PRESSURE, rel=1e-6)
-    assert eqs[0].info["branch"] == 1
+    assert eqs[0].info["family"] == 1 and eqs[0].info["branch"] == 1   # fluid start 1, past the first neck
     assert eqs[0].warnings() == ["the family from fluid start 0 was not finished within the time limit of 15 s "
                                  "(followed to mu = 0.1)"]
 
@@ -262,25 +263,135 @@ def test_time_limit_shared_by_the_families():
     """A real time limit shorter than the first family needs (~4 s alone): it gets half, the
     second family the rest, and the first is retried with what is left."""
     eqs = shooting.solve(two_families(), time_limit=6.0)
-    assert [e.info["branch"] for e in eqs] == [1]
+    assert [e.info["family"] for e in eqs] == [1]
     assert eqs[0].internal_pressure_ratio == pytest.approx(FE_PRESSURE, rel=1e-6)
     assert all("fluid start 0 was not finished within the time limit of 6 s" in w for w in eqs[0].warnings())
 
 
 def test_iterations_running_out_after_a_fold_is_the_fold(monkeypatch):
-    """The first family turns back at mu ~ 0.153 and is then searched for a second turn; when its
-    Newton iterations run out in that search the family ends at its fold (as after
-    STEPS_AFTER_FOLD steps), never "NotConverged at residual 3e-9" (the residual of an interrupted
-    corrector step): the issue's report. The fold is where the full search puts it."""
-    real = shooting._follow
+    """The first family turns back at mu ~ 0.1532 and is then searched for a second turn; when its
+    Newton iterations run out in that search the family ends at its fold, never "NotConverged at
+    residual 3e-9" (the residual of an interrupted corrector step): the issue's report. The fold is
+    located (secant on the tangent's mu component), so it is where the full search puts it, to
+    1e-9 (forward- and central-difference Jacobians put it 1e-8 apart); a family followed to a
+    target just below the fold reaches it."""
+    from femcapsule import arclength
+
+    real, ends = shooting._follow, []
 
     def first_only(problem, shooter, eq, branch, *args):
         if branch == 1:
             return "failed", NotConverged("not tried")
         return real(problem, shooter, eq, branch, *args)
 
+    real_continue = arclength.continue_family
+
+    def recording(*args, **kwargs):
+        branch = real_continue(*args, **kwargs)
+        ends.append(branch.end)
+        return branch
+
     monkeypatch.setattr(shooting, "_follow", first_only)
+    monkeypatch.setattr(shooting.arclength, "continue_family", recording)
     with pytest.raises(InfeasibleGeometry, match="fold: the family turns back") as info:
-        shooting.solve(two_families(), max_iterations=45)
+        shooting.solve(two_families(), max_iterations=66, time_limit=120.0)
     end = info.value.family_end
-    assert end.kind == "fold" and end.at == pytest.approx(0.153182, abs=2e-6)
+    assert type(ends[0].cause).__name__ == "IterationsExhausted"   # the budget did cut the search
+    # the full search (max_iterations 400) ends by TurnedBack with the fold at 0.15319609773
+    assert end.kind == "fold" and end.at == pytest.approx(0.15319609773, abs=1e-9)
+    below = dataclasses.replace(two_families(), mu=end.at - 2e-4)
+    assert [e.info["family"] for e in shooting.solve(below, time_limit=120.0)] == [0]
+
+
+def test_branch_is_the_unduloid_branch_and_family_the_fluid_start():
+    """issue 14 item 10: ``branch`` means the unduloid branch of the fluid start in every method
+    (both fluid starts of the two-family cell are on branch 1, past the first neck), ``family``
+    the index of the fluid start (``fluid_start`` in the JSON)."""
+    problem = Problem(mu=0.0, **dict(RED_CELL, contact_radius=0.3))
+    exact = cmc.solve(problem)
+    found = shooting.solve(dataclasses.replace(problem, mu=0.05))
+    assert [e.info["family"] for e in found] == [0, 1]
+    assert [e.info["branch"] for e in found] == [e.info["branch"] for e in exact] == [1, 1]
+    assert found[0].info["path"] == "fluid start continued in mu"
+    assert found[0].to_dict()["fluid_start"] == 0 and found[0].to_dict()["branch"] == 1
+
+
+# ---- any equilibrium: verified, or followed in a scene parameter (issue 15) ---------------------
+def test_verify_an_fe_equilibrium():
+    """shooting.verify re-solves an FE equilibrium of the red cell by Newton from its own unknowns
+    (the FE pole tension tau_m(0) is 3e-5 off the shooting one): a few iterations, the shooting
+    solution of the same problem to 1e-9, and the FE scalars to 1e-6 (FE's accuracy target);
+    NotConverged when Newton has too few iterations from a disturbed start."""
+    from femcapsule import fe
+
+    problem = Problem(mu=RED_CELL_MU, **RED_CELL)
+    found = fe.solve(problem)[0]
+    checked = shooting.verify(found)
+    assert checked.method == "shooting" and checked.info["iterations"] <= 5
+    assert checked.info["path"] == "Newton from the fe equilibrium's unknowns"
+    np.testing.assert_allclose(scalars(checked), scalars(shooting.solve(problem)[0]), rtol=1e-9)
+    np.testing.assert_allclose(scalars(checked), scalars(found), rtol=1e-6)
+    disturbed = dataclasses.replace(found, internal_pressure_ratio=found.internal_pressure_ratio * 1.3)
+    with pytest.raises(NotConverged):
+        shooting.verify(disturbed, max_iterations=1)
+
+
+FOLLOWED = [  # (key, target, bounds) around the default scene (with shear)
+    ("capsule.volume", 131.0, (129.0, 131.2)),
+    ("pipette.suction", 12.0, (9.0, 12.2)),
+    ("capsule.shear_modulus", 0.008, (0.005, 0.0082)),
+    ("capsule.area", 136.0, (134.0, 136.2)),
+    ("sphere.diameter", 6.5, (5.0, 6.52)),
+    ("contact.diameter", 2.5, (2.45, 3.5)),
+]
+
+
+@pytest.fixture(scope="module")
+def default_start():
+    from femcapsule import Scene
+
+    scene = Scene.default()
+    return scene, shooting.solve(scene.problem())[0]
+
+
+@pytest.mark.parametrize("key, target, bounds", FOLLOWED)
+def test_follow_any_scene_parameter(default_start, key, target, bounds):
+    """shooting.follow in each scene parameter of femcapsule.parameters: the family's point at the
+    target (an output, solved at that exact value) is the equilibrium shooting.solve finds for the
+    scene with that value, continued from its own fluid start (achieved <= 1e-10; asked 1e-8), and
+    the branch ends at the range end beyond the target."""
+    from femcapsule import parameters
+
+    scene, start = default_start
+    param = parameters.parameter(key)
+    direction = 1.0 if target > param.value(scene) else -1.0
+    branch = shooting.follow(scene, key, start, bounds=bounds, direction=direction, targets=[target],
+                             max_steps=40)
+    assert branch.end.kind == "range_end" and branch.end.point.lam == (bounds[1] if direction > 0 else bounds[0])
+    [(_, point)] = branch.outputs
+    assert point.lam == target
+    eq = shooting.equilibrium_at(point)
+    reference = shooting.solve(parameters.scene_at(scene, param, target).problem())[0]
+    np.testing.assert_allclose(scalars(eq), scalars(reference), rtol=1e-8)
+
+
+def test_a_deadline_inside_a_continuation_keeps_the_branch(default_start, monkeypatch):
+    """The shooter's deadline passing in the middle of a continuation (arclength.Interrupted) ends
+    the branch where it is, with what was followed so far and the DeadlinePassed as its cause."""
+    from femcapsule import arclength
+    from femcapsule.shooter import DeadlinePassed, Shooter
+
+    scene, start = default_start
+    calls = {"n": 0}
+
+    def deadline_after(self):
+        calls["n"] += 1
+        if calls["n"] > 150:
+            raise DeadlinePassed("time is up")
+
+    monkeypatch.setattr(Shooter, "_check_time", deadline_after)
+    branch = shooting.follow(scene, "contact.diameter", start, bounds=(1.0, 3.5), direction=-1.0)
+    assert branch.end.kind == "interrupted" and isinstance(branch.end.cause, DeadlinePassed)
+    assert isinstance(branch.end.cause, arclength.Interrupted) and branch.end.note == "time is up"
+    assert len(branch.points) >= 2 and branch.end.point is branch.points[-1]
+    assert all(p.lam < 3.0 for p in branch.points[1:])

@@ -1,0 +1,231 @@
+"""Family ends agree across methods (issue 15, item 4) and the Fig. 1 cell's fold (issue 15, item 2).
+
+Every method follows the family of a fluid start in mu and, where it ends before the target,
+names the end with :mod:`femcapsule.families` (one kind, one wording). Shooting follows it by the
+one pseudo-arclength continuation (:mod:`femcapsule.arclength`) and *locates* the end (the secant
+method on Lcyl along the arc length, to 1e-9 relative); bvp follows it by natural-parameter steps
+in mu and locates Lcyl = 0 by the secant method with solve_bvp solves. The two share the equations
+(:mod:`femcapsule.meridian`) but no numerics, and agree on the located ends to ~1e-9 here; the
+test asks 1e-5 in the parameter. FE (``femcapsule.fe.solve`` as it is on main) still interpolates
+linearly between its natural-parameter steps, which can straddle the end by a large step: those
+comparisons are ``xfail(strict=True)`` until the FE continuation locates its ends (the lead's
+arclength work removes the marks).
+
+Why the methods disagreed (issue 15, item 4: shooting 0.0923, FE and bvp 0.0658 on the biconcave
+cell): the same family, the same fluid start, but each method interpolated Lcyl linearly across
+its last continuation step, and Lcyl(mu) is far from linear there (it falls from 0.21 at mu = 0.055
+to -0.09 at mu = 0.100, with a fold at mu = 0.105 just beyond): FE and bvp both stepped from
+mu = 0.052 to 0.104 (1/64 and 1/32 of the target 3.33) and interpolated to 0.0658; shooting's
+steps were shorter (0.087 to 0.100) and gave 0.0923. The end is at mu = 0.0938170 (the sealed
+equilibrium at mu = 0.08 is found by all three methods alike, Lcyl = 0.108 Rp).
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from femcapsule import Scene, bvp, cmc, fe, parameters, shooting
+from femcapsule.errors import InfeasibleGeometry
+from femcapsule.geometry import Problem
+from femcapsule.shooter import Shooter
+
+FE_XFAIL = pytest.mark.xfail(strict=True, reason="FE end location: lead's arclength work")
+AGREE = 1e-5  # relative agreement of located ends in the parameter
+
+# issue 15, item 4: all three methods lose the seal before the target (mu = 3.33)
+BICONCAVE = dict(area=139.3878, volume=108.2144, shear_modulus=0.002512103, pipette_radius=2.1878,
+                 suction=0.68893949, sphere_diameter=4.6194, contact_diameter=3.4447, reference="biconcave")
+BICONCAVE_END_MU = 0.0938170  # located by shooting and bvp (agreeing to 1.4e-10)
+
+RED_CELL = dict(area=135 / 6.25, volume=130 / 15.625, contact_radius=0.6, sphere_radius=1.2,
+                pipette_radius_um=2.5, suction_Pa=10)
+RED_CELL_MU = 2 * 6e-3 / (10 * 2.5 * 1e-3)
+
+# the paper's Fig. 1 cell (examples/fig1_cell.toml) followed in contact.diameter from 4.4 um down:
+# the family turns back at FIG1_FOLD_DC_UM and loses its seal at FIG1_SEAL_LOST_DC_UM on the way
+# back. The FE map of the lead should give the same fold to 1e-6 (relative): point at this constant.
+FIG1_FOLD_DC_UM = 4.2164964       # shooting.follow, located to 1e-10 (4.21649644)
+FIG1_FOLD_FE_PROTOTYPE_UM = 4.2164962  # FE P2/32 pseudo-arclength prototype (the lead's)
+FIG1_SEAL_LOST_DC_UM = 4.3831958  # shooting.follow, on the returning part of the family
+
+
+def end_of(solve, problem, **options):
+    """The FamilyEnd a method reports for ``problem`` (it must raise InfeasibleGeometry)."""
+    with pytest.raises(InfeasibleGeometry) as info:
+        solve(problem, **options)
+    return info.value.family_end
+
+
+def unlabelled(message: str) -> str:
+    """A family end's message without the " [family from fluid start k]" label."""
+    return message.split(" [family from fluid start")[0]
+
+
+def lost_seal_red_cell() -> Problem:
+    """The red cell with its volume 0.1 % of the fluid-feasible range above the minimum: the
+    family loses its seal near mu = 0.404 < 0.48 (the fold at mu ~ 0.44 is on the unsealed part)."""
+    _, lo, hi = cmc.feasible_volume_ranges(Problem(mu=0.0, **RED_CELL))[0]
+    return Problem(mu=RED_CELL_MU, **dict(RED_CELL, volume=lo + 0.001 * (hi - lo)))
+
+
+def early_end_red_cell() -> Problem:
+    """The red cell at Dc = 3.5 um with the volume 0.39 % of its fluid-feasible range above the
+    minimum, where the fluid equilibrium's cylinder vanishes: the family exists up to P_bar ~ 209
+    (mu = 0.00956) and loses its seal there, far below the target mu = 3.0."""
+    cell = dict(RED_CELL, contact_radius=0.7)
+    _, lo, hi = cmc.feasible_volume_ranges(Problem(mu=0.0, **cell))[0]
+    return Problem(mu=3.0, **dict(cell, volume=lo + 0.0039 * (hi - lo)))
+
+
+SCENES = {
+    "biconcave": lambda: Scene(**BICONCAVE).problem(),
+    "red cell, lost seal": lost_seal_red_cell,
+    "red cell, early end": early_end_red_cell,
+}
+
+
+@pytest.fixture(scope="module")
+def ends():
+    """{scene: (shooting end, bvp end)}: each computed once for the module."""
+    return {name: (end_of(shooting.solve, make()), end_of(bvp.solve, make(), tol=1e-6, time_limit=120.0))
+            for name, make in SCENES.items()}
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_shooting_and_bvp_locate_the_same_end(ends, name):
+    """Shooting (arclength, secant on Lcyl) and bvp (natural steps in mu, secant with solve_bvp
+    solves) put the lost seal at the same mu to 1e-5 (achieved: <= 1e-9 relative) and word it the
+    same way, label included."""
+    shot, colloc = ends[name]
+    assert shot.kind == colloc.kind == "cannot_seal"
+    assert colloc.at == pytest.approx(shot.at, rel=AGREE)
+    assert shot.message == colloc.message
+
+
+def test_the_located_end_is_where_the_seal_is_lost(ends):
+    """The biconcave cell: at mu 1e-3 below the located end the family is still sealed, with the
+    cylinder length the slope of Lcyl(mu) predicts (-10.8 Rp per unit mu, from the solution at
+    mu = 0.0938: Lcyl = 1.83e-4 Rp), and just beyond it every method that follows the family says
+    it ends at the same place; the value the issue's FE and bvp gave (0.0658) is not an end: at
+    mu = 0.08 shooting and FE find the same sealed equilibrium (P_c to 1e-6, Lcyl = 0.1084 Rp)."""
+    at = ends["biconcave"][0].at
+    assert at == pytest.approx(BICONCAVE_END_MU, rel=1e-6)
+    problem = Scene(**BICONCAVE).problem()
+    below = shooting.solve(dataclasses.replace(problem, mu=at - 1e-3))[0]
+    assert below.cylinder_length == pytest.approx(10.8e-3, rel=0.05)
+    assert end_of(shooting.solve, dataclasses.replace(problem, mu=at + 1e-4)).at == pytest.approx(at, rel=1e-9)
+    sealed = [m.solve(dataclasses.replace(problem, mu=0.08))[0] for m in (shooting, fe)]
+    for eq in sealed:
+        assert eq.cylinder_length == pytest.approx(0.1084, abs=1e-3)
+        assert eq.internal_pressure_ratio == pytest.approx(sealed[0].internal_pressure_ratio, rel=1e-6)
+
+
+@FE_XFAIL
+@pytest.mark.parametrize("name", list(SCENES))
+def test_fe_locates_the_same_end(ends, name):
+    """FE as on main: the same kind (cannot_seal), but the end interpolated across its last step
+    (biconcave: 0.0658 instead of 0.0938; red cell: 0.3974 instead of 0.4038; early end: 0.0056
+    instead of 0.0096)."""
+    shot, _ = ends[name]
+    end = end_of(fe.solve, SCENES[name]())
+    assert end.kind == shot.kind
+    assert end.at == pytest.approx(shot.at, rel=AGREE)
+    assert unlabelled(end.message) == unlabelled(shot.message)
+
+
+def test_tension_vanishing_end_is_approached_tangentially():
+    """mu = 40 on the red cell: P_c -> -1 along the family near mu ~ 3 (the hard end of the model).
+    A 1e-5 agreement of this end is not achievable: the tension vanishes tangentially
+    (P_c + 1 ~ (mu* - mu)^2), and the shooting cap problem is ill-conditioned as it does (cond ~ 1e6
+    near P_c = -0.8: Newton converges only linearly, the continuation's steps shrink to 1e-3 of the
+    path), so neither ODE method reaches the located event (P_c + 1 = 1e-3): shooting stops where
+    P_c + 1 < 0.25 and falling, bvp where P_c + 1 < 0.1, and both extrapolate sqrt(P_c + 1)
+    linearly to 0 (families.classify_end, rule 3). Achieved: shooting 2.90 (from mu = 2.23), bvp
+    2.94 (from mu = 2.5); the FE solution (P2/64) has P_c = -0.982 at mu = 2.8 and P_c + 1 < 1e-5
+    beyond mu = 3.15. So: the same kind and wording, the ends within 3 % of each other and in
+    [2.6, 3.3]."""
+    problem = Problem(mu=40.0, **RED_CELL)
+    shot = end_of(shooting.solve, problem)
+    colloc = end_of(bvp.solve, problem, tol=1e-6, time_limit=120.0)
+    assert shot.kind == colloc.kind == "pipette_tension_vanishes"
+    assert 2.6 < shot.at < 3.3 and colloc.at == pytest.approx(shot.at, rel=0.03)
+    assert unlabelled(shot.message).startswith("no equilibrium: the tension in the pipette vanishes (Pc/Pp -> -1)")
+    assert unlabelled(shot.message).endswith("before the target shear modulus = 0.5 mN/m (mu = 40): the family ends there")
+    assert unlabelled(colloc.message).endswith("before the target shear modulus = 0.5 mN/m (mu = 40): the family ends there")
+
+
+# ---- the Fig. 1 cell followed in the contact diameter (issue 15, item 2) -----------------------
+@pytest.fixture(scope="module")
+def fig1():
+    """(scene, branch) of the Fig. 1 cell followed from its shooting equilibrium at Dc = 4.4 um
+    towards smaller contacts."""
+    scene = Scene.from_toml("examples/fig1_cell.toml")
+    start = shooting.solve(scene.problem())[0]
+    return scene, shooting.follow(scene, "contact.diameter", start, bounds=(1.0, 4.5), direction=-1.0)
+
+
+def fold_vertex(scene, key, fold, neighbour, offsets=(2e-4, 5e-4, 1e-3, 2e-3)):
+    """The fold's parameter value from natural-parameter Newton solves only: at lam_fold + d (on
+    the side where the family exists) both solutions, started on either side of the fold along
+    its tangent, then the extremum of a cubic fit of lam against Lcyl. Independent of the
+    continuation's fold location (secant on the tangent's parameter component)."""
+    param, base = parameters.parameter(key), scene.problem()
+    side = math.copysign(1.0, neighbour.lam - fold.lam)
+    kappa = (neighbour.lam - fold.lam) / (neighbour.s - fold.s) ** 2
+    samples = []
+    for d in offsets:
+        shooter = Shooter(parameters.problem_at(scene, param, fold.lam + side * d, base), rtol=1e-12)
+        for sign in (-1.0, 1.0):
+            x0 = fold.data.x + sign * math.sqrt(d / abs(kappa)) * np.asarray(fold.tx)
+            x, _, _ = shooter.newton(x0, 1e-11, 30, [])
+            samples.append((fold.lam + side * d, (x[3] - x[2]) / (2 * math.pi)))
+    lam, lcyl = np.array(samples).T
+    coef = np.polyfit(lcyl, lam, 3)
+    roots = np.roots(np.polyder(coef))
+    root = roots[np.argmin(np.abs(roots - fold.data.cylinder_length))].real
+    return float(np.polyval(coef, root))
+
+
+def test_fig1_fold_is_located_to_1e_6(fig1):
+    """The family of the Fig. 1 cell turns back near Dc = 4.2165 um. Located by shooting.follow:
+    4.21649644 um; against the FE P2/32 prototype (4.2164962, an independent discretisation)
+    achieved 6e-8 relative, against the vertex of natural-parameter Newton solves 1.2e-7 (the
+    cubic fit's own error); the test asks 1e-6 for both."""
+    scene, branch = fig1
+    folds = [e for e in branch.events if e.kind == "fold"]
+    assert len(folds) == 1
+    fold = folds[0].point
+    assert fold.lam == pytest.approx(FIG1_FOLD_DC_UM, rel=1e-7)
+    assert fold.lam == pytest.approx(FIG1_FOLD_FE_PROTOTYPE_UM, rel=1e-6)
+    index = next(i for i, p in enumerate(branch.points) if p.s > fold.s)
+    assert fold_vertex(scene, "contact.diameter", fold, branch.points[index - 1]) == pytest.approx(fold.lam, rel=1e-6)
+    # the fold is on the sealed part of the family: it is an equilibrium of the scene at that contact
+    eq = shooting.equilibrium_at(fold)
+    assert eq.cylinder_length > 0.4 and eq.problem.contact_radius * 2 * scene.pipette_radius == pytest.approx(fold.lam)
+
+
+def test_fig1_family_loses_its_seal_on_the_way_back(fig1):
+    """Past the fold the family returns towards larger contacts and its cylinder shrinks to zero
+    near Dc = 4.3832 um: a located terminal event (Lcyl = 0 to 1e-9 Rp); just before it (in arc
+    length) the family is sealed; the value agrees with the issue's 4.3832."""
+    scene, branch = fig1
+    end = branch.end
+    assert end.kind == "cannot_seal" and end.terminal
+    assert end.point.lam == pytest.approx(FIG1_SEAL_LOST_DC_UM, rel=1e-7)
+    assert end.point.lam == pytest.approx(4.3832, abs=1e-4)
+    assert abs(end.point.data.cylinder_length) < 1e-9
+    fold = next(e for e in branch.events if e.kind == "fold")
+    returning = [p for p in branch.points if fold.point.s < p.s < end.point.s]
+    assert returning and all(p.data.cylinder_length > 0 and p.tlam > 0 for p in returning)
+
+
+def test_fig1_follow_from_an_fe_equilibrium():
+    """follow() starts from an equilibrium of any method: from the FE solution (P2, error estimate
+    ~1e-6) it is first solved by shooting, and the same fold is found (1e-8)."""
+    scene = Scene.from_toml("examples/fig1_cell.toml")
+    start = fe.solve(scene.problem())[0]
+    branch = shooting.follow(scene, "contact.diameter", start, bounds=(4.0, 4.5), direction=-1.0)
+    fold = next(e for e in branch.events if e.kind == "fold")
+    assert fold.point.lam == pytest.approx(FIG1_FOLD_DC_UM, rel=1e-7)

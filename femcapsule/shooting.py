@@ -67,8 +67,8 @@ STEPS_AFTER_FOLD = 3
 # a corrector of this many iterations is an easy step (the Jacobian is a forward difference)
 EASY_ITERATIONS = 3
 # RUNAWAY_STEPS accepted steps in which the parameter moves by less than RUNAWAY_SPAN of its path
-# while P_c grows by more than a factor 2: the family runs off to P_c -> infinity at an asymptote
-RUNAWAY_STEPS, RUNAWAY_SPAN = 10, 1e-3
+# while P_c grows by more than RUNAWAY_GROWTH: the family runs off to P_c -> infinity at an asymptote
+RUNAWAY_STEPS, RUNAWAY_SPAN, RUNAWAY_GROWTH = 6, 1e-3, 1.5
 
 
 class TurnedBack(arclength.Interrupted):
@@ -76,27 +76,34 @@ class TurnedBack(arclength.Interrupted):
 
 
 class RunsAway(arclength.Interrupted):
-    """An internal path runs off to P_c -> infinity while its parameter stalls (an asymptote)."""
+    """The family runs off to P_c -> infinity while its parameter stalls (an asymptote)."""
 
 
 class TensionEnding(arclength.Interrupted):
     """P_c + 1 fell below families.TENSION_END and is falling: the tension in the pipette is
     vanishing. The shooting problem gets ill-conditioned there (cond ~ 1e6 near P_c = -0.8 on the
     red cell: Newton converges only linearly and the steps shrink), so the end is not located by
-    the continuation but extrapolated (:func:`femcapsule.families.classify_end`, rule 3)."""
+    the continuation but extrapolated like sqrt(P_c + 1) (:func:`femcapsule.families.classify_end`,
+    rule 3); ``at`` is that extrapolated value of the parameter."""
+
+    def __init__(self, message: str, at: float):
+        super().__init__(message)
+        self.at = at
 
 
-def _watch(direction: float, fixed_pressure: bool, target: float, span: float):
-    """The ``progress`` callback of an internal path towards ``target`` (``span`` long in its
-    parameter): raises TurnedBack, RunsAway or TensionEnding (P_c + 1 < TENSION_END, falling, and
-    its end extrapolated like sqrt(P_c + 1) before the target)."""
+def _watch(fixed_pressure: bool, span: float, direction: float | None = None, target: float | None = None):
+    """The ``progress`` callback of a continuation ``span`` long in its parameter: raises RunsAway
+    (RUNAWAY_STEPS steps within RUNAWAY_SPAN of the span while P_c grows by RUNAWAY_GROWTH) or TensionEnding
+    (P_c + 1 < TENSION_END and falling, its end extrapolated like sqrt(P_c + 1) before ``target``
+    if one is given); with a ``direction`` (an internal path towards ``target``) also TurnedBack."""
     state = {"back": 0}
     recent: list = []
 
     def watch(point):
-        state["back"] = state["back"] + 1 if point.tlam * direction < 0 else 0
-        if state["back"] > STEPS_AFTER_FOLD:
-            raise TurnedBack(f"turned back and followed {STEPS_AFTER_FOLD} steps without turning again")
+        if direction is not None:
+            state["back"] = state["back"] + 1 if point.tlam * direction < 0 else 0
+            if state["back"] > STEPS_AFTER_FOLD:
+                raise TurnedBack(f"turned back and followed {STEPS_AFTER_FOLD} steps without turning again")
         p_c = point.data.pressure
         recent.append((point.lam, p_c))
         del recent[:-RUNAWAY_STEPS]
@@ -104,15 +111,15 @@ def _watch(direction: float, fixed_pressure: bool, target: float, span: float):
             return
         lams = [lam for lam, _ in recent]
         if len(recent) == RUNAWAY_STEPS and max(lams) - min(lams) < RUNAWAY_SPAN * span \
-                and p_c > 2.0 * abs(recent[0][1]) + 1.0:
+                and p_c > RUNAWAY_GROWTH * abs(recent[0][1]) + 1.0:
             raise RunsAway(f"Pc/Pp = {p_c:.4g} growing while the parameter stalls near {point.lam:.6g}")
         if len(recent) >= 2 and p_c + 1.0 < families.TENSION_END:
             (lam0, p0), (lam1, p1) = recent[-2], recent[-1]
             w0, w1 = math.sqrt(max(p0 + 1.0, 0.0)), math.sqrt(max(p1 + 1.0, 0.0))
-            if p1 < p0 and w0 > w1 and direction * (lam1 - lam0) > 0:
+            if p1 < p0 and w0 > w1 and lam1 != lam0:
                 end = lam1 + w1 * (lam1 - lam0) / (w0 - w1)
-                if direction * (target - end) > 0:
-                    raise TensionEnding(f"Pc/Pp = {p_c:.4g} and falling")
+                if target is None or (lam1 - lam0) * (target - end) > 0:
+                    raise TensionEnding(f"Pc/Pp = {p_c:.4g} and falling", end)
 
     return watch
 
@@ -293,17 +300,16 @@ def _continue(shooter: Shooter, x, at, start: float, target: float, tol, history
                     history=history, pressure_event=False)
     x0 = family.start(start, x)
     direction = 1.0 if target >= start else -1.0
+    watch = _watch(shooter.params.fixed_pressure is not None, abs(target - start), direction, target)
     return arclength.continue_family(family, x0, start, direction=direction, bounds=(start, target), targets=targets,
                                      first_step=FIRST_STEP, max_step=MAX_STEP, min_step=MIN_STEP, max_steps=MAX_STEPS,
-                                     fold_tol=LOCATE_TOL, easy_iterations=EASY_ITERATIONS, progress=_watch(direction, shooter.params.fixed_pressure is not None, target,
-                                                     abs(target - start)))
+                                     fold_tol=LOCATE_TOL, easy_iterations=EASY_ITERATIONS, progress=watch)
 
 
-def _reached(branch, target: float, start: float) -> bool:
-    """Whether ``branch`` ended at ``target`` (its range end on the target's side)."""
+def _reached(branch, target: float) -> bool:
+    """Whether ``branch`` ended at ``target`` (its range end, solved at exactly that value)."""
     end = branch.end
-    return end is not None and end.kind == "range_end" and (end.point.lam - start) * (target - start) > 0 \
-        and end.point.lam == target
+    return end is not None and end.kind == "range_end" and end.point.lam == target
 
 
 def _path_points(branch):
@@ -353,11 +359,11 @@ def _follow(problem: Problem, shooter: Shooter, eq: Equilibrium, family: int, fl
             return "failed", NotConverged(f"shooting: the {name} continuation of the {origin} cannot start ({exc})",
                                           history)
         steps += len(branch.points) - 1
-        if _reached(branch, target, start):
+        if _reached(branch, target):
             x = branch.end.point.data.x
             path.append(name)
             continue
-        end = _stage_end(name, branch, start, target, parameter, problem, family)
+        end = _stage_end(name, branch, target, parameter, problem, family)
         if end is not None:
             return "infeasible", end
         cause = branch.end.cause if branch.end is not None else None
@@ -390,13 +396,13 @@ def _show_reached(name: str, point, parameter, target) -> str:
     return f"followed to {parameter.show(point.lam, False)} of {parameter.show(target, False)}"
 
 
-def _stage_end(name, branch, start, target, parameter, problem, family):
+def _stage_end(name, branch, target, parameter, problem, family):
     """The FamilyEnd of a stage that did not reach its target, or None (a numerical failure)."""
     origin = f"family from fluid start {family}"
     end = branch.end
     folds = [e for e in branch.events if e.kind == "fold"]
     if end is not None and isinstance(end.cause, RunsAway):
-        at = end.point.lam
+        at = float(end.point.lam)
         if name == "volume":
             rp3 = problem.pipette_radius_um**3
             return families.FamilyEnd(families.FOLD, at, (
@@ -408,9 +414,9 @@ def _stage_end(name, branch, start, target, parameter, problem, family):
             return families.FamilyEnd(end.kind, None, (
                 f"no pressure-less equilibrium on the {origin}: lowering Pc/Pp, the family ends at "
                 f"Pc/Pp = {end.point.lam:.4g} ({end.kind.replace('_', ' ')})"))
-        return families.labelled(families.from_event(end.kind, end.point.lam, parameter, target), origin)
+        return families.labelled(families.from_event(end.kind, float(end.point.lam), parameter, target), origin)
     if folds:
-        at = folds[0].point.lam
+        at = float(folds[0].point.lam)
         if name == "shear":
             return families.labelled(families.from_event(families.FOLD, at, parameter, target), origin)
         if name == "pressure":
@@ -496,7 +502,11 @@ def follow(scene, key: str, start: Equilibrium, *, bounds, direction: float, tar
         Points with ``lam`` the parameter value and ``data`` a :class:`femcapsule.shooter.Solution`
         (:func:`equilibrium_at` builds the Equilibrium); located events: "fold", "cannot_seal",
         "pipette_tension_vanishes", "neck_closing" (terminal), "pressure_zero"; the end
-        ("range_end", a terminal event, "stalled", "max_steps").
+        ("range_end", a terminal event, "stalled", "max_steps", "interrupted"). Two ends are
+        read rather than located: P_c + 1 < families.TENSION_END and falling ends the branch as
+        "pipette_tension_vanishes" at its last point, the note giving the extrapolated value
+        (:class:`TensionEnding` its ``cause``); P_c running off to infinity while the parameter
+        stalls ends it as "interrupted" (cause :class:`RunsAway`).
     """
     param = parameters.parameter(key)
     base = scene.problem()
@@ -512,9 +522,26 @@ def follow(scene, key: str, start: Equilibrium, *, bounds, direction: float, tar
 
     scale = SCENE_SCALE * max(abs(lam0), *(abs(b) for b in bounds), 1e-300)
     family = Family(shooter, at, x, lam_scale=scale, tolerance=tol)
-    return arclength.continue_family(family, family.start(lam0, x), lam0, direction=direction, bounds=bounds,
-                                     targets=targets, first_step=0.05, max_step=max_step, min_step=MIN_STEP,
-                                     max_steps=max_steps, progress=progress, easy_iterations=EASY_ITERATIONS)
+    watch = _watch(shooter.params.fixed_pressure is not None, abs(bounds[1] - bounds[0]))
+
+    def step(point):
+        watch(point)
+        if progress is not None:
+            progress(point)
+
+    branch = arclength.continue_family(family, family.start(lam0, x), lam0, direction=direction, bounds=bounds,
+                                       targets=targets, first_step=0.05, max_step=max_step, min_step=MIN_STEP,
+                                       max_steps=max_steps, progress=step, easy_iterations=EASY_ITERATIONS)
+    cause = branch.end.cause if branch.end is not None else None
+    if isinstance(cause, TensionEnding):
+        point = branch.end.point
+        branch.end = arclength.Event(families.TENSION_VANISHES, point, True, (
+            f"not located: Pc/Pp = {point.data.pressure:.4g} and falling at {param.show(point.lam)}, the end "
+            f"extrapolated like sqrt(Pc/Pp + 1) to {param.show(cause.at)} (the shooting problem is ill-conditioned "
+            f"as the tension vanishes)"), cause=cause)
+    elif isinstance(cause, RunsAway):
+        branch.end.note = f"Pc/Pp -> infinity: {cause}"
+    return branch
 
 
 def equilibrium_at(point, *, profile_points: int = 201, info=None) -> Equilibrium:

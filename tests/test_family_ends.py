@@ -152,8 +152,46 @@ def test_tension_vanishing_end_is_approached_tangentially():
     assert shot.kind == colloc.kind == "pipette_tension_vanishes"
     assert 2.6 < shot.at < 3.3 and colloc.at == pytest.approx(shot.at, rel=0.03)
     assert unlabelled(shot.message).startswith("no equilibrium: the tension in the pipette vanishes (Pc/Pp -> -1)")
-    assert unlabelled(shot.message).endswith("before the target shear modulus = 0.5 mN/m (mu = 40): the family ends there")
-    assert unlabelled(colloc.message).endswith("before the target shear modulus = 0.5 mN/m (mu = 40): the family ends there")
+    tail = "before the target shear modulus = 0.5 mN/m (mu = 40): the family ends there"
+    assert unlabelled(shot.message).endswith(tail) and unlabelled(colloc.message).endswith(tail)
+
+
+# ---- a family that folds back at P_bar ~ 208 (issue 15, item 4: "FE answers 'continuation stalled
+# at mu=0' for a family that exists up to P_bar ~ 209 and ends there") -------------------------------
+def thin_neck_fold_cell(mu: float) -> Problem:
+    """The red cell at Dc = 4.0 um on the branch past the first neck, its volume 3 % of that
+    branch's fluid-feasible range below the maximum (100.0321 um^3; P_c = 35.7 at mu = 0): the family
+    turns back at mu = 0.0096117 (P_bar = 208)."""
+    cell = dict(RED_CELL, contact_radius=0.8)
+    _, lo, hi = cmc.feasible_volume_ranges(Problem(mu=0.0, **dict(cell, volume=8.0)))[1]
+    return Problem(mu=mu, **dict(cell, volume=hi - 0.03 * (hi - lo)))
+
+
+THIN_NECK_FOLD_MU = 0.0096117
+
+
+@pytest.mark.slow
+def test_thin_neck_family_ends_at_a_fold_far_below_the_target():
+    """Shooting follows the family from its fluid start towards mu = 3 (shear modulus 0.0375 mN/m)
+    and names its end: a fold at mu = 0.0096117 (P_bar = 208), located on the tangent. FE (as on
+    main) takes its first step to mu = 0.0117, beyond the fold, and answers "continuation stalled at
+    mu=0"; but FE and shooting agree on the family just below the fold (mu = 0.009: P_c = 39.38855,
+    achieved 2e-7 relative, asked 1e-6): the family exists there, the fold is its end."""
+    end = end_of(shooting.solve, thin_neck_fold_cell(3.0), time_limit=300.0)
+    assert end.kind == "fold" and end.at == pytest.approx(THIN_NECK_FOLD_MU, rel=1e-5)
+    below = thin_neck_fold_cell(0.009)
+    shot, finite = shooting.solve(below, time_limit=120.0)[0], fe.solve(below)[0]
+    assert shot.internal_pressure_ratio == pytest.approx(39.38855, rel=1e-6)
+    assert finite.internal_pressure_ratio == pytest.approx(shot.internal_pressure_ratio, rel=1e-6)
+    assert finite.cylinder_length == pytest.approx(shot.cylinder_length, rel=1e-6)
+
+
+@FE_XFAIL
+def test_fe_names_the_thin_neck_fold():
+    """FE on the same scene: the fold at mu = 0.0096117, named as shooting names it (today:
+    NotConverged "FE continuation stalled at mu=0 (P_c = 35.6613; next step to mu=0.0117188 ...)")."""
+    end = end_of(fe.solve, thin_neck_fold_cell(3.0))
+    assert end.kind == "fold" and end.at == pytest.approx(THIN_NECK_FOLD_MU, rel=AGREE)
 
 
 # ---- the Fig. 1 cell followed in the contact diameter (issue 15, item 2) -----------------------

@@ -15,8 +15,9 @@ with the bordering algorithm (two solves with the method's own Jacobian per iter
 J z1 = -F, J z2 = -F_lam). A step is accepted only on the tracked family, never as a silent jump:
 the corrector must converge within CORRECTOR_ITERATIONS iterations without growing, stay within
 half a step of the predictor, and turn the tangent by less than MAX_TURN (cosine). A rejected step is
-halved; an easy one (<= ``easy_iterations`` iterations, 2 by default) lets the next grow by 1.5, up to
-``max_step``.
+halved; an easy one (<= 2 iterations) lets the next grow by 1.5, up to ``max_step``. (An adapter
+whose Newton converges more slowly, e.g. with a finite-difference Jacobian, may raise its
+``corrector_iterations`` and ``easy_iterations``.)
 
 Folds: the lam-component of the tangent changes sign between two accepted points; the fold is
 located by the secant method on T_lam(sigma) along the step (each iterate a corrector from the
@@ -104,9 +105,12 @@ class Problem:
     ``observe(dx, dlam, x, lam)`` maps a change of (x, lam) to the observed coordinates (linear in
     (dx, dlam); it may depend on the base point for scaling). ``events(x, lam, data)`` returns
     {name: (value, terminal)} whose sign changes are events. ``norm(F)`` measures a residual;
-    ``tolerance`` is the corrector's."""
+    ``tolerance`` is the corrector's, ``corrector_iterations`` its budget per step and a step whose
+    corrector needed at most ``easy_iterations`` lets the next one grow."""
 
     tolerance = 1e-10
+    corrector_iterations = CORRECTOR_ITERATIONS
+    easy_iterations = 2
 
     def linearize(self, x, lam):
         raise NotImplementedError
@@ -138,8 +142,11 @@ def _unit_tangent(problem: Problem, x, lam, solve, previous=None, direction: flo
     return sign * tx, sign * tlam
 
 
-def correct(problem: Problem, base: Point, h: float, max_iterations: int = CORRECTOR_ITERATIONS):
-    """The corrector from ``base`` along its tangent by ``h``: (x, lam, data, iterations) or None."""
+def correct(problem: Problem, base: Point, h: float, max_iterations: int | None = None):
+    """The corrector from ``base`` along its tangent by ``h``: (x, lam, data, iterations) or None
+    (``max_iterations``: default the problem's ``corrector_iterations``)."""
+    if max_iterations is None:
+        max_iterations = getattr(problem, "corrector_iterations", CORRECTOR_ITERATIONS)
     xp, lp = base.x + h * base.tx, base.lam + h * base.tlam
     ty = problem.observe(base.tx, base.tlam, base.x, base.lam)
     x, lam = xp.copy(), lp
@@ -244,17 +251,13 @@ def _locate(problem: Problem, base: Point, h: float, value_at, v0: float, v1: fl
 
 def continue_family(problem: Problem, x0, lam0: float, *, direction: float, bounds, targets=(),
                     first_step: float = 0.05, min_step: float = 1e-7, max_step: float = 0.5,
-                    max_steps: int = 400, fold_tol: float = 1e-10, progress=None,
-                    easy_iterations: int = 2) -> Branch:
+                    max_steps: int = 400, fold_tol: float = 1e-10, progress=None) -> Branch:
     """Follow the family through (x0, lam0) (a solution) in the direction of ``direction`` (sign of
     the initial dlam) until it leaves ``bounds`` (lam_min, lam_max), meets a terminal event, stalls
     or takes ``max_steps`` steps. Steps are in the observed metric. See the module docstring.
 
     ``progress(point)`` is called after each accepted step inside ``bounds`` (it may raise
-    :class:`Interrupted`).
-    A step whose corrector needed at most ``easy_iterations`` iterations lets the next one grow
-    (2 suits an exact Jacobian; a method with a finite-difference one may allow more).
-    Returns a :class:`Branch`.
+    :class:`Interrupted`). Returns a :class:`Branch`.
     """
     lo, hi = min(bounds), max(bounds)
     branch = Branch()
@@ -269,7 +272,7 @@ def continue_family(problem: Problem, x0, lam0: float, *, direction: float, boun
             branch.outputs.append((0, current))
     try:
         return _steps(problem, branch, current, values, h, targets, lo, hi, min_step, max_step, max_steps,
-                      fold_tol, progress, easy_iterations)
+                      fold_tol, progress)
     except Interrupted as exc:
         # the adapter stops here: the branch so far, ended at its last accepted point
         branch.end = Event("interrupted", branch.points[-1], True, str(exc), cause=exc)
@@ -277,7 +280,7 @@ def continue_family(problem: Problem, x0, lam0: float, *, direction: float, boun
 
 
 def _steps(problem, branch, current, values, h, targets, lo, hi, min_step, max_step, max_steps, fold_tol,
-           progress, easy_iterations) -> Branch:
+           progress) -> Branch:
     """The step loop of :func:`continue_family` from its start ``current``."""
     for _ in range(max_steps):
         got = correct(problem, current, h)
@@ -352,6 +355,6 @@ def _steps(problem, branch, current, values, h, targets, lo, hi, min_step, max_s
         if progress is not None:
             progress(accepted)
         current, values = accepted, new_values
-        h = min(h * GROW, max_step) if iterations <= easy_iterations else h
+        h = min(h * GROW, max_step) if iterations <= getattr(problem, "easy_iterations", 2) else h
     branch.end = Event("max_steps", current, True, f"stopped after {max_steps} steps")
     return branch

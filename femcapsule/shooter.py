@@ -42,6 +42,10 @@ MAX_EVALUATIONS = 10000  # right-hand sides per region integration (a converged 
 # against P_c / (1 + |P_c|), tau_0 / (1 + |tau_0|) and the parameter / its scale
 AREA_WEIGHT = 10.0
 CENTRAL = False  # forward differences: central ones converge no faster here and cost twice
+# the corrector's budget per continuation step and what counts as an easy step: Newton with the
+# finite-difference Jacobian converges linearly (rate ~0.1) where the cap problem is ill-conditioned
+# (P_c -> -1), so steps there need more iterations than arclength's defaults allow
+CORRECTOR_ITERATIONS, EASY_ITERATIONS = 12, 3
 
 
 class TrialFailed(RuntimeError):
@@ -379,6 +383,9 @@ class Family(arclength.Problem):
     families.TENSION_FLOOR, terminal), ``neck_closing`` (the free meridian's smallest radius at
     NECK_CLOSING, terminal) and ``pressure_zero`` (P_c = 0, recorded; not on a fixed-P_c path).
     """
+
+    corrector_iterations = CORRECTOR_ITERATIONS
+    easy_iterations = EASY_ITERATIONS
 
     def __init__(self, shooter: Shooter, at, template, *, lam_scale: float, tolerance: float = 1e-10,
                  history: list | None = None, pressure_event: bool = True):

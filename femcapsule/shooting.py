@@ -64,8 +64,6 @@ ENDS = (families.CANNOT_SEAL, families.TENSION_VANISHES, families.NECK_CLOSING)
 # a family that turned back is followed this many steps for a second turn (an S-shaped family
 # can still reach the target), no further
 STEPS_AFTER_FOLD = 3
-# a corrector of this many iterations is an easy step (the Jacobian is a forward difference)
-EASY_ITERATIONS = 3
 # RUNAWAY_STEPS accepted steps in which the parameter moves by less than RUNAWAY_SPAN of its path
 # while P_c grows by more than RUNAWAY_GROWTH: the family runs off to P_c -> infinity at an asymptote
 RUNAWAY_STEPS, RUNAWAY_SPAN, RUNAWAY_GROWTH = 6, 1e-3, 1.5
@@ -303,7 +301,7 @@ def _continue(shooter: Shooter, x, at, start: float, target: float, tol, history
     watch = _watch(shooter.params.fixed_pressure is not None, abs(target - start), direction, target)
     return arclength.continue_family(family, x0, start, direction=direction, bounds=(start, target), targets=targets,
                                      first_step=FIRST_STEP, max_step=MAX_STEP, min_step=MIN_STEP, max_steps=MAX_STEPS,
-                                     fold_tol=LOCATE_TOL, easy_iterations=EASY_ITERATIONS, progress=watch)
+                                     fold_tol=LOCATE_TOL, progress=watch)
 
 
 def _reached(branch, target: float) -> bool:
@@ -531,7 +529,7 @@ def follow(scene, key: str, start: Equilibrium, *, bounds, direction: float, tar
 
     branch = arclength.continue_family(family, family.start(lam0, x), lam0, direction=direction, bounds=bounds,
                                        targets=targets, first_step=0.05, max_step=max_step, min_step=MIN_STEP,
-                                       max_steps=max_steps, progress=step, easy_iterations=EASY_ITERATIONS)
+                                       max_steps=max_steps, progress=step)
     cause = branch.end.cause if branch.end is not None else None
     if isinstance(cause, TensionEnding):
         point = branch.end.point

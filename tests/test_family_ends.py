@@ -5,19 +5,20 @@ names the end with :mod:`femcapsule.families` (one kind, one wording). Shooting 
 one pseudo-arclength continuation (:mod:`femcapsule.arclength`) and *locates* the end (the secant
 method on Lcyl along the arc length, to 1e-9 relative); bvp follows it by natural-parameter steps
 in mu and locates Lcyl = 0 by the secant method with solve_bvp solves. The two share the equations
-(:mod:`femcapsule.meridian`) but no numerics, and agree on the located ends to ~1e-9 here; the
-test asks 1e-5 in the parameter. FE (``femcapsule.fe.solve`` as it is on main) still interpolates
+(:mod:`femcapsule.meridian`) but no numerics, and agree on the located ends to 1e-10 - 1e-7 here;
+the test asks 1e-5 in the parameter. FE (``femcapsule.fe.solve`` as it is on main) still interpolates
 linearly between its natural-parameter steps, which can straddle the end by a large step: those
 comparisons are ``xfail(strict=True)`` until the FE continuation locates its ends (the lead's
 arclength work removes the marks).
 
 Why the methods disagreed (issue 15, item 4: shooting 0.0923, FE and bvp 0.0658 on the biconcave
 cell): the same family, the same fluid start, but each method interpolated Lcyl linearly across
-its last continuation step, and Lcyl(mu) is far from linear there (it falls from 0.21 at mu = 0.055
-to -0.09 at mu = 0.100, with a fold at mu = 0.105 just beyond): FE and bvp both stepped from
-mu = 0.052 to 0.104 (1/64 and 1/32 of the target 3.33) and interpolated to 0.0658; shooting's
-steps were shorter (0.087 to 0.100) and gave 0.0923. The end is at mu = 0.0938170 (the sealed
-equilibrium at mu = 0.08 is found by all three methods alike, Lcyl = 0.108 Rp).
+its last continuation step, and Lcyl(mu) is far from linear there (it falls from 0.34 at mu = 0
+and 0.21 at mu = 0.055 to -0.09 at mu = 0.100, with a fold at mu = 0.105 just beyond): FE and bvp
+both took one step from mu = 0 to 0.104 (1/32 of the target 3.33) and interpolated Lcyl to zero
+at 0.0658; shooting's last steps were shorter (0.087 to 0.100) and gave 0.0923. The end is at
+mu = 0.0938170 (the sealed equilibrium at mu = 0.08 is found by all three methods alike, Lcyl =
+0.108 Rp).
 """
 
 import dataclasses
@@ -33,6 +34,7 @@ from femcapsule.shooter import Shooter
 
 FE_XFAIL = pytest.mark.xfail(strict=True, reason="FE end location: lead's arclength work")
 AGREE = 1e-5  # relative agreement of located ends in the parameter
+BVP_TOL = 1e-7  # solve_bvp's tolerance here (at 1e-6 the early end agrees to only 3.5e-6)
 
 # issue 15, item 4: all three methods lose the seal before the target (mu = 3.33)
 BICONCAVE = dict(area=139.3878, volume=108.2144, shear_modulus=0.002512103, pipette_radius=2.1878,
@@ -89,15 +91,16 @@ SCENES = {
 @pytest.fixture(scope="module")
 def ends():
     """{scene: (shooting end, bvp end)}: each computed once for the module."""
-    return {name: (end_of(shooting.solve, make()), end_of(bvp.solve, make(), tol=1e-6, time_limit=120.0))
+    return {name: (end_of(shooting.solve, make()), end_of(bvp.solve, make(), tol=BVP_TOL, time_limit=120.0))
             for name, make in SCENES.items()}
 
 
 @pytest.mark.parametrize("name", list(SCENES))
 def test_shooting_and_bvp_locate_the_same_end(ends, name):
     """Shooting (arclength, secant on Lcyl) and bvp (natural steps in mu, secant with solve_bvp
-    solves) put the lost seal at the same mu to 1e-5 (achieved: <= 1e-9 relative) and word it the
-    same way, label included."""
+    solves at tol 1e-7) put the lost seal at the same mu to 1e-5 (achieved: 3.7e-10 biconcave,
+    7e-11 red cell, 1.3e-7 early end, where Lcyl varies slowly) and word it the same way, label
+    included."""
     shot, colloc = ends[name]
     assert shot.kind == colloc.kind == "cannot_seal"
     assert colloc.at == pytest.approx(shot.at, rel=AGREE)

@@ -1,9 +1,11 @@
 """Tests of the shooting solver against independent references.
 
-References: the exact fluid solution (cmc, ~1e-13), the axial-force first integrals (not imposed by the solver: it integrates the tangential balance),
-quadratures of the returned profile, and self-convergence in the integrator tolerance. The
-agreement with the collocation solver is tested in test_bvp.py, the shared equations (reference
-map, pole series) in test_meridian.py.
+References: the exact fluid solution (cmc, ~1e-13), the axial-force first integrals (not
+imposed by the solver: it integrates the tangential balance), quadratures of the returned
+profile, self-convergence in the integrator tolerance, FE solutions (verify) and shooting's own
+solves from fluid starts (follow in a scene parameter). The agreement with the collocation solver
+is tested in test_bvp.py, the located ends of families against bvp and FE and the Fig. 1 fold in
+test_family_ends.py, the shared equations (reference map, pole series) in test_meridian.py.
 """
 
 import dataclasses

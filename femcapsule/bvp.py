@@ -207,8 +207,9 @@ def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, hist
             lcyl_before = _pressure_and_cylinder(system, sol.p)[1]
             lcyl_after = _pressure_and_cylinder(system, trial.p)[1]
             if lcyl_before >= 0.0 > lcyl_after:
+                # both ends are on the family: the solves in between get the full mesh budget
                 located = _locate_seal_loss(system, setter, (s_done, sol, lcyl_before), (s_new, trial, lcyl_after), tol,
-                                            nodes, deadline, history)
+                                            max_nodes, deadline, history)
                 raise seal_end(located).error()
         if ok:
             previous = (s_done, sol.p)
@@ -236,13 +237,15 @@ def _locate_seal_loss(system: _System, setter, sealed, unsealed, tol, max_nodes,
     Illinois (a secant that keeps the bracket shrinking from both sides), each iterate a solve_bvp
     started from the bracket end nearer in s with the parameters interpolated linearly; an iterate
     that fails is replaced by the bisection point. Stops when |Lcyl| <= LOCATE_LCYL or the bracket
-    is narrower than LOCATE_WIDTH (relative); after ``max_solves`` solves (or failures on both
-    sides) it returns the secant of the last bracket. The system is left at s*.
+    is narrower than LOCATE_WIDTH (relative); after ``max_solves`` solves, when a solve fails at
+    both the secant and the bisection point, or when the deadline passes, it returns the secant of
+    the last bracket (the seal is lost inside it). The system is left at s*.
     """
     (sa, sol_a, la), (sb, sol_b, lb) = sealed, unsealed
+    fa, fb = la, lb  # Illinois weights of the bracket's values (la, lb: the values themselves)
     side = 0
     for _ in range(max_solves):
-        s = sb - lb * (sb - sa) / (lb - la) if lb != la else 0.5 * (sa + sb)
+        s = sb - fb * (sb - sa) / (fb - fa) if fb != fa else 0.5 * (sa + sb)
         if not (min(sa, sb) < s < max(sa, sb)):
             s = 0.5 * (sa + sb)
         got = None
@@ -251,7 +254,10 @@ def _locate_seal_loss(system: _System, setter, sealed, unsealed, tol, max_nodes,
             other, s_other = (sol_b, sb) if near is sol_a else (sol_a, sa)
             p_guess = near.p + (other.p - near.p) * (trial_s - s_near) / (s_other - s_near)
             setter(trial_s)
-            trial, ok = _run(system, near.x, near.sol(near.x), p_guess, tol, max_nodes, deadline)
+            try:
+                trial, ok = _run(system, near.x, near.sol(near.x), p_guess, tol, max_nodes, deadline)
+            except _Timeout:
+                break               # out of time: the bracket so far gives the end
             history.append(float(np.max(trial.rms_residuals)) if trial.rms_residuals.size else math.nan)
             if ok:
                 got, s = trial, trial_s
@@ -262,14 +268,14 @@ def _locate_seal_loss(system: _System, setter, sealed, unsealed, tol, max_nodes,
         if abs(lcyl) <= LOCATE_LCYL:
             return s
         if lcyl >= 0.0:
-            sa, sol_a, la = s, got, lcyl
+            sa, sol_a, la, fa = s, got, lcyl, lcyl
             if side == 1:
-                lb *= 0.5
+                fb *= 0.5
             side = 1
         else:
-            sb, sol_b, lb = s, got, lcyl
+            sb, sol_b, lb, fb = s, got, lcyl, lcyl
             if side == -1:
-                la *= 0.5
+                fa *= 0.5
             side = -1
         if abs(sb - sa) <= LOCATE_WIDTH * max(abs(s), 1.0):
             break

@@ -34,7 +34,9 @@ from femcapsule.shooter import Shooter
 
 FE_XFAIL = pytest.mark.xfail(strict=True, reason="FE end location: lead's arclength work")
 AGREE = 1e-5  # relative agreement of located ends in the parameter
-BVP_TOL = 1e-7  # solve_bvp's tolerance here (at 1e-6 the early end agrees to only 3.5e-6)
+# solve_bvp's tolerance: its default (1e-8, what `femcapsule solve --method bvp` uses) on the
+# biconcave cell, 1e-7 on the red cells (3 times faster; at 1e-6 the early end agrees to only 3.5e-6)
+BVP_TOL = {"red cell, lost seal": 1e-7, "red cell, early end": 1e-7}
 
 # issue 15, item 4: all three methods lose the seal before the target (mu = 3.33)
 BICONCAVE = dict(area=139.3878, volume=108.2144, shear_modulus=0.002512103, pipette_radius=2.1878,
@@ -91,16 +93,17 @@ SCENES = {
 @pytest.fixture(scope="module")
 def ends():
     """{scene: (shooting end, bvp end)}: each computed once for the module."""
-    return {name: (end_of(shooting.solve, make()), end_of(bvp.solve, make(), tol=BVP_TOL, time_limit=120.0))
+    return {name: (end_of(shooting.solve, make()), end_of(bvp.solve, make(), tol=BVP_TOL.get(name, 1e-8),
+                                                           time_limit=120.0))
             for name, make in SCENES.items()}
 
 
 @pytest.mark.parametrize("name", list(SCENES))
 def test_shooting_and_bvp_locate_the_same_end(ends, name):
     """Shooting (arclength, secant on Lcyl) and bvp (natural steps in mu, secant with solve_bvp
-    solves at tol 1e-7) put the lost seal at the same mu to 1e-5 (achieved: 3.7e-10 biconcave,
-    7e-11 red cell, 1.3e-7 early end, where Lcyl varies slowly) and word it the same way, label
-    included."""
+    solves at tol 1e-8 or 1e-7) put the lost seal at the same mu to 1e-5 (achieved: 1.6e-10 on the
+    biconcave cell, 7e-11 on the lost seal, 1.3e-7 on the early end, where Lcyl varies slowly) and
+    word it the same way, label included."""
     shot, colloc = ends[name]
     assert shot.kind == colloc.kind == "cannot_seal"
     assert colloc.at == pytest.approx(shot.at, rel=AGREE)

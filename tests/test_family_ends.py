@@ -23,6 +23,7 @@ mu = 0.0938170 (the sealed equilibrium at mu = 0.08 is found by all three method
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -53,6 +54,7 @@ RED_CELL_MU = 2 * 6e-3 / (10 * 2.5 * 1e-3)
 FIG1_FOLD_DC_UM = 4.2164964       # shooting.follow, located to 1e-10 (4.21649644)
 FIG1_FOLD_FE_PROTOTYPE_UM = 4.2164962  # FE P2/32 pseudo-arclength prototype (the lead's)
 FIG1_SEAL_LOST_DC_UM = 4.3831958  # shooting.follow, on the returning part of the family
+FIG1_SCENE = Path(__file__).resolve().parent.parent / "examples" / "fig1_cell.toml"
 
 
 def end_of(solve, problem, **options):
@@ -205,7 +207,7 @@ def test_fe_names_the_thin_neck_fold():
 def fig1():
     """(scene, branch) of the Fig. 1 cell followed from its shooting equilibrium at Dc = 4.4 um
     towards smaller contacts."""
-    scene = Scene.from_toml("examples/fig1_cell.toml")
+    scene = Scene.from_toml(FIG1_SCENE)
     start = shooting.solve(scene.problem())[0]
     return scene, shooting.follow(scene, "contact.diameter", start, bounds=(1.0, 4.5), direction=-1.0)
 
@@ -268,7 +270,7 @@ def test_fig1_family_loses_its_seal_on_the_way_back(fig1):
 def test_fig1_follow_from_an_fe_equilibrium():
     """follow() starts from an equilibrium of any method: from the FE solution (P2, error estimate
     ~1e-6) it is first solved by shooting, and the same fold is found (1e-8)."""
-    scene = Scene.from_toml("examples/fig1_cell.toml")
+    scene = Scene.from_toml(FIG1_SCENE)
     start = fe.solve(scene.problem())[0]
     branch = shooting.follow(scene, "contact.diameter", start, bounds=(4.0, 4.5), direction=-1.0)
     fold = next(e for e in branch.events if e.kind == "fold")

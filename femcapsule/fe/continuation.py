@@ -75,8 +75,10 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
     t, dt = 0.0, first_step
     prev = None  # (t, field unknowns, scalar unknowns) of the previous converged point
     set_parameter(system, 1.0)
-    target = system.mu
+    target, pc_at_end = system.mu, system.pc_fixed
     set_parameter(system, 0.0)
+    # a path in mu alone (not the pressure-less paths in P_c) can hand over to arclength in mu
+    in_mu_only = target != system.mu and pc_at_end == system.pc_fixed
     points = [path_point(system, state)]     # the path so far
     parameter = families.shear_modulus(system.problem)
     rp = system.problem.pipette_radius_um
@@ -105,6 +107,12 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
                 if end is not None:
                     raise end.error() from None
                 set_parameter(system, t)
+                # steps in mu stalled for no reason the path shows: follow the family by arclength
+                # from here (a fold in mu, or an end approached tangentially, is located and named)
+                reached = _by_arclength(system, state, target, parameter, tol=tol, max_iterations=max_iterations,
+                                        history=history) if in_mu_only else None
+                if reached is not None:
+                    return reached
                 scale = system.problem.tension_scale_mN_per_m
                 raise NotConverged(
                     f"FE continuation stalled at shear modulus {system.mu * scale:.4g} mN/m ({describe(t)}, "
@@ -131,6 +139,83 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
 
 
 SEAL_LOSS_TOL = 1e-10     # mu of a located seal loss, relative
+ARCLENGTH_ENDS = (families.CANNOT_SEAL, families.TENSION_VANISHES, families.NECK_CLOSING, families.TENSION_DIVERGES)
+
+
+def _by_arclength(system: System, state: State, target: float, parameter, *, tol, max_iterations, history):
+    """Continue ``state`` (converged at ``system.mu``) towards ``target`` by pseudo-arclength in mu
+    (:class:`femcapsule.fe.paths.MuPath`). Raises the InfeasibleGeometry of a fold in mu (the family
+    turns back before the target) or of a located end; returns (state, ev) at the target when the
+    family reaches it; None when the arclength continuation stalls too (the caller reports that)."""
+    from .. import arclength
+    from .paths import MuPath
+
+    start_mu = system.mu
+    span = target - start_mu
+    path = MuPath(system, state, lam_scale=max(abs(span), 1e-3))
+    try:
+        branch = arclength.continue_family(path, path.pack(state), start_mu, direction=math.copysign(1.0, span),
+                                           bounds=(min(start_mu, target), max(start_mu, target)), targets=[target],
+                                           first_step=0.01, max_step=0.2, min_step=1e-7, max_steps=400)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError):
+        return None
+    history.append({"stage": f"pseudo-arclength in mu from mu={start_mu:.6g}", "iteration": len(branch.points),
+                    "residual": float("nan"), "step": float("nan"), "damping": 0.0,
+                    "note": f"{len(branch.points)} points; end: {branch.end.kind if branch.end else None}"})
+    folds = [e for e in branch.events if e.kind == families.FOLD]
+    if folds:
+        at = _refined_fold(path, branch, folds[0], target, tol=tol, max_iterations=max_iterations)
+        raise families.fold(at, parameter, f", before the target {parameter.show(target, False)}").error()
+    end = branch.end
+    if end is not None and end.kind in ARCLENGTH_ENDS:
+        raise families.from_event(end.kind, float(end.point.lam), parameter, target).error()
+    hits = [point for _, point in branch.outputs if point.lam == target]
+    if not hits:
+        return None
+    system.mu = target
+    guess = path.state(hits[0].x, target)
+    new_state, ev, _ = newton(system, guess, tol=tol, max_iterations=max_iterations, history=history,
+                              stage=f"mu={target:.6g} (reached by arclength)")
+    return new_state, ev
+
+
+FOLD_REFINEMENTS = (2, 4)   # a fold in mu is located again on meshes of these multiples of the elements
+
+
+def _refined_fold(path, branch, fold, target: float, *, tol, max_iterations) -> float:
+    """The fold in mu of ``branch`` located again on finer meshes (FOLD_REFINEMENTS times the
+    elements, same order and maps), each continued by arclength from the branch's point before the
+    fold; the finest value (the fold location converges like the scalars, O(h^2k): on a thin neck
+    the solve's mesh puts it 2e-4 off, the refined one 1e-6). The coarse value where a refinement fails."""
+    from .. import arclength
+    from .paths import MuPath
+
+    before = [p for p in branch.points if p.s < fold.point.s - 1e-12]
+    if not before:
+        return float(fold.point.lam)
+    start = before[-2] if len(before) >= 2 else before[-1]
+    coarse = path.template
+    state = path.state(start.x, start.lam)
+    located = float(fold.point.lam)
+    for factor in FOLD_REFINEMENTS:
+        fine = coarse.like(discretization(coarse.disc.order, factor * coarse.disc.elements))
+        fine.mu = float(start.lam)
+        try:
+            fine_state, _, _ = newton(fine, transfer(coarse, state, fine), tol=tol, max_iterations=max_iterations,
+                                      history=[], stage="fold refinement")
+            fine_path = MuPath(fine, fine_state, path.lam_scale)
+            span = abs(fold.point.lam - start.lam)
+            refined = arclength.continue_family(
+                fine_path, fine_path.pack(fine_state), float(start.lam), direction=math.copysign(1.0, target - start.lam),
+                bounds=(min(start.lam, target), max(start.lam, target)), first_step=0.1 * span / path.lam_scale,
+                max_step=0.5 * span / path.lam_scale + 1e-3, min_step=1e-9, max_steps=200)
+        except (NotConverged, ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError):
+            break
+        found = [e for e in refined.events if e.kind == families.FOLD]
+        if not found:
+            break
+        located = float(found[0].point.lam)
+    return located
 
 
 def _locate_seal_loss(system: System, set_parameter, prev, state1: State, p0: PathPoint, p1: PathPoint, *, tol,

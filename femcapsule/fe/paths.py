@@ -187,6 +187,41 @@ class ParameterPath(arclength.Problem):
                                                           order=system.disc.order, cap_model=system.cap))
 
 
+class MuPath(ParameterPath):
+    """F(x, mu) of the System ``template`` in its own dimensionless shear modulus mu (no Scene: the
+    pseudo-arclength continuation :func:`femcapsule.fe.solve` hands over to where its steps in mu
+    stall -- a fold in mu, or an end approached tangentially). dF/dmu is analytic."""
+
+    def __init__(self, template: System, state: State, lam_scale: float):
+        self.scene, self.param = None, None
+        self.template, self.state0 = template, state
+        self.base = template.problem
+        self.names = template.scalar_names
+        self.nf = template.field_size
+        self.lam_scale = float(lam_scale)
+        self._systems = {}
+
+    def system(self, lam: float) -> System:
+        key = float(lam)
+        if key < 0.0:
+            raise SceneError("the shear modulus must be >= 0", "capsule.shear_modulus")
+        found = self._systems.get(key)
+        if found is None:
+            t = self.template
+            found = System(t.problem, t.disc, t.cap, key, pc_fixed=t.pc_fixed, free_map=t.free_map,
+                           assembly=t.assembly)
+            found.volume_target = t.volume_target
+            if len(self._systems) >= 8:
+                self._systems.pop(next(iter(self._systems)))
+            self._systems[key] = found
+        return found
+
+    def parameter_derivative(self, x, lam):
+        system = self.system(lam)
+        fd, sd = system.parameter_derivative(system.evaluate(self.state(x, lam)), "mu")
+        return np.concatenate([fd, sd])
+
+
 def path_for(scene, param: Parameter, start: Equilibrium, bounds, *, elements: int = 32, mesh: str = "auto"):
     """(ParameterPath, x0) for following ``start`` (an equilibrium of ``scene``, any method) in
     ``param`` within ``bounds``: the start interpolated onto a P2 mesh of ``elements`` per region

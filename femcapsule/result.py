@@ -45,6 +45,8 @@ class Profile:
     lambda_m: np.ndarray
     lambda_phi: np.ndarray
     region: np.ndarray
+    k_m: np.ndarray | None = None
+    """Meridional curvature d(theta)/ds, units of 1/Rp (set by the bending methods; None otherwise)."""
 
     def __repr__(self) -> str:
         counts = ", ".join(f"{REGION_NAMES[k]} {int(np.sum(self.region == k))}" for k in REGION_NAMES
@@ -54,14 +56,18 @@ class Profile:
     def select(self, region: int) -> "Profile":
         """The points of one region."""
         keep = self.region == region
-        return Profile(**{k: getattr(self, k)[keep] for k in PROFILE_FIELDS}, region=self.region[keep])
+        return Profile(**{k: getattr(self, k)[keep] for k in PROFILE_FIELDS}, region=self.region[keep],
+                       k_m=None if self.k_m is None else self.k_m[keep])
 
     @staticmethod
     def concatenate(parts) -> "Profile":
+        """The parts in order; ``k_m`` is kept only when every part has it."""
         parts = [p for p in parts if p is not None and len(p.a)]
+        curvature = all(p.k_m is not None for p in parts) and parts
         return Profile(
             **{k: np.concatenate([getattr(p, k) for p in parts]) for k in PROFILE_FIELDS},
             region=np.concatenate([p.region for p in parts]),
+            k_m=np.concatenate([p.k_m for p in parts]) if curvature else None,
         )
 
 
@@ -194,6 +200,31 @@ class SolverInfo:
 _MISSING = object()
 
 
+@dataclass(frozen=True)
+class Bending:
+    """What a bending model adds to an equilibrium (dimensionless; docs/model.md, "Bending").
+
+    curvature_jump : Dk = k_m(free side) + 1/Rs at the contact perimeter, units of 1/Rp (the bonded
+        membrane has k_m = -1/Rs); the contact-curvature fracture energy is kappa_bar Dk^2 / 2.
+    rim_curvature : k_m on the free side at the perimeter, units of 1/Rp.
+    apparent_rim_angle : theta_app, rad: the meridian angle of the tension-only axial balance at the
+        perimeter, rc tau_hat_c sin(theta_app) = P_c rc^2 + 1, on the branch of the free meridian
+        just outside the boundary layer (the angle a Young-Dupre analysis of the picture uses).
+    outer_rim_tension : tau_hat_c, the in-plane meridional tension at the perimeter (tau_m minus the
+        bending stress (kappa/2)(k_phi^2 - k_m^2)), units of Pp Rp / 2.
+    bending_energy : (kappa_bar / 4) int (k_m + k_phi)^2 da over the whole membrane (cap, cylinder,
+        free region, bonded contact), units of Pp Rp^3.
+    layer_width : lambda = sqrt(kappa_bar / tau_hat_c), units of Rp: the boundary layers' width.
+    """
+
+    curvature_jump: float
+    rim_curvature: float
+    apparent_rim_angle: float
+    outer_rim_tension: float
+    bending_energy: float
+    layer_width: float
+
+
 @dataclass
 class Equilibrium:
     """One equilibrium of a Problem, as computed by one method.
@@ -270,6 +301,8 @@ class Equilibrium:
     """G = dE/dA_c, units of Pp Rp (``quantity("energy_release_rate", "mJ/m^2")``)."""
     stability: object = None
     """:class:`femcapsule.energy.Stability` (``.stable``, ``.index``) or None."""
+    bending: Bending | None = None
+    """The bending model's outputs (:class:`Bending`); None without bending stiffness."""
 
     def __post_init__(self):
         self.info = SolverInfo.of(self.info)
@@ -339,14 +372,27 @@ class Equilibrium:
 
     @property
     def contact_angle(self) -> float:
-        """theta_c = pi - |theta_rim - alpha|, radians, docs/model.md (``quantity("contact_angle", "deg")``)."""
-        return math.pi - abs(self.rim_angle - self.problem.contact_half_angle)
+        """theta_c = pi - |theta_rim - alpha|, radians, docs/model.md (``quantity("contact_angle", "deg")``).
+        With bending the meridian is tangent to the sphere at the perimeter, and theta_c is the
+        apparent angle (theta_app of :class:`Bending` in place of theta_rim): the angle of a
+        Young-Dupre analysis."""
+        rim = self.rim_angle if self.bending is None else self.bending.apparent_rim_angle
+        return math.pi - abs(rim - self.problem.contact_half_angle)
 
     @property
     def fracture_energy(self) -> float:
         """w_f = tau_c (1 - cos theta_c), units of Pp Rp / 2 (Young-Dupre;
-        ``quantity("fracture_energy", "mJ/m^2")``)."""
+        ``quantity("fracture_energy", "mJ/m^2")``). With bending, from the apparent angle and
+        tau_hat_c (:attr:`contact_angle`, :attr:`rim_tension`)."""
         return self.rim_tension * (1.0 - math.cos(self.contact_angle))
+
+    @property
+    def fracture_energy_bending(self) -> float | None:
+        """The contact-curvature fracture energy kappa_bar Dk^2 / 2 of the bending model (units of
+        Pp Rp / 2; ``quantity("fracture_energy_bending", "mJ/m^2")``); None without bending."""
+        if self.bending is None:
+            return None
+        return 0.5 * self.problem.kappa * self.bending.curvature_jump ** 2
 
     @property
     def pipette_tension(self) -> float:
@@ -396,7 +442,7 @@ class Equilibrium:
                     "behind the pipette mouth)"
                 )
         out += [str(w) for w in self.info.get("warnings", [])]  # the method's own (e.g. accuracy not reached)
-        if self.rim_tension <= p.bending_tension:
+        if self.bending is None and self.rim_tension <= p.bending_tension:
             out.append(
                 f"bending not negligible: tension at the rim {self.rim_tension * p.tension_scale_mN_per_m:.4g} "
                 f"mN/m <= 8 B / rc^2 = {p.bending_tension * p.tension_scale_mN_per_m:.4g} mN/m"
@@ -430,6 +476,8 @@ class Equilibrium:
         contact = Profile(
             a=a, s=s, r=r, z=z, theta=math.pi + phi, tau_m=np.zeros_like(r), tau_phi=np.zeros_like(r),
             lambda_m=1.0 / lam_phi, lambda_phi=lam_phi, region=np.full(r.shape, CONTACT),
+            # on the sphere k_m = k_phi = -1/Rs (it indents the capsule)
+            k_m=None if prof.k_m is None else np.full(r.shape, -1.0 / rs),
         )
         return Profile.concatenate([prof, contact])
 
@@ -438,6 +486,7 @@ class Equilibrium:
         """The solution keys of the JSON contract (units in the names)."""
         p = self.problem
         rp, tension = p.pipette_radius_um, p.tension_scale_mN_per_m
+        b = self.bending
         d = {
             "internal_pressure_ratio": self.internal_pressure_ratio,
             "internal_pressure_Pa": self.internal_pressure_ratio * p.suction_Pa,
@@ -469,6 +518,13 @@ class Equilibrium:
             "energy_fJ": None if self.energy is None else self.energy * p.suction_Pa * rp**3 * 1e-3,
             "energy_release_rate_mJ_per_m2": None if self.release_rate is None
             else self.release_rate * p.suction_Pa * rp * 1e-3,
+            "fracture_energy_young_dupre_mJ_per_m2": self.fracture_energy * tension,
+            "apparent_contact_angle_deg": math.degrees(self.contact_angle),
+            "fracture_energy_bending_mJ_per_m2": None if b is None else self.fracture_energy_bending * tension,
+            "boundary_layer_width_um": None if b is None else b.layer_width * rp,
+            "bending_energy_fJ": None if b is None else b.bending_energy * p.suction_Pa * rp**3 * 1e-3,
+            "curvature_jump_per_um": None if b is None else b.curvature_jump / rp,
+            "dimensionless_bending": None if not p.kappa else p.kappa,
             "stable": None if self.stability is None else self.stability.stable,
             "stability_index": None if self.stability is None else self.stability.index,
             "reference": p.reference_kind,
@@ -493,6 +549,7 @@ class Equilibrium:
             "tau_phi_mN_per_m": prof.tau_phi * tension,
             "lambda_m": prof.lambda_m,
             "lambda_phi": prof.lambda_phi,
+            **({} if prof.k_m is None else _curvature_columns(prof, rp)),
         }
 
     def profile_frame(self):
@@ -500,6 +557,13 @@ class Equilibrium:
         in the column names). Needs pandas: MissingDependency naming the pip command otherwise."""
         pandas = require("pandas", "Equilibrium.profile_frame()")
         return pandas.DataFrame(self.profile_table())
+
+
+def _curvature_columns(prof: Profile, rp: float) -> dict:
+    """k_m and k_phi = sin(theta) / r in 1/um (at the pole, r = 0, k_phi = k_m)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k_phi = np.where(prof.r > 0, np.sin(prof.theta) / np.where(prof.r > 0, prof.r, 1.0), prof.k_m)
+    return {"k_m_per_um": prof.k_m / rp, "k_phi_per_um": k_phi / rp}
 
 
 class Warnings(list):
@@ -521,7 +585,9 @@ QUANTITY_UNITS = {
     "cylinder_length": "um", "cap_length": "um", "free_length": "um", "free_area": "um^2", "cap_area": "um^2",
     "cylinder_area": "um^2", "contact_area": "um^2", "free_volume": "um^3", "cap_volume": "um^3",
     "cylinder_volume": "um^3", "indent_volume": "um^3", "volume": "um^3", "wall_reaction_min": "Pa",
-    "energy": "fJ", "energy_release_rate": "mJ/m^2",
+    "energy": "fJ", "energy_release_rate": "mJ/m^2", "fracture_energy_young_dupre": "mJ/m^2",
+    "apparent_contact_angle": "deg", "fracture_energy_bending": "mJ/m^2", "boundary_layer_width": "um",
+    "bending_energy": "fJ", "curvature_jump": "1/um",
 }
 # attribute names of Equilibrium -> the quantity they are the dimensionless form of
 ATTRIBUTE_QUANTITIES = {
@@ -529,7 +595,7 @@ ATTRIBUTE_QUANTITIES = {
     "total_volume": "volume", "release_rate": "energy_release_rate",
 }
 _KEY_SUFFIX = {"Pa": "Pa", "mN/m": "mN_per_m", "deg": "deg", "mJ/m^2": "mJ_per_m2", "um": "um", "um^2": "um2",
-               "um^3": "um3", "fJ": "fJ"}
+               "um^3": "um3", "fJ": "fJ", "1/um": "per_um"}
 
 
 def quantity_key(name: str) -> str:

@@ -46,7 +46,7 @@ from .errors import InfeasibleGeometry, NotConverged
 from .geometry import HALF_PI, HEMISPHERE_AREA, HEMISPHERE_VOLUME, Problem
 from .meridian import (POLE_START, FamilyClock, ReferenceMap, check_cap_model, distinct, equilibrium, pole_series, slopes,
                        volume_total, wall_exit_state)
-from .result import FREE, Equilibrium
+from .result import CAP, FREE, Equilibrium
 
 METHOD = "bvp"
 INITIAL_NODES = 41
@@ -450,6 +450,61 @@ def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, family: int, tol,
         return "failed", exc
     system.deadline = math.inf  # the solution is found: sampling its profile is not timed
     return "ok", (system, sol, calls, history, path)
+
+
+VERIFY_NODES = 401   # initial collocation nodes per region of a solve started from an equilibrium
+
+
+def verify(eq: Equilibrium, tol: float = 1e-8, *, max_nodes: int = 20000, time_limit: float = 60.0,
+           profile_points: int = 201) -> Equilibrium:
+    """The collocation solution of ``eq``'s own Problem, solve_bvp started from ``eq``'s profile.
+
+    The independent check of an equilibrium found by another method where single shooting is
+    ill-conditioned (behind a thin neck the shooting Jacobian's condition number reaches 1e7):
+    same Problem and cap model (``eq.info.cap_model``, default "free"), the guess interpolated from
+    ``eq``'s meridian (r, theta, z, r tau_m, the volume and arc length so far) and its scalars.
+    NotConverged when solve_bvp does not converge."""
+    problem = eq.problem
+    cap = eq.info.get("cap_model") or "free"
+    check_cap_model(cap)
+    system = _System(problem, cap, problem.mu, 0.0 if problem.pressureless else None,
+                     deadline=time.monotonic() + time_limit)
+    t = np.linspace(0.0, 1.0, VERIFY_NODES)
+    rows = []
+    a_cap = float(eq.cap_area)
+    if cap == "free":
+        u = system.u0 + (math.sqrt(a_cap) - system.u0) * t
+        rows.append(_rows_from_profile(eq.profile.select(CAP), u * u, in_u=True))
+    a_t = float(eq.wall_exit)
+    rows.append(_rows_from_profile(eq.profile.select(FREE), a_t + (problem.rim_area - a_t) * t))
+    cap_profile = eq.profile.select(CAP)
+    pole = float(cap_profile.tau_m[0]) if cap_profile.a.size else eq.internal_pressure_ratio + 1.0
+    p = system.pack(eq.internal_pressure_ratio, pole, a_cap, a_t)
+    try:
+        sol, ok = _run(system, t, np.vstack(rows), p, tol, max_nodes, system.deadline)
+    except _Timeout:
+        raise NotConverged(f"bvp: solve_bvp from the {eq.method} equilibrium not finished within {time_limit:g} s",
+                           []) from None
+    if not ok:
+        raise NotConverged(f"bvp: solve_bvp from the {eq.method} equilibrium did not converge ({sol.message})", [])
+    return _equilibrium(system, sol, dict(
+        iterations=1, residual=float(np.max(sol.rms_residuals)), tolerance=tol, nodes=int(sol.x.size), cap_model=cap,
+        branch=eq.info.get("branch"), path=f"solve_bvp from the {eq.method} equilibrium's profile"), profile_points)
+
+
+def _rows_from_profile(region, a, in_u: bool = False) -> np.ndarray:
+    """The six state rows (r, theta, z, r tau_m, volume, s) of a region's profile at the material
+    coordinates ``a`` (z, volume and s counted from the region's start). ``in_u``: interpolate in
+    u = sqrt(a) (the cap: r, theta and s are linear in u at the pole, not in a)."""
+    x, src = (np.sqrt(a), np.sqrt(region.a)) if in_u else (a, region.a)
+    r = np.interp(x, src, region.r)
+    theta = np.interp(x, src, region.theta)
+    z = np.interp(x, src, region.z - region.z[0])
+    s = np.interp(x, src, region.s - region.s[0])
+    tension = np.interp(x, src, region.r * region.tau_m)
+    dv = 0.5 * r * np.sin(theta)            # dV/da = pi r^2 dz/da
+    volume = np.concatenate([[0.0], np.cumsum(0.5 * (dv[1:] + dv[:-1]) * np.diff(a))])
+    return np.vstack([r, theta, z, tension, volume, s])
 
 
 def _as_fixed_pressure(system, sol):

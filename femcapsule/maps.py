@@ -17,8 +17,9 @@ its ends (:func:`compute`):
 
 Each grid equilibrium of each family is refined (FE: the error estimate and refinement of every FE
 result) and analysed (:mod:`femcapsule.energy`: energy, energy release rate, stability); with shear
-each is also solved by the shooting method started from it (an independent check, reported as the
-largest relative difference of P_c, L, theta_c, tau_c). The map says what it searched and where
+each is also solved by the shooting method started from it, or by solve_bvp from its profile where
+single shooting is ill-conditioned (an independent check, reported as the largest relative
+difference of P_c, L, theta_c, tau_c, with the method). The map says what it searched and where
 families fold or end (located events: folds to the continuation's tolerance; fluid folds agree
 with :func:`femcapsule.cmc.contact_folds`).
 """
@@ -48,12 +49,14 @@ class MapPoint:
     """One computed equilibrium of a family: the parameter ``value`` (canonical units), its
     ``kind`` ("grid": at a grid value; or the event it marks: "fold", "cannot_seal", ...), the
     Equilibrium, and its independent check (largest relative difference to a shooting solve
-    started from it; None where not checked)."""
+    started from it, or a solve_bvp one where single shooting is ill-conditioned: ``check_method``;
+    None where not checked)."""
 
     value: float
     kind: str
     equilibrium: Equilibrium
     check: float | None = None
+    check_method: str | None = None
 
 
 @dataclass
@@ -88,7 +91,8 @@ class FamilyMap:
             "parameter": self.parameter.key, "unit": self.parameter.unit, "bounds": list(self.bounds),
             "method": self.method, "searched": self.searched, "scene": self.scene.canonical(),
             "families": [{"index": f.index, "seed": f.seed, "events": f.events,
-                          "points": [dict(value=p.value, kind=p.kind, check=p.check, **p.equilibrium.to_dict())
+                          "points": [dict(value=p.value, kind=p.kind, check=p.check, check_method=p.check_method,
+                                          **p.equilibrium.to_dict())
                                      for p in f.points]} for f in self.families],
         }
 
@@ -101,7 +105,7 @@ class FamilyMap:
                 d = p.equilibrium.to_dict()
                 d["warnings"] = "; ".join(d["warnings"])
                 rows.append({"family": fam.index, "index": i, value_column: p.value, "kind": p.kind,
-                             "check": p.check, **d})
+                             "check": p.check, "check_method": p.check_method, **d})
         columns = list(dict.fromkeys(k for r in rows for k in r))
         return {c: [r.get(c) for r in rows] for c in columns}
 
@@ -197,7 +201,8 @@ def compute(scene: Scene, key: str, start: float, stop: float, *, method: str | 
 
     ``method``: "cmc" (fluid, exact) or "fe" (with shear); default by the shear modulus.
     ``grid``: grid values of the parameter (seeds and reported equilibria, both ends included).
-    ``verify``: solve every FE grid equilibrium by shooting from it (the independent check).
+    ``verify``: solve every FE grid equilibrium by shooting (or solve_bvp) from it (the independent
+    check, :func:`independent_check`).
     Raises SceneError for a bad key or range.
     """
     from .solve import resolve
@@ -238,7 +243,7 @@ def compute(scene: Scene, key: str, start: float, stop: float, *, method: str | 
         for p in fam.points:
             annotate(p.equilibrium)
             if verify and chosen == "fe":
-                p.check = _shooting_check(p.equilibrium)
+                p.check, p.check_method = independent_check(p.equilibrium)
     searched = (f"exact fluid equilibria at {grid} values of the {param.name} from {lo:g} to {hi:g} {param.unit}"
                 + (", each continued in the shear modulus to the scene's" if chosen == "fe" else "")
                 + ", each followed both ways through its folds to its ends"
@@ -294,20 +299,23 @@ def _deflation_pass(scene, param, values, fluid_at, found, bounds, bar):
         bar.update(1)
 
 
-def _shooting_check(eq: Equilibrium):
-    """Largest relative difference of (P_c, L, theta_c, tau_c) between ``eq`` and the shooting
-    solve started from it (None when shooting does not converge there)."""
-    try:
-        from .shooting import verify
-    except ImportError:
-        return None
-    try:
-        other = verify(eq)
-    except (FemcapsuleError, ValueError, ArithmeticError):
-        return None
-    pairs = [(eq.internal_pressure_ratio, other.internal_pressure_ratio), (eq.length, other.length),
-             (eq.contact_angle, other.contact_angle), (eq.rim_tension, other.rim_tension)]
-    return max(abs(a - b) / max(abs(b), 1e-12) for a, b in pairs)
+def independent_check(eq: Equilibrium) -> tuple:
+    """(largest relative difference of P_c, L, theta_c, tau_c between ``eq`` and an independent
+    solve started from it, the method) -- shooting (Newton from ``eq``'s unknowns), else solve_bvp
+    from ``eq``'s profile where single shooting does not converge (behind a thin neck its Jacobian's
+    condition number reaches 1e7); (None, None) when neither converges."""
+    from . import bvp
+    from .shooting import verify
+
+    for method, check in (("shooting", verify), ("bvp", lambda e: bvp.verify(e, tol=1e-9))):
+        try:
+            other = check(eq)
+        except (FemcapsuleError, ValueError, ArithmeticError):
+            continue
+        pairs = [(eq.internal_pressure_ratio, other.internal_pressure_ratio), (eq.length, other.length),
+                 (eq.contact_angle, other.contact_angle), (eq.rim_tension, other.rim_tension)]
+        return max(abs(a - b) / max(abs(b), 1e-12) for a, b in pairs), method
+    return None, None
 
 
 def _progress(total: int, enabled: bool):
@@ -365,7 +373,8 @@ def summary(fmap: FamilyMap) -> str:
         span = f"{min(values):.6g} to {max(values):.6g} {fmap.parameter.unit}" if values else "no points"
         stable = sum(1 for p in fam.points if p.equilibrium.stability is not None and p.equilibrium.stability.stable)
         checks = [p.check for p in fam.points if p.check is not None]
-        check = f"; shooting check max {max(checks):.1e}" if checks else ""
+        methods = "/".join(sorted({p.check_method for p in fam.points if p.check_method}))
+        check = f"; {methods} check max {max(checks):.1e}" if checks else ""
         lines.append(f"family {fam.index}: {span}, {len(fam.points)} equilibria ({stable} stable){check}; "
                      f"seed: {fam.seed}")
         lines += [f"  {ev['message']}" for ev in fam.events]

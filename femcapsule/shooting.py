@@ -460,7 +460,10 @@ def verify(eq: Equilibrium, tol: float = 1e-10, *, max_iterations: int = NEWTON_
     cap = eq.info.get("cap_model") or "free"
     shooter = Shooter(eq.problem, cap=cap, rtol=rtol_for(tol))
     history: list[float] = []
-    x, norm, its = shooter.newton(unknowns_of(eq), tol, max_iterations, history)
+    try:
+        x, norm, its = shooter.newton(unknowns_of(eq), tol, max_iterations, history)
+    except TrialFailed as exc:      # a Jacobian trial that cannot be integrated (a neck pinching)
+        raise NotConverged(f"shooting: Newton from the {eq.method} equilibrium failed: {exc}", history) from None
     return _equilibrium(shooter, x, dict(
         iterations=its, residual=norm, tolerance=tol, history=history, cap_model=cap, rtol=shooter.rtol,
         evaluations=shooter.evaluations, branch=eq.info.get("branch"), family=eq.info.get("family"),

@@ -135,6 +135,20 @@ def test_solve_finds_the_maps_equilibria_without_a_fluid_start(shear_map, dc):
     assert "continued in the shear modulus, then in the" in eq.info.path
 
 
+def test_fe_map_points_agree_with_shooting_started_from_them():
+    """Every FE grid equilibrium of a map is solved again from it by an independent method: shooting
+    (shooting.verify, Newton at tol 1e-10), or solve_bvp from its profile (bvp.verify, tol 1e-9)
+    at Dc = 1.0 um, where the free region has a neck of radius 0.05 Rp and the single-shooting
+    Jacobian's condition number is 7e7 (Newton diverges). The largest relative difference of P_c,
+    L, theta_c and tau_c is the FE accuracy: <= 1e-6 at every point, none unchecked."""
+    checked = maps.compute(SHEAR, "contact.diameter", 3.5, 1.0, grid=4, verify=True)
+    points = [p for f in checked.families for p in f.points if p.kind == "grid"]
+    checks = [p.check for p in points]
+    assert len(checks) >= 4 and all(c is not None and c <= 1e-6 for c in checks), checks
+    by_method = {round(p.value, 6): p.check_method for p in points}
+    assert by_method[1.0] == "bvp" and by_method[3.5] == "shooting"
+
+
 def test_solve_says_what_it_searched():
     """A scene with no sealed equilibrium on any family: the error names the contacts and volumes."""
     with pytest.raises(InfeasibleGeometry, match=r"no sealed equilibrium on any family continued from fluid "

@@ -307,7 +307,9 @@ def independent_check(eq: Equilibrium) -> tuple:
     from . import bvp
     from .shooting import verify
 
-    for method, check in (("shooting", verify), ("bvp", lambda e: bvp.verify(e, tol=1e-9))):
+    # solve_bvp at tol 1e-8 agrees with the FE to 1e-8 on the thin-neck point of the default map, as
+    # it does at 1e-9, in a fifth of the time (2800 nodes instead of 5900): the check needs 1e-6
+    for method, check in (("shooting", verify), ("bvp", lambda e: bvp.verify(e, tol=1e-8))):
         try:
             other = check(eq)
         except (FemcapsuleError, ValueError, ArithmeticError):

@@ -431,3 +431,33 @@ def test_fit_shear_needs_a_starting_shear_modulus(tmp_path):
     path, _ = synthetic(tmp_path, 135.0, 130.0, CONTACTS[:3], SUCTIONS[:3])
     with pytest.raises(SceneError, match="shear modulus > 0"):
         fit_experiment(path, fluid(), fit_shear=True)
+
+
+def test_fit_shear_recovers_the_shear_modulus_of_fe_data(tmp_path, capsys):
+    """Data from the FE model with mu = 6e-3 mN/m, fitted with the shear modulus free from a start 25 %
+    off: A, V and mu come back to 1e-5 (noise-free data; the FE Newton tolerance 1e-11 keeps the model
+    smooth far below that), and the JSON reports the fitted modulus with its standard error."""
+    scene = Scene.default()
+    contacts, suctions = np.linspace(3.3, 2.0, 6), np.linspace(10.0, 60.0, 6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        seq = sequence(scene, contacts, suctions=suctions, method="fe")
+        length = np.array([s.equilibrium.length * RP for s in seq.steps])
+        path = write(tmp_path, experiment_text(suctions, contacts, length))
+        fit = fit_experiment(path, scene.replace(shear_modulus=4.5e-3, solver={"method": "fe"}), start=(133.0, 128.0),
+                             fit_shear=True)
+    assert fit.names == ("area", "volume", "shear_modulus")
+    assert abs(fit.area - 135.0) < 1e-5 * 135 and abs(fit.volume - 130.0) < 1e-5 * 130
+    assert abs(fit.scene.shear_modulus - 6e-3) < 1e-5 * 6e-3
+    assert fit.starts[-1]["model"] == "full, shear fitted"
+    doc = json.loads(json_text(fit.to_dict()))
+    assert doc["shear_modulus_mN_per_m"] == pytest.approx(6e-3, rel=1e-5)
+    assert "shear_modulus_se_mN_per_m" in doc
+    # the command line, from the fluid model's optimum (no start given): the same modulus
+    from femcapsule.cli import main
+
+    assert main(["fit", str(path), "--pipette-radius", "2.5", "--sphere-diameter", "6", "--shear-modulus",
+                 "4.5e-3 mN/m", "--fit-shear", "--json", "--no-progress", "--out", str(tmp_path / "o")]) == 0
+    printed = json.loads(capsys.readouterr().out.split("\nwrote ")[0])
+    assert printed["shear_modulus_mN_per_m"] == pytest.approx(6e-3, rel=1e-5)
+    assert printed["area_um2"] == pytest.approx(135.0, rel=1e-5)

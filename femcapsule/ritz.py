@@ -127,6 +127,27 @@ class RitzProblem:
 
     # -- layout --
     @property
+    def constraint_names(self) -> list[str]:
+        """Names of the constraint rows of :meth:`evaluate`, in order."""
+        return ((["cap_end", "cap_tangent"] if self.cap_free else []) + ["rim", "free_tangent"]
+                + (["volume"] if self.volume_constrained else []))
+
+    def metric(self) -> np.ndarray:
+        """A degree-independent inner product of the unknowns: the L2 Gram matrix of the theta
+        polynomials on [0, 1] (the nodal values' interpolant, by the basis' Gauss quadrature)
+        per region, and 1 for a_cap and a_t. Eigenvalues of the reduced Hessian in this metric
+        converge as the degree grows (those in the Euclidean norm of the nodal values scale with
+        1 / degree for a smooth mode of theta)."""
+        b = self.basis
+        gram = b.interp.T @ (b.wq[:, None] * b.interp)
+        regions = 2 if self.cap_free else 1
+        metric = np.eye(self.size)
+        for r in range(regions):
+            block = slice(r * self.n_theta, (r + 1) * self.n_theta)
+            metric[block, block] = gram
+        return metric
+
+    @property
     def size(self) -> int:
         return (2 if self.cap_free else 1) * self.n_theta + (2 if self.cap_free else 1)
 
@@ -208,8 +229,7 @@ class RitzProblem:
         # gradients of the energy and of each constraint: (B, n) and (B, k, n)
         outputs = ["energy"] + [f"c{i}" for i in range(cons.shape[-1])]
         grads = []
-        names = (["cap_end", "cap_tangent"] if self.cap_free else []) + ["rim", "free_tangent"] + \
-            (["volume"] if self.volume_constrained else [])
+        names = self.constraint_names
         for out in outputs:
             grads.append(self._gradient(out if out == "energy" else names[int(out[1:])], u, fq,
                                         cq if self.cap_free else None, span, dwcyl_dcap, dwcyl_dt))
@@ -354,7 +374,24 @@ def polish(problem: RitzProblem, u, iterations: int = 8):
     if best is None:
         raise ValueError("the Ritz problem is not finite at this equilibrium")
     u, lam, jac, hess, residual = best      # Newton can stall at the round-off floor: keep the best
+    return u, lam, reduced_spectrum(hess, jac)[0], residual
+
+
+def reduced_spectrum(hess, jac, metric=None):
+    """Eigenvalues (ascending) and eigenvectors (columns, in the Ritz unknowns) of the Hessian
+    ``hess`` of the Lagrangian restricted to the null space of the constraint Jacobian ``jac``
+    (rows: the constraints kept; dropping a row relaxes that constraint in the second variation).
+    The eigenvalues are those of the Euclidean norm of the unknowns, or of ``metric`` (symmetric
+    positive definite, e.g. :meth:`RitzProblem.metric`): their signs (the inertia) are the same
+    in every metric, their sizes are not."""
+    from scipy.linalg import eigh
+
+    k = jac.shape[0]
     q, _ = np.linalg.qr(jac.T, mode="complete")
     null = q[:, k:]
-    eigenvalues = np.linalg.eigvalsh(null.T @ hess @ null)
-    return u, lam, eigenvalues, residual
+    reduced = null.T @ hess @ null
+    if metric is None:
+        values, vectors = np.linalg.eigh(reduced)
+    else:
+        values, vectors = eigh(reduced, null.T @ metric @ null)
+    return values, null @ vectors

@@ -48,8 +48,10 @@ class Stability:
     Attributes
     ----------
     stable : bool or None
-        True: E has a strict local minimum under the constraints (index 0); False: index >= 1;
-        None: the smallest eigenvalue is too close to 0 to tell (a fold is near).
+        True: index 0 -- no direction in which E decreases at second order under the constraints
+        (without bending a strict minimum is not established by the second variation: the slide
+        through the mouth is neutral, docs/model.md section 13); False: index >= 1; None: the
+        smallest eigenvalue is too close to 0 to tell (a fold is near).
     index : int
         Number of negative eigenvalues of the reduced Hessian (directions in which E decreases).
     smallest : float

@@ -23,7 +23,11 @@ are the cap meeting the wall (r(a_cap) = 1), the rim (r(a_rim) = rc), the volume
 variant is pressure-less), and tangency at both wall junctions (theta = pi/2, the model's boundary
 condition there; without it the exchange of membrane between the fluid cap and the cylinder is a
 neutral mode of the second variation, a degeneracy of the model rather than physics: a flatter cap
-would meet the rigid wall at a kink). Gradients are analytic (checked against finite differences
+would meet the rigid wall at a kink; at the wall exit the neutral mode is the slide through the
+mouth, at every equilibrium. The polynomial space imposes a tangency only at the price of a
+boundary layer at its end nodes, so the stiffness it gives these modes falls like degree^-2:
+negative eigenvalues are established, small positive ones are the discretisation's -- docs/model.md,
+section 13, and :func:`reduced_spectrum` to relax a constraint). Gradients are analytic (checked against finite differences
 in tests/test_energy.py); the Hessian of the Lagrangian is the central difference of the gradient.
 The method shares nothing with the FE, shooting or collocation solvers.
 """

@@ -201,6 +201,24 @@ def test_third_ritz_critical_point_is_an_artefact(fig1):
     assert gaps[0] / gaps[1] == pytest.approx(4.0, rel=0.15)
 
 
+def test_fe_has_no_third_equilibrium_between_the_branches(fig1):
+    """FE Newton (tol 1e-10) started on the segment between the two branches' FE states at
+    Dc = fold + 6e-3 um (t = 0.03 is where the Ritz C lies in a_t at degree 24) converges to one of
+    the two branches (1e-8), never to a third equilibrium."""
+    from femcapsule.fe.newton import newton
+
+    fam, _, _ = fig1
+    target = FOLD + DELTAS[1]
+    ends = sorted((p for p in fam.outputs if abs(p.lam - target) < 1e-9), key=lambda p: p.s)
+    system = fam.path.system(target)
+    for t in (0.03, 0.1, 0.3, 0.7, 0.97):
+        x = ends[0].x + t * (ends[1].x - ends[0].x)
+        state, _, _ = newton(system, fam.path.state(x, target), tol=1e-10, max_iterations=40, history=[],
+                             stage="between")
+        found = fam.path.pack(state)
+        assert min(np.max(np.abs(found - e.x)) for e in ends) <= 1e-8, t
+
+
 def _exit_curvature(eq):
     """k_m of the free region where it leaves the wall (1/Rp), from the FE's own normal balance
     there (r = Rp, theta = pi/2: P_c = (tau_m k_m + tau_phi) / 2 in units of Pp and Pp Rp / 2)."""

@@ -26,9 +26,10 @@ neutral mode of the second variation, a degeneracy of the model rather than phys
 would meet the rigid wall at a kink; at the wall exit the neutral mode is the slide through the
 mouth, at every equilibrium. The polynomial space imposes a tangency only at the price of a
 boundary layer at its end nodes, so the stiffness it gives these modes falls like degree^-2:
-negative eigenvalues are established, small positive ones are the discretisation's -- docs/model.md,
-section 13, and :func:`reduced_spectrum` to relax a constraint). Gradients are analytic (checked against finite differences
-in tests/test_energy.py); the Hessian of the Lagrangian is the central difference of the gradient.
+negative eigenvalues are established, small positive ones are the discretisation's: docs/model.md,
+section 13; :func:`reduced_spectrum` relaxes a constraint). Gradients are analytic (checked against
+finite differences in tests/test_energy.py); the Hessian of the Lagrangian is the central
+difference of the gradient.
 The method shares nothing with the FE, shooting or collocation solvers.
 """
 

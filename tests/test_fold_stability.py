@@ -119,32 +119,29 @@ def test_exit_tangency_hides_a_neutral_mode(fig1):
 
 
 def test_fig1_fold_tangent_is_the_neutral_mode(fig1):
-    """The Ritz family's tangent at the fold (the difference of the polished Ritz equilibria of
-    the FE family's points either side, on one Ritz map) is the null vector of the reduced
-    Hessian without the exit tangency, to 1e-3 in angle; the next eigenvalue is not small."""
+    """The FE family's own tangent at the fold (the continuation's unit tangent, carried into the
+    Ritz unknowns by interpolating the FE states fold +- 1e-4 tangent) is the null vector of the
+    Ritz reduced Hessian, with the exit tangency and without it, to 1e-6 rad (measured <= 2e-8,
+    the resolution of the arccos); the next eigenvalue is not small."""
     fam, fold, _ = fig1
-    near = sorted(fam.points, key=lambda p: abs(p.s - fold.s))[:6]
-    before = min((p for p in near if p.s < fold.s), key=lambda p: fold.s - p.s)
-    after = min((p for p in near if p.s > fold.s), key=lambda p: p.s - fold.s)
     at = fam.path.equilibrium(fold)
     free = at.profile.select(FREE)
-    fmap = ritz.FreeMap(free.s - free.s[0], free.r)
-    states = []
-    for p in (before, after):
-        eq = fam.path.equilibrium(p)
-        problem = ritz.RitzProblem(eq, 24, fmap)
-        u, _, _, residual = ritz.polish(problem, ritz.initial_state(eq, problem), iterations=20)
-        assert residual <= 1e-9
-        states.append(u)
-    tangent = states[1] - states[0]
+    problem = ritz.RitzProblem(at, 24, ritz.FreeMap(free.s - free.s[0], free.r))
+    moved = []
+    for sign in (1.0, -1.0):
+        x = fold.x + sign * 1e-4 * fold.tx
+        moved.append(ritz.initial_state(fam.path.equilibrium(arclength.Point(x, fold.lam, None, 0.0, 0.0)), problem))
+    tangent = moved[0] - moved[1]
     tangent /= np.linalg.norm(tangent)
-    problem = ritz.RitzProblem(at, 24, fmap)
-    u, lam, _, _ = ritz.polish(problem, ritz.initial_state(at, problem), iterations=20)
+    u, lam, _, residual = ritz.polish(problem, ritz.initial_state(at, problem), iterations=20)
+    assert residual <= 1e-9
     _, _, _, jac = problem.evaluate(u[None])
-    keep = [i for i, name in enumerate(problem.constraint_names) if name != "free_tangent"]
-    values, vectors = ritz.reduced_spectrum(problem.lagrangian_hessian(u, lam), jac[0][keep])   # Euclidean: the angle
-    assert abs(values[0]) <= 1e-9 * values[-1] and values[1] > 1e-5 * values[-1]
-    assert abs(vectors[:, 0] @ tangent) >= 1.0 - 1e-3
+    hess = problem.lagrangian_hessian(u, lam)
+    for relax in ((), ("free_tangent",)):
+        keep = [i for i, name in enumerate(problem.constraint_names) if name not in relax]
+        values, vectors = ritz.reduced_spectrum(hess, jac[0][keep])      # Euclidean: the angle
+        assert abs(values[0]) <= 1e-9 * values[-1] and values[1] > 1e-5 * values[-1]
+        assert np.arccos(min(1.0, abs(vectors[:, 0] @ tangent))) <= 1e-6
 
 
 def test_index_is_zero_on_both_branches_and_degree_independent(fig1):

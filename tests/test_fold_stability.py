@@ -12,14 +12,16 @@ explains:
   what makes the eigenvalue through zero touch instead of cross; the energies of the branches
   differ like delta^(5/2).
 - Ritz: without the tangency at the wall exit (a point condition on theta, which the energy of a
-  membrane without bending does not control) the second variation has an exact zero mode at
-  every equilibrium (here and on the fluid red cell); with it imposed, the smallest eigenvalue is
-  the stiffness the polynomial space gives that mode, falling like degree^-2. At the fold the
-  family's tangent is that neutral mode: the family turns along a direction in which E does not
-  change to second order, so no eigenvalue changes sign there. The fluid fold, by contrast, has a
-  degree-independent negative eigenvalue on its unstable branch, with or without the tangency.
+  membrane without bending does not control) the second variation has an exact zero mode, here
+  and on the fluid red cell: the slide through the mouth, which turns the exit angle by
+  k_m(exit) da / (2 pi Rp). With the tangency imposed, the smallest eigenvalue is the stiffness
+  the polynomial space gives that mode, falling like degree^-2.
+- FE: the fold is where k_m(exit) vanishes (for three shear moduli), and the FE family's tangent
+  there is the Ritz null vector: the family turns along a direction in which E does not change to
+  second order, so no eigenvalue changes sign. The fluid fold, by contrast, leaves the wall curved
+  and keeps a degree-independent negative eigenvalue on its unstable branch.
 - The third Ritz critical point near branch A (index 1) tends to A like degree^-2: an artefact
-  of the same stiffness, not an equilibrium of the model (FE Newton from there returns A).
+  of the same stiffness; FE Newton started between the branches returns one of them.
 """
 
 import numpy as np
@@ -161,13 +163,15 @@ def test_fluid_unstable_branch_keeps_its_negative_eigenvalue():
     """The contrast: on the fluid fold's unstable branch (Dc = 1.46 um) the negative eigenvalue
     (degree-independent metric) is -0.8873 without the exit tangency at degree 24 and 48 (1e-6),
     and with it at degree 48 within 1 % of that (measured 0.6 %): the fold mode there is not the
-    neutral one, and the tangency changes it only by the stiffness that vanishes with the degree."""
+    neutral one, and the tangency changes it only by the stiffness that vanishes with the degree.
+    Without the tangency the slide is the next eigenvalue, zero here too."""
     sols = sorted((e for e in solve(FLUID.replace(contact_diameter=1.46), analyse=False).solutions
                    if e.info.branch == 1), key=lambda e: e.internal_pressure_ratio)
     unstable = sols[1]
     relaxed = [_spectrum(unstable, degree, ("free_tangent",))[0] for degree in (24, 48)]
     imposed = _spectrum(unstable, 48)[0]
-    assert relaxed[0][0] < 0 and relaxed[0][1] > 0 and imposed[0] < 0 < imposed[1]
+    assert relaxed[0][0] < 0 and imposed[0] < 0 < imposed[1]
+    assert abs(relaxed[0][1]) <= 1e-9 * relaxed[0][-1] < relaxed[0][2]      # the slide (measured 4e-11)
     assert relaxed[1][0] == pytest.approx(relaxed[0][0], rel=1e-6)
     assert imposed[0] == pytest.approx(relaxed[1][0], rel=1e-2)
 

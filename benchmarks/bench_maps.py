@@ -4,7 +4,7 @@ Each timing is the median of repeats, interleaved with its baseline in the same 
 hits both), reported as a ratio:
 
 * the FE map of the default red cell over Dc 4.5 -> 1.0 um (16 grid values, every grid equilibrium
-  verified by a shooting solve started from it) against the same 16 scenes solved one by one
+  checked by a shooting solve started from it, or by solve_bvp from its profile behind a thin neck) against the same 16 scenes solved one by one
   (what a user did before maps; it misses every equilibrium below the fluid fold) -- target < 5 s;
 * ``solve`` of the default cell at Dc = 1.2 um (the family of the fluid solution at that contact
   does not exist: the wider search follows families from other contacts and volumes) against a
@@ -12,7 +12,7 @@ hits both), reported as a ratio:
 * the energy analysis of one equilibrium (energy, energy release rate, stability) against the
   FE solve that produced it.
 
-    python benchmarks/bench_maps.py [--repeats 5] [--out FILE.md]
+    python benchmarks/bench_maps.py [--repeats 5] [--out FILE.md]   (tracked: benchmarks/maps.md)
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def main(argv=None) -> int:
                     args.repeats)
     a = interleaved({"analysis": lambda: analyse(eq), "plain": lambda: solve(plain, analyse=False)}, args.repeats)
     rows = [
-        ("FE map, default cell, Dc 4.5 -> 1.0 um, 16 values, verified by shooting", t["map"], "< 5 s",
+        ("FE map, default cell, Dc 4.5 -> 1.0 um, 16 values, every point checked independently", t["map"], "< 5 s",
          f"{t['map'] / t['scenes one by one']:.1f}x the 16 scenes solved one by one ({t['scenes one by one']:.2f} s)"),
         ("solve at Dc = 1.2 um (wider search: no fluid start at this contact)", s["search"], "< 0.5 s",
          f"{s['search'] / s['plain']:.0f}x a plain FE solve at Dc = 3 um ({1e3 * s['plain']:.1f} ms)"),
@@ -92,7 +92,15 @@ def main(argv=None) -> int:
     if args.out:
         from femcapsule.outputs import atomic_write_text
 
-        atomic_write_text(args.out, table + "\n")
+        import os
+        import platform
+
+        stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        head = (f"# femcapsule benchmarks: maps and the wider search\n\nRun {stamp} by `python benchmarks/bench_maps.py "
+                f"--repeats {args.repeats}`.\n\nMachine: {platform.system()} {platform.machine()}, {os.cpu_count()} CPUs, "
+                f"Python {platform.python_version()}, load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}.\n\n"
+                "Medians over repeats, each timing interleaved with its baseline.\n\n")
+        atomic_write_text(args.out, head + table + "\n")
     return 0
 
 

@@ -216,14 +216,18 @@ def test_exit_codes(tmp_path, monkeypatch, capsys):
 
 
 def test_json_keys_are_the_contract(snippet):
+    """docs/commands.md lists every key of an equilibrium; the README names some of them, all real."""
     namespace, _ = snippet
-    body = section(TEXT, "JSON output")
-    documented = set(re.findall(r"`([a-z][a-z0-9_]*(?:_[A-Za-z0-9]+)*)`", body))
+    key = r"`([a-z][a-z0-9_]*(?:_[A-Za-z0-9]+)*)`"
+    body = section((DOCS / "commands.md").read_text(encoding="utf-8"), "JSON output")
     solution = namespace["eq"].to_dict()
     assert namespace["result"].method == "fe"
-    assert documented == set(solution)
+    assert set(re.findall(key, body)) == set(solution)
+    readme = section(TEXT, "JSON output")
+    assert set(re.findall(key, readme)) - {"method"} <= set(solution)
     top = {"method", "scene", "primary_rule", "solutions"}
-    assert set(re.findall(r'"([a-z_]+)"', re.search(r'`\{([^`]*)\}`', body).group(1))) == top
+    for text in (body, readme):
+        assert set(re.findall(r'"([a-z_]+)"', re.search(r'`\{([^`]*)\}`', text, re.S).group(1))) == top
     assert set(namespace["result"].to_dict()) == top
 
 

@@ -153,7 +153,17 @@ def _analyse(eq: Equilibrium) -> Analysis:
 def annotate(eq: Equilibrium) -> Equilibrium:
     """Set ``eq.energy``, ``eq.release_rate`` and ``eq.stability`` from :func:`analyse` (in place;
     returns ``eq``). A Ritz problem that cannot be solved leaves them None and says so in the
-    equilibrium's warnings: the equilibrium itself is not in question."""
+    equilibrium's warnings: the equilibrium itself is not in question.
+
+    With bending (``eq.bending`` set) the Ritz functional, which has no bending energy, does not
+    apply: ``energy`` and ``release_rate`` are the method's own (femcapsule.bending_bvp: E by
+    quadrature, G by a central difference along the family) and the stability is not established
+    (said in the warnings)."""
+    if eq.bending is not None:
+        note = "stability not established with bending (the Ritz check has no bending energy)"
+        if note not in eq.info.warnings:
+            eq.info.warnings.append(note)
+        return eq
     try:
         found = analyse(eq)
     except (ValueError, ArithmeticError, np.linalg.LinAlgError, FloatingPointError) as exc:

@@ -86,7 +86,9 @@ REGISTRY = {m.name: m for m in (
     Method("fe", "fe", "finite elements (scikit-fem), shear", ("order", "elements", "cap", "tolerance"),
            start="equilibrium"),
     Method("shooting", "shooting", "shooting (DOP853 + Newton), shear", ("cap", "tolerance"), start="unknowns"),
-    Method("bvp", "bvp", "collocation (scipy solve_bvp), shear", ("cap", "tolerance")),
+    # "bvp" with bending_modulus > 0 is the bending collocation solver (bending_bvp); with 0 it is bvp exactly
+    Method("bvp", "bending_bvp", "collocation (scipy solve_bvp), shear and bending", ("cap", "tolerance"),
+           bending=True),
 )}
 assert tuple(REGISTRY) == METHODS[1:], "the registry must list the methods scenes accept"
 

@@ -44,6 +44,7 @@ from .result import CAP, CYLINDER, FREE, Bending, Equilibrium, Profile
 METHOD = "bvp"
 ROWS = 7
 MAX_STEPS = 40            # solve_bvp calls of one kappa continuation
+STEP_MIN_NODES = 4000     # mesh cap of a continuation step: max(4 x its start mesh, this)
 DEFAULT_TIME_LIMIT = 60.0
 GAUSS = np.polynomial.legendre.leggauss(4)   # per collocation interval, for the energy quadrature
 GAUSS_FINE = np.polynomial.legendre.leggauss(96)  # cylinder and contact (smooth) integrals
@@ -183,15 +184,22 @@ def continue_kappa(system: _System, sol, kappa_from: float, kappa_to: float, tol
     failure, doubled on success), each solve started from the last solution. NotConverged when
     the step falls below 1e-3 decades or after MAX_STEPS solves."""
     log_now, log_to = math.log(kappa_from), math.log(kappa_to)
-    step = log_to - log_now
+    # at most a decade per step; a step that needs the mesh refined more than 4 times over is too
+    # long: it fails cheaply (capped mesh) and is halved
+    step = math.copysign(min(abs(log_to - log_now), math.log(10.0)), log_to - log_now)
     for _ in range(MAX_STEPS):
-        trial_log = log_now + step if abs(step) < abs(log_to - log_now) else log_to
-        system.kappa = math.exp(trial_log)
-        trial, ok = _run(system, sol.x, sol.sol(sol.x), sol.p, tol, max_nodes)
+        last = abs(step) >= abs(log_to - log_now)
+        trial_log = log_to if last else log_now + step
+        system.kappa = kappa_to if last else math.exp(trial_log)
+        # a fresh mesh graded for the new layer width (solve_bvp only adds nodes: the old
+        # layer's nodes would be kept and the mesh would grow at every step)
+        mesh = _mesh(system, sol.p[3], sol.p[4], math.sqrt(system.kappa / max(sol.p[0] + 1.0, 1e-3)))
+        nodes = min(max_nodes, max(4 * mesh.size, STEP_MIN_NODES))
+        trial, ok = _run(system, mesh, sol.sol(mesh), sol.p, tol, nodes)
         history.append(float(np.max(trial.rms_residuals)) if trial.rms_residuals.size else math.nan)
         if ok:
             log_now, sol = trial_log, trial
-            if log_now == log_to:
+            if last:
                 return sol
             step *= 2.0
         else:

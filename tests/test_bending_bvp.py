@@ -60,9 +60,9 @@ def test_kappa_to_zero_recovers_the_model_without_bending_like_sqrt_kappa(ladder
     for name, get in quantities.items():
         diffs = [get(e) - get(plain) for e in eqs]
         slope = exponent(LADDER, diffs)
-        # observed 0.497-0.502 for every quantity, fluid and shear
+        # observed 0.494-0.521 (theta_c the farthest), fluid and shear
         assert slope == pytest.approx(0.5, abs=0.1), (model, name, diffs)
-        # and small at the smallest kappa (observed 3.7e-3 in L, 2.1e-2 in tau_c)
+        # and small at the smallest kappa (observed relative 1.1e-3 in L to 1.3e-2 in P_c)
         assert abs(diffs[-1]) < 0.03 * max(abs(get(plain)), 1.0), (model, name, diffs)
 
 
@@ -73,7 +73,7 @@ def test_young_dupre_from_the_apparent_angle_approaches_w(ladder):
     # both tend to the Young-Dupre value without bending, which is G there (physics.md)
     assert exponent(LADDER, w - plain.fracture_energy) == pytest.approx(0.5, abs=0.1)
     rel = (w - young_dupre) / w
-    # observed (w - YD)/w = 0.053, 0.017, 0.0053 (fluid) and 0.056, 0.018, 0.0058 (shear)
+    # observed (w - YD)/w = 0.053, 0.017, 0.0053 (fluid) and 0.056, 0.018, 0.0058 (shear): exponents 0.50, 0.49
     assert exponent(LADDER, rel) == pytest.approx(0.5, abs=0.1)
     assert np.all(np.abs(rel) < [0.08, 0.025, 0.008])
     # with bending the meridian is tangent to the sphere at the perimeter (theta_rim = pi + alpha)
@@ -87,7 +87,8 @@ def test_contact_curvature_w_equals_the_energy_release_rate(model, kappa):
     energy of the whole membrane minus the suction work), central difference in Dc at fixed Pp, A, V."""
     eq = bending_eq(model, kappa, release_rate=True)
     w_rate = 0.5 * eq.fracture_energy_bending      # tension units (Pp Rp / 2) -> G's units (Pp Rp)
-    # the method's own G (two solves next to it): observed relative 6.5e-7 (fluid), 8.0e-7 (shear)
+    # the method's own G (two solves next to it): observed relative 6.5e-7 (fluid), 8.0e-7 and 6.6e-7
+    # (shear): the O(h^2) error of the central difference, which falls 4x per halving of the step
     assert eq.release_rate == pytest.approx(w_rate, rel=2e-6)
     # the same derivative from two independent solves of neighbouring scenes (Dc +- 0.1 %)
     dc = scene(model).contact_diameter
@@ -110,7 +111,7 @@ def test_fluid_membrane_with_bending_has_the_helfrich_tension():
     scale = sc.suction * rp / 2                                           # tension unit, N/m
     for region in (CAP, FREE):
         tau = eq.profile.select(region).tau_m[1:] * scale
-        # observed 2e-9 relative (through the 0.03 Rp boundary layers, where the bending stress is O(1))
+        # observed 5e-12 relative (through the 0.03 Rp boundary layers, where the bending stress is O(1))
         np.testing.assert_allclose(tau, sigma, rtol=1e-7)
     assert eq.bending.outer_rim_tension * scale == pytest.approx(sigma, rel=1e-8)
     # boundary layer width sqrt(kappa / Sigma), um (physics.md: about 0.03 Rp)
@@ -132,7 +133,7 @@ def test_bending_energy_against_the_profile():
     rp = sc.pipette_radius * 1e-6
     area = table.a * rp**2
     energy = 0.5 * RED_CELL_KAPPA * np.sum(0.5 * (big_k[1:] ** 2 + big_k[:-1] ** 2) / rp**2 * np.diff(area))
-    # trapezoid on ~700 samples with the layer's nodes: observed 3e-5 relative
+    # trapezoid on ~2100 samples with the layer's nodes: observed 4.4e-5 relative
     assert eq.to_dict()["bending_energy_fJ"] == pytest.approx(energy * 1e15, rel=1e-3)
 
 
@@ -147,7 +148,8 @@ def test_kappa_continuation_agrees_with_the_direct_solve():
     sol = bending_bvp.continue_kappa(system, start, problem.kappa / 100.0, problem.kappa, 1e-8, 50000, history)
     direct = bending_eq("shear", RED_CELL_KAPPA)
     assert system.kappa == problem.kappa
-    np.testing.assert_allclose(sol.p[[0, 2, 3, 4]], direct.info["unknowns"], rtol=1e-7)
+    # observed 3e-14
+    np.testing.assert_allclose(sol.p[[0, 2, 3, 4]], direct.info["unknowns"], rtol=1e-9)
 
 
 @pytest.mark.parametrize("changes,error,needle", [

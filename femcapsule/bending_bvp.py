@@ -249,7 +249,9 @@ def solve_bending(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max
     stresses), ``energy`` E (:func:`potential_energy`, units Pp Rp^3, up to a constant: compare
     equilibria of this method only) and, with ``release_rate``, G = dE/dA_c (units Pp Rp) by a
     central difference of E in rc (:func:`release_rate_of`: two extra solves). ``tol``: solve_bvp's
-    relative collocation residual (boundary conditions tol / 10).
+    relative collocation residual (boundary conditions tol / 10). ``time_limit``: seconds for the
+    kappa = 0 start (:func:`femcapsule.bvp.solve`) and again for the bending stage. Families that
+    could not be continued are named in the warnings of the equilibria found.
 
     Raises SceneError (pressure-less variant, hemisphere cap), InfeasibleGeometry (no kappa = 0
     start; or every solution found is unsealed, Lcyl < 0, or has P_c + 1 <= 0), NotConverged
@@ -260,27 +262,33 @@ def solve_bending(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max
                          "meets the wall with a curvature jump", "solver.cap")
     if problem.pressureless:
         raise SceneError("solver.variant = \"pressureless\" is not solved with bending", "solver.variant")
-    deadline = time.monotonic() + time_limit
     starts = bvp.solve(replace(problem, kappa=0.0), tol=tol, cap="free", time_limit=time_limit)
-    out, failures = [], []
+    end = time.monotonic() + time_limit     # the bending stage gets its own time limit
+    out, failures, lost = [], [], []
     for family, eq0 in enumerate(starts):
         history: list[float] = []
+        # each family an equal share of the time left, so that one slow family cannot cost the others
+        deadline = time.monotonic() + max(end - time.monotonic(), 0.0) / (len(starts) - family)
         system = _System(problem, problem.kappa, deadline)
         try:
             sol = _from_zero(system, eq0, tol, max_nodes, history)
             families.check_sealed(problem, sol.p[0], (sol.p[4] - sol.p[3]) / (2.0 * math.pi))
         except _Timeout:
             failures.append(NotConverged(f"bvp (bending): time limit of {time_limit:g} s reached", history))
+            lost.append(f"the family from kappa = 0 equilibrium {family} (smallest free area first) was not "
+                        f"finished within its share of the time limit of {time_limit:g} s")
             continue
         except (NotConverged, InfeasibleGeometry) as exc:
             failures.append(exc)
+            lost.append(f"the family from kappa = 0 equilibrium {family} (smallest free area first) was not "
+                        f"continued to the bending modulus: {exc}")
             continue
-        if not distinct(out, [sol.p[0], sol.p[2], sol.p[3], sol.p[4]], rtol=1e-6, atol=1e-8):
+        if not distinct([e for e, _ in out], [sol.p[0], sol.p[2], sol.p[3], sol.p[4]], rtol=1e-6, atol=1e-8):
             continue
         system.deadline = math.inf
         eq = equilibrium(system, sol, dict(
             iterations=len(history), residual=float(np.max(sol.rms_residuals)), tolerance=tol,
-            nodes=int(sol.x.size), history=history, cap_model="free", family=family,
+            nodes=int(sol.x.size), history=history, cap_model="free", family=eq0.info.get("family"),
             branch=eq0.info.get("branch"), path="kappa = 0 collocation solution continued in the bending modulus"),
             profile_points)
         if release_rate:
@@ -288,10 +296,13 @@ def solve_bending(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max
                 eq.release_rate = release_rate_of(system, sol, tol, max_nodes)
             except NotConverged as exc:
                 eq.info.warnings.append(f"energy release rate not established ({exc})")
-        out.append(eq)
+        out.append((eq, eq0))
     if not out:
         infeasible = [e for e in failures if isinstance(e, InfeasibleGeometry)]
         raise infeasible[0] if infeasible else failures[0]
+    for eq, eq0 in out:          # what the kappa = 0 start and the other families left undone
+        eq.info.warnings.extend(w for w in [*eq0.info.warnings, *lost] if w not in eq.info.warnings)
+    out = [eq for eq, _ in out]
     out.sort(key=lambda e: e.free_area)
     return out
 

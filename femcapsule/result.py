@@ -207,9 +207,12 @@ class Bending:
     curvature_jump : Dk = k_m(free side) + 1/Rs at the contact perimeter, units of 1/Rp (the bonded
         membrane has k_m = -1/Rs); the contact-curvature fracture energy is kappa_bar Dk^2 / 2.
     rim_curvature : k_m on the free side at the perimeter, units of 1/Rp.
-    apparent_rim_angle : theta_app, rad: the meridian angle of the tension-only axial balance at the
-        perimeter, rc tau_hat_c sin(theta_app) = P_c rc^2 + 1, on the branch of the free meridian
-        just outside the boundary layer (the angle a Young-Dupre analysis of the picture uses).
+    apparent_rim_angle : rad, such that pi - |apparent_rim_angle - alpha| is the apparent contact
+        angle (the one a Young-Dupre analysis of the picture uses): the free meridian just outside
+        the boundary layer, continued by the tension-only equations to the sphere, meets it at
+        polar angle alpha_app with meridian angle theta_app, and apparent_rim_angle = theta_app -
+        alpha_app + alpha (docs/model.md section 15; the axial balance at r = rc, rc tau_hat_c
+        sin(theta) = P_c rc^2 + 1, has no solution on the default red cell with shear).
     outer_rim_tension : tau_hat_c, the in-plane meridional tension at the perimeter (tau_m minus the
         bending stress (kappa/2)(k_phi^2 - k_m^2)), units of Pp Rp / 2.
     bending_energy : (kappa_bar / 4) int (k_m + k_phi)^2 da over the whole membrane (cap, cylinder,

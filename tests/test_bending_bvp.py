@@ -191,3 +191,14 @@ def test_cli_solve_prints_the_bending_keys(tmp_path):
                 "apparent_contact_angle_deg", "boundary_layer_width_um", "bending_energy_fJ",
                 "curvature_jump_per_um", "dimensionless_bending", "energy_release_rate_mJ_per_m2"):
         assert cli[key] is not None and cli[key] == pytest.approx(lib[key], rel=1e-9), key
+
+
+def test_cli_method_without_bending_is_one_line_exit_2(tmp_path):
+    default = (Path(femcapsule.__file__).parent / "data" / "default.toml").read_text()
+    path = tmp_path / "bending_fe.toml"
+    path.write_text(default.replace("[capsule]", '[capsule]\nbending_modulus = "2e-19 J"', 1))
+    proc = subprocess.run([sys.executable, "-m", "femcapsule.cli", "solve", str(path), "--method", "fe"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and "bvp" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr

@@ -45,6 +45,10 @@ METHOD = "bvp"
 ROWS = 7
 MAX_STEPS = 40            # solve_bvp calls of one kappa continuation
 STEP_MIN_NODES = 4000     # mesh cap of a continuation step: max(4 x its start mesh, this)
+DIRECT_MAX_NODES = 12000  # mesh cap of a solve from the kappa = 0 shape (the solutions found need 2000-6000;
+# a failing solve grows its mesh to the cap first, which costs minutes at 50000)
+MAX_JUMP = 0.25           # a continuation step may change P_c by at most this fraction of P_c + 1 (else a
+# branch jump is suspected: the step is halved, and near a fold in kappa the continuation stalls)
 DEFAULT_TIME_LIMIT = 60.0
 GAUSS = np.polynomial.legendre.leggauss(4)   # per collocation interval, for the energy quadrature
 GAUSS_FINE = np.polynomial.legendre.leggauss(96)  # cylinder and contact (smooth) integrals
@@ -180,9 +184,11 @@ def _run(system, t, y, p, tol, max_nodes):
 
 
 def continue_kappa(system: _System, sol, kappa_from: float, kappa_to: float, tol, max_nodes, history):
-    """Move kappa from ``kappa_from`` (solved: ``sol``) to ``kappa_to`` by geometric steps (halved on
-    failure, doubled on success), each solve started from the last solution. NotConverged when
-    the step falls below 1e-3 decades or after MAX_STEPS solves."""
+    """Move kappa from ``kappa_from`` (solved: ``sol``) to ``kappa_to`` by geometric steps (at most a
+    decade; halved on failure or on a suspected branch jump, |Delta P_c| > MAX_JUMP (P_c + 1);
+    doubled on success), each solve started from the last solution on a fresh graded mesh.
+    NotConverged when the step falls below 1e-3 decades (e.g. at a fold of the family in kappa,
+    which this natural-parameter continuation cannot pass) or after MAX_STEPS solves."""
     log_now, log_to = math.log(kappa_from), math.log(kappa_to)
     # at most a decade per step; a step that needs the mesh refined more than 4 times over is too
     # long: it fails cheaply (capped mesh) and is halved
@@ -194,9 +200,11 @@ def continue_kappa(system: _System, sol, kappa_from: float, kappa_to: float, tol
         # a fresh mesh graded for the new layer width (solve_bvp only adds nodes: the old
         # layer's nodes would be kept and the mesh would grow at every step)
         mesh = _mesh(system, sol.p[3], sol.p[4], math.sqrt(system.kappa / max(sol.p[0] + 1.0, 1e-3)))
-        nodes = min(max_nodes, max(4 * mesh.size, STEP_MIN_NODES))
+        nodes = min(max_nodes, max(4 * sol.x.size, STEP_MIN_NODES))
         trial, ok = _run(system, mesh, sol.sol(mesh), sol.p, tol, nodes)
         history.append(float(np.max(trial.rms_residuals)) if trial.rms_residuals.size else math.nan)
+        if ok and abs(trial.p[0] - sol.p[0]) > MAX_JUMP * abs(sol.p[0] + 1.0):
+            ok = False
         if ok:
             log_now, sol = trial_log, trial
             if last:
@@ -213,13 +221,17 @@ def continue_kappa(system: _System, sol, kappa_from: float, kappa_to: float, tol
 
 def _from_zero(system: _System, eq0: Equilibrium, tol, max_nodes, history):
     """The solution at ``system.kappa`` from the kappa = 0 equilibrium: a direct solve from the
-    layered guess; else the guess at kappa_target / 10**k (k = 1, 2) and kappa continued up."""
+    layered guess; else the guess at kappa_target / 10**k (k = 1, 2) and kappa continued up. A
+    solve that moves P_c by more than MAX_JUMP (P_c + 1) from its start is taken for a jump to
+    another branch and not accepted."""
     target = system.kappa
     for start in (target, target / 10.0, target / 100.0):
         system.kappa = start
         t, y, p = _guess(system, eq0, start)
-        sol, ok = _run(system, t, y, p, tol, max_nodes)
+        sol, ok = _run(system, t, y, p, tol, min(max_nodes, DIRECT_MAX_NODES))
         history.append(float(np.max(sol.rms_residuals)) if sol.rms_residuals.size else math.nan)
+        if ok and abs(sol.p[0] - p[0]) > MAX_JUMP * abs(p[0] + 1.0):
+            ok = False          # another branch, suspected: approach by a smaller kappa and continuation
         if ok:
             return sol if start == target else continue_kappa(system, sol, start, target, tol, max_nodes, history)
     system.kappa = target

@@ -38,7 +38,7 @@ from . import bvp, families
 from .errors import InfeasibleGeometry, NotConverged, SceneError
 from .geometry import HALF_PI, Problem
 from .membrane import shear_difference_x, strain_energy_x
-from .meridian import CYLINDER_SAMPLES, POLE_START, ReferenceMap, distinct, region_profile
+from .meridian import CYLINDER_SAMPLES, POLE_START, FamilyClock, ReferenceMap, distinct, region_profile
 from .result import CAP, CYLINDER, FREE, Bending, Equilibrium, Profile
 
 METHOD = "bvp"
@@ -275,20 +275,19 @@ def solve_bending(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max
     if problem.pressureless:
         raise SceneError("solver.variant = \"pressureless\" is not solved with bending", "solver.variant")
     starts = bvp.solve(replace(problem, kappa=0.0), tol=tol, cap="free", time_limit=time_limit)
-    end = time.monotonic() + time_limit     # the bending stage gets its own time limit
+    # the bending stage gets its own time limit, shared by the families as in bvp (FamilyClock: an
+    # equal share each, and a family stopped by its share is tried again with the time left at the end)
+    clock = FamilyClock(len(starts), time_limit)
     out, failures, lost = [], [], []
-    for family, eq0 in enumerate(starts):
+    for family, deadline in clock.families():
+        eq0 = starts[family]
         history: list[float] = []
-        # each family an equal share of the time left, so that one slow family cannot cost the others
-        deadline = time.monotonic() + max(end - time.monotonic(), 0.0) / (len(starts) - family)
         system = _System(problem, problem.kappa, deadline)
         try:
             sol = _from_zero(system, eq0, tol, max_nodes, history)
             families.check_sealed(problem, sol.p[0], (sol.p[4] - sol.p[3]) / (2.0 * math.pi))
         except _Timeout:
-            failures.append(NotConverged(f"bvp (bending): time limit of {time_limit:g} s reached", history))
-            lost.append(f"the family from kappa = 0 equilibrium {family} (smallest free area first) was not "
-                        f"finished within its share of the time limit of {time_limit:g} s")
+            clock.timed_out(family, "bending stage")
             continue
         except (NotConverged, InfeasibleGeometry) as exc:
             failures.append(exc)
@@ -309,7 +308,10 @@ def solve_bending(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max
             except NotConverged as exc:
                 eq.info.warnings.append(f"energy release rate not established ({exc})")
         out.append((eq, eq0))
+    lost += clock.warnings()
     if not out:
+        if clock.unfinished:
+            raise clock.not_converged("bvp (bending)", [str(e) for e in failures])
         infeasible = [e for e in failures if isinstance(e, InfeasibleGeometry)]
         raise infeasible[0] if infeasible else failures[0]
     for eq, eq0 in out:          # what the kappa = 0 start and the other families left undone

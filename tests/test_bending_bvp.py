@@ -18,7 +18,7 @@ import pytest
 import femcapsule
 from femcapsule import Scene, solve
 from femcapsule import bending_bvp
-from femcapsule.errors import InfeasibleGeometry, SceneError
+from femcapsule.errors import InfeasibleGeometry, NotConverged, SceneError
 from femcapsule.result import CAP, FREE
 from femcapsule.solve import solve_problem
 
@@ -202,3 +202,8 @@ def test_cli_method_without_bending_is_one_line_exit_2(tmp_path):
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "bvp" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_time_limit_is_not_converged_never_no_equilibrium():
+    with pytest.raises(NotConverged, match="time limit"):
+        solve_problem(scene("fluid", RED_CELL_KAPPA).problem(), "bvp", time_limit=0.2)

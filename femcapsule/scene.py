@@ -53,7 +53,7 @@ CHECK_BENDING_MODULUS = 1e-19
 METHODS = ("auto", "cmc", "fe", "shooting", "bvp")
 SOLVER_KEYS = {
     "method": METHODS,
-    "order": (1, 2),
+    "order": (1, 2, 3, 4),    # the Lagrange orders of femcapsule.fe (fe.discretization.ORDERS)
     "elements": "integer >= 2",
     "cap": ("free", "hemisphere"),
     "tolerance": "number in (0, 1e-3]",

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from skfem import CellBasis, asm
 
-from femcapsule import cmc, families, fe
+from femcapsule import cmc, families, fe, shooting
 from femcapsule.fe import assembly, forms, numba_policy
 from femcapsule.errors import InfeasibleGeometry, NotConverged
 from femcapsule.geometry import Problem
@@ -29,7 +29,12 @@ FLUID = replace(RED_CELL, mu=0.0)
 NEEDS_NUMBA = pytest.mark.skipif(not numba_policy.compiled_available(),
                                  reason="compiled assembly off (numba missing or FEMCAPSULE_NUMBA=0)")
 # observed orders of the scalars must lie in these bands around cG(k)'s 2k
-ORDER_BANDS = {1: (1.85, 2.2), 2: (3.7, 4.3)}
+# (P3, P4 measured first on the meshes below: fluid 5.8-6.0 and 7.1-7.9, shear 5.7-6.0 and 6.6-7.4:
+# P4 approaches 8 from below before the round-off floor ~1e-12 of the scalars ends the sequence)
+ORDER_BANDS = {1: (1.85, 2.2), 2: (3.7, 4.3), 3: (5.5, 6.5), 4: (6.5, 8.5)}
+# errors at or below this are the round-off floor (cancellation in the 1/h-scaled rows), not
+# discretisation: a rate is only measured where the finer error is above it
+ERROR_FLOOR = 3e-12
 
 
 def scalars(e):
@@ -38,30 +43,38 @@ def scalars(e):
 
 
 def observed_orders(errors):
+    """log2 of successive error ratios; NaN where the finer error is at the round-off floor."""
     errors = np.asarray(errors)
-    return np.log2(errors[:-1] / errors[1:])
+    return np.where(errors[1:] > ERROR_FLOOR, np.log2(errors[:-1] / errors[1:]), np.nan)
+
+
+def in_band(rates, order, at_least=2):
+    """Every measured rate (NaN: at the floor) within ORDER_BANDS, and at least ``at_least`` measured per row."""
+    lo, hi = ORDER_BANDS[order]
+    rates = np.atleast_2d(rates)
+    measured = np.isfinite(rates)
+    return bool(np.all(measured.sum(axis=1) >= at_least) and np.all((rates[measured] >= lo) & (rates[measured] <= hi)))
 
 
 # ---------------------------------------------------------------------------------------------
 # convergence
 # ---------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("order,elements", [(1, (32, 64, 128)), (2, (16, 32, 64, 128, 256))])
+@pytest.mark.parametrize("order,elements", [(1, (32, 64, 128)), (2, (16, 32, 64, 128, 256)), (3, (8, 16, 32)),
+                                            (4, (4, 8, 16))])
 def test_fluid_limit_converges_to_cmc(order, elements):
     """mu = 0 through the FE path -> cmc's exact P_c, L, theta_c, rim tension at rate 2k.
 
-    Bands: ORDER_BANDS (theory 2 for P1, 4 for P2, superconvergence of cG(k) at the vertices).
-    Finest P2 mesh (256 elements per region): relative error <= 1e-9 on all four (observed ~8e-11).
+    Bands: ORDER_BANDS (theory 2k, superconvergence of cG(k) at the vertices: 2, 4, 6, 8).
+    Finest P2 mesh (256 elements per region): relative error <= 1e-9 on all four (observed ~8e-11);
+    P3 at 32 elements <= 1e-9 (observed 5.7e-11), P4 at 16 <= 1e-10 (observed 6.9e-12; L and theta_c are
+    at the floor there, 2e-13 and 1.9e-12, so their last rates are not measured).
     """
     exact = scalars(cmc.solve(FLUID)[0])
     errors = [np.abs(scalars(fe.solve(FLUID, order=order, elements=n, accuracy=None)[0]) - exact) / np.abs(exact)
               for n in elements]
     rates = observed_orders(errors)
-    lo, hi = ORDER_BANDS[order]
-    assert np.all((rates[-1] >= lo) & (rates[-1] <= hi)), rates
-    if order == 2:
-        assert np.max(errors[-1]) <= 1e-9, errors[-1]
-    else:
-        assert np.max(errors[-1]) <= 1e-4, errors[-1]
+    assert in_band(rates[-1], order), rates
+    assert np.max(errors[-1]) <= {1: 1e-4, 2: 1e-9, 3: 1e-9, 4: 1e-10}[order], errors[-1]
 
 
 @pytest.fixture(scope="module")
@@ -70,15 +83,26 @@ def red_cell_reference():
     return fe.solve(RED_CELL, order=2, elements=1024, accuracy=None)[0]
 
 
-@pytest.mark.parametrize("order,elements", [(1, (32, 64, 128)), (2, (16, 32, 64))])
-def test_shear_convergence_orders(order, elements, red_cell_reference):
-    """mu = 0.48: observed orders of P_c, L, theta_c, rim tension within ORDER_BANDS of 2k."""
-    best = scalars(red_cell_reference)
+@pytest.fixture(scope="module")
+def red_cell_shooting():
+    """The independent shooting solver at tol 1e-12 (agrees with P2/1024 to 8e-13)."""
+    return shooting.solve(RED_CELL, tol=1e-12)[0]
+
+
+@pytest.mark.parametrize("order,elements", [(1, (32, 64, 128)), (2, (16, 32, 64)), (3, (8, 16, 32)), (4, (4, 8, 16))])
+def test_shear_convergence_orders(order, elements, red_cell_reference, red_cell_shooting):
+    """mu = 0.48: observed orders of P_c, L, theta_c, rim tension within ORDER_BANDS of 2k.
+
+    P1, P2 against P2/1024 (error ~1e-13); P3, P4, whose finest meshes here reach 1e-10 and 2e-11,
+    against the independent shooting solver (tol 1e-12), which the P2/1024 reference meets to 1e-12."""
+    if order >= 3:
+        assert np.max(np.abs(scalars(red_cell_reference) - scalars(red_cell_shooting))
+                      / np.abs(scalars(red_cell_shooting))) <= 1e-11
+    best = scalars(red_cell_shooting if order >= 3 else red_cell_reference)
     errors = [np.abs(scalars(fe.solve(RED_CELL, order=order, elements=n, accuracy=None)[0]) - best) / np.abs(best)
               for n in elements]
     rates = observed_orders(errors)
-    lo, hi = ORDER_BANDS[order]
-    assert np.all((rates >= lo) & (rates <= hi)), rates
+    assert in_band(rates, order), rates
     # and shear matters: the FE answer is far from the fluid one compared with its error
     assert abs(red_cell_reference.internal_pressure_ratio - cmc.solve(FLUID)[0].internal_pressure_ratio) > 0.1
 
@@ -151,7 +175,7 @@ def check_equilibrium(e, order, tol=1e-10):
     assert np.allclose(prof.tau_m - prof.tau_phi, p.mu * (prof.lambda_m**2 - prof.lambda_phi**2), rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
 def test_red_cell_satisfies_equilibrium_checks(order):
     e = fe.solve(RED_CELL, order=order, elements=32, accuracy=None)[0]
     check_equilibrium(e, order)
@@ -257,7 +281,8 @@ def test_newton_converges_quadratically():
     assert checked >= 3, history
 
 
-@pytest.mark.parametrize("order,cap,variant", [(1, "free", {}), (2, "free", {}), (2, "hemisphere", {}),
+@pytest.mark.parametrize("order,cap,variant", [(1, "free", {}), (2, "free", {}), (3, "free", {}), (4, "free", {}),
+                                               (2, "hemisphere", {}), (3, "hemisphere", {}),
                                                (2, "free", {"pressureless": True, "reference_kind": "biconcave"})])
 def test_jacobian_matches_finite_differences(order, cap, variant):
     """The assembled Jacobian [[A, B], [C, D]] equals central differences (step 1e-6) at a
@@ -290,7 +315,7 @@ def test_jacobian_matches_finite_differences(order, cap, variant):
 
 
 @pytest.mark.parametrize("loops", ["numpy", "compiled"])
-@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
 def test_vectorised_assembly_equals_skfem_forms(order, loops):
     """Rows (K), (N), the interior part of (F) and the volume, assembled by scikit-fem's asm from
     the LinearForm/Functional statement, equal the vectorised (numpy) and the compiled (numba)
@@ -334,13 +359,13 @@ def _perturbed_terms(order, kinds, variant, seed, negative_radius=False):
 
 
 @NEEDS_NUMBA
-@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
 @pytest.mark.parametrize("variant,graded", [({}, False), ({}, True), ({"reference_kind": "biconcave"}, False),
                                             ({"mu": 7.5}, True)])
 def test_compiled_assembly_equals_numpy(order, variant, graded):
     """The compiled element loops (femcapsule.fe.compiled) give every residual row, volume, local
     Jacobian block and parameter derivative of the vectorised numpy assembly, to round-off
-    (1e-13 relative to each array's largest entry): P1 and P2, uniform and graded free-region maps,
+    (1e-13 relative to each array's largest entry): P1 to P4, uniform and graded free-region maps,
     sphere and biconcave (Chebyshev proxy) references, weak and strong shear."""
     kinds = (fe.CAP_MAP, None)
     if graded:
@@ -455,7 +480,9 @@ def test_not_converged_carries_history():
 
 def test_invalid_arguments():
     with pytest.raises(ValueError):
-        fe.solve(RED_CELL, order=3)
+        fe.solve(RED_CELL, order=5)
+    with pytest.raises(ValueError):
+        fe.solve(RED_CELL, order=0)
     with pytest.raises(ValueError):
         fe.solve(RED_CELL, cap="cone")
     with pytest.raises(ValueError):
@@ -625,3 +652,43 @@ def test_volume_derivative_matches_finite_differences():
     assert scalar[-1] == -1.0
     with pytest.raises(ValueError, match="parameter must be one of"):
         system.parameter_derivative(ev, "suction")
+
+
+def test_lagrange_element_is_nodal_and_spans_scikit_fems_spaces():
+    """ElementLineLagrange(p) (the P3/P4 trial space): nodal (phi_i(t_j) = delta_ij to 1e-13), a
+    partition of unity, derivatives equal to central differences (1e-8); for p = 1, 2 it is
+    scikit-fem's ElementLineP1/P2 basis (1e-13), for p = 3, 4 it spans scikit-fem's hierarchical
+    ElementLinePp(p): every Legendre-based function equals its interpolant at the nodes, values and
+    derivatives (1e-12). The nodes of N elements are nodes of 2N (coarsening is an exact injection)."""
+    from skfem import ElementLineP1, ElementLineP2, ElementLinePp
+
+    from femcapsule.fe.discretization import ElementLineLagrange
+    from femcapsule.fe.starts import transfer_plan
+
+    x = np.random.default_rng(5).uniform(0.0, 1.0, 40)[None, :]
+    for p in (1, 2, 3, 4):
+        el = ElementLineLagrange(p)
+        t = el.doflocs[:, 0]
+        nodal = np.array([el.lbasis(t[None, :], i)[0] for i in range(p + 1)])
+        assert np.max(np.abs(nodal - np.eye(p + 1))) <= 1e-13
+        phi = np.array([el.lbasis(x, i)[0] for i in range(p + 1)])
+        dphi = np.array([el.lbasis(x, i)[1][0] for i in range(p + 1)])
+        assert np.max(np.abs(phi.sum(axis=0) - 1.0)) <= 1e-13 and np.max(np.abs(dphi.sum(axis=0))) <= 1e-11
+        step = 1e-6
+        fd = np.array([(el.lbasis(x + step, i)[0] - el.lbasis(x - step, i)[0]) / (2 * step) for i in range(p + 1)])
+        assert np.max(np.abs(fd - dphi)) <= 1e-8
+        if p <= 2:
+            ref = (ElementLineP1, ElementLineP2)[p - 1]()
+            assert np.allclose(ref.doflocs[:, 0], t, rtol=0, atol=1e-15)
+            assert np.max(np.abs(np.array([ref.lbasis(x, i)[0] for i in range(p + 1)]) - phi)) <= 1e-13
+        else:
+            legendre = ElementLinePp(p)
+            at_nodes = np.array([legendre.lbasis(t[None, :], i)[0] for i in range(p + 1)])     # (function, node)
+            for i in range(p + 1):
+                value, grad = legendre.lbasis(x, i)
+                assert np.max(np.abs(at_nodes[i] @ phi - value)) <= 1e-12
+                assert np.max(np.abs(at_nodes[i] @ dphi - grad[0])) <= 1e-11
+        if p >= 2:
+            assert transfer_plan(p, 8, p, 4)[0] == "inject"
+    with pytest.raises(ValueError):
+        ElementLineLagrange(0)

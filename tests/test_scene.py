@@ -69,7 +69,7 @@ def test_problem_scaling():
     ("capsule", "area", float("inf"), r"capsule\.area: value must be finite"),
     ("capsule", "area", True, r"capsule\.area: expected a number"),
     ("solver", "method", "magic", r"solver\.method = 'magic': allowed values"),
-    ("solver", "order", 3, r"solver\.order = 3: allowed values are 1, 2"),
+    ("solver", "order", 5, r"solver\.order = 5: allowed values are 1, 2, 3, 4"),
     ("solver", "elements", 1, r"solver\.elements = 1: allowed range"),
     ("solver", "tolerance", 0.5, r"solver\.tolerance = 0.5: allowed range"),
     ("solver", "speed", 1, r"unknown key solver\.speed"),

@@ -131,7 +131,7 @@ from .estimate import (MAX_ELEMENTS, UNUSABLE_ACCURACY_FACTOR, UNUSABLE_ESTIMATE
                        richardson_estimate)
 from .forms import FIELDS, R, TAU, THETA, skfem_forms
 from .maps import CAP_MAP, FREE_MAP, GradedMap, graded_map_for
-from .newton import newton
+from .newton import newton, residual_norm
 from .starts import fluid_plan, fluid_start_state, start_maps, state_from_equilibrium
 from .system import State, System
 
@@ -154,8 +154,10 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
     problem : Problem
         Dimensionless problem; ``problem.mu >= 0``, ``problem.reference`` gives r0(a),
         ``problem.pressureless`` selects P_c = 0 with the volume free (needs mu > 0).
-    order : {1, 2}
-        Lagrange order of the trial space (``ElementLineP1``, ``ElementLineP2``).
+    order : {1, 2, 3, 4}
+        Lagrange order k of the trial space (``ElementLineP1``, ``ElementLineP2``; P3 and P4: the
+        nodal :class:`~femcapsule.fe.discretization.ElementLineLagrange`). The scalars converge
+        at O(h^(2k)); P3 reaches 1e-8 with fewer unknowns than P2 (docs/accuracy.md).
     elements : int
         Elements per region (the cap and the free region each get ``elements`` cells) of the first
         solve; more when ``accuracy`` asks for refinement.
@@ -259,7 +261,9 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         info = {
             "iterations": len([h for h in history if h["damping"] > 0]),
             "final_stage_iterations": len(final) - 1,
-            "residual": history[-1]["residual"],
+            # the returned solution's own residual (the history's last entry can be the error
+            # estimate's half-mesh solve, converged only to the estimate's looser tolerance)
+            "residual": residual_norm(ev),
             "elements": system.disc.elements,
             "order": system.disc.order,
             "dofs": system.size,

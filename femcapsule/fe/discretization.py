@@ -19,10 +19,67 @@ from dataclasses import dataclass
 
 import numpy as np
 from skfem import CellBasis, ElementDG, ElementLineP0, ElementLineP1, ElementLineP2, MeshLine
+from skfem.element.element_h1 import ElementH1
+from skfem.refdom import RefLine
 
 
+class ElementLineLagrange(ElementH1):
+    """Continuous Lagrange element of order ``p`` on the line, nodes equispaced in the element.
 
-TRIAL_ELEMENTS = {1: ElementLineP1, 2: ElementLineP2}
+    Why not scikit-fem's ``ElementLinePp``: its interior functions are integrated Legendre
+    polynomials (hierarchical), so its interior dofs are not values of the field, while the
+    solver reads nodal values everywhere (boundary rows, the start's interpolation onto the
+    nodes, the profile at the nodes, transfers between meshes). The same space, a nodal basis.
+    Equispaced nodes: the nodes of a mesh are a subset of those of the twice finer one (a
+    coarse-mesh state is an exact injection, :func:`femcapsule.fe.starts.transfer`), and for
+    p <= 4 their Lebesgue constant (<= 3.1) is harmless.
+
+    Local dofs in scikit-fem's order: the left vertex (t = 0), the right vertex (t = 1), then the
+    interior nodes t = 1/p, ..., (p - 1)/p. Failure mode: ``p < 1`` raises ValueError.
+    """
+
+    nodal_dofs = 1
+    refdom = RefLine
+
+    def __init__(self, p: int):
+        if int(p) != p or p < 1:
+            raise ValueError(f"Lagrange order must be a positive integer, got {p!r}")
+        p = int(p)
+        self.p = p
+        self.maxdeg = p
+        self.interior_dofs = p - 1
+        self.dofnames = ["u"] * (p + 1)
+        self.nodes_t = np.concatenate([[0.0, 1.0], np.arange(1, p) / p])
+        self.doflocs = self.nodes_t[:, None]
+        # monomial coefficients of each Lagrange polynomial (exact enough for p <= 6: the
+        # Vandermonde matrix of equispaced points on [0, 1] has condition number < 1e5)
+        vander = np.vander(self.nodes_t, p + 1, increasing=True)
+        self._coef = np.linalg.solve(vander, np.eye(p + 1))          # column i: basis i
+        self._dcoef = self._coef[1:] * np.arange(1, p + 1)[:, None]
+
+    def lbasis(self, X, i):
+        if not 0 <= i <= self.p:
+            self._index_error()
+        x = X[0]
+        phi = np.polynomial.polynomial.polyval(x, self._coef[:, i])
+        dphi = np.polynomial.polynomial.polyval(x, self._dcoef[:, i])
+        return phi, np.array([dphi])
+
+
+def _trial_element(order: int):
+    """V_k: scikit-fem's own P1 and P2 (the default path, unchanged), the nodal P_k above for k >= 3."""
+    return {1: ElementLineP1, 2: ElementLineP2}[order]() if order <= 2 else ElementLineLagrange(order)
+
+
+def _test_element(order: int):
+    """W_{k-1}: discontinuous, one degree lower than the trial space."""
+    if order == 1:
+        return ElementLineP0()
+    return ElementDG(ElementLineP1() if order == 2 else _trial_element(order - 1))
+
+
+# the Lagrange orders the solver accepts (P1, P2: scikit-fem's elements; P3, P4: ElementLineLagrange)
+ORDERS = (1, 2, 3, 4)
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,15 +126,17 @@ class Discretization:
 
 @functools.lru_cache(maxsize=32)
 def discretization(order: int, elements: int) -> Discretization:
-    """The cached :class:`Discretization` for Lagrange order 1 or 2 and ``elements`` >= 1 cells."""
-    if order not in TRIAL_ELEMENTS:
-        raise ValueError(f"order must be 1 or 2, got {order!r}")
+    """The cached :class:`Discretization` for Lagrange order 1 to 4 (:data:`ORDERS`) and
+    ``elements`` >= 1 cells. ValueError for another order or a non-positive element count."""
+    if order not in ORDERS or isinstance(order, bool):
+        raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
+    order = int(order)
     if int(elements) != elements or elements < 1:
         raise ValueError(f"elements must be a positive integer, got {elements!r}")
     elements = int(elements)
     mesh = MeshLine(np.linspace(0.0, 1.0, elements + 1))
-    trial_element = TRIAL_ELEMENTS[order]()
-    test_element = ElementLineP0() if order == 1 else ElementDG(ElementLineP1())
+    trial_element = _trial_element(order)
+    test_element = _test_element(order)
     # k+2 Gauss points: exact for the polynomial parts, and the quadrature error of the smooth
     # nonlinear integrands stays below the O(h^(2k)) discretisation error
     trial = CellBasis(mesh, trial_element, intorder=2 * order + 3)

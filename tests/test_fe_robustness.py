@@ -14,6 +14,7 @@ import pytest
 from femcapsule import cmc, fe, shooting, studies
 from femcapsule.fe import continuation, estimate
 from femcapsule.errors import InfeasibleGeometry
+from femcapsule.result import FREE
 from femcapsule.scene import Scene
 
 DEFAULT = Scene.default().problem()   # red cell, mu = 0.48
@@ -198,3 +199,65 @@ def test_direct_start_stays_on_the_family_from_the_fluid_solution():
     for mu in (0.1, 0.2, 0.3, 0.4, problem.mu):
         by_hand = fe.solve(dataclasses.replace(problem, mu=mu), initial=by_hand)[0]
     assert rel_error(e, by_hand) <= 1e-9
+
+
+def narrow_neck_case():
+    """The stability matrix's Dc = 0.05 Rp (volume mid-range): two equilibria, one of them
+    (P_c ~ 199) through a neck of radius ~0.005 just before the rim."""
+    base = Scene.default()
+    case = next(c for c in studies.stability_cases(base) if c.name == "Dc=0.05Rp")
+    return studies._case_scene(base, case).problem()
+
+
+def test_narrow_neck_start_gets_a_graded_map():
+    """The cause of the rejected narrow-neck equilibrium: the fluid start's profile (uniform in arc
+    length) has 8 samples across the neck that the map gives half of its elements; fitted from
+    them the log-density oscillates and the map is refused (ValueError), so the start fell back to
+    the uniform map, which puts ~1 of 4096 elements in the neck. Resampled along the arc length
+    (maps._resampled) the map is built: monotone, exact inverse (1e-13), grading ratio > 1000, and
+    about half of the elements where r < 0.05."""
+    fluid = dataclasses.replace(narrow_neck_case(), mu=0.0)
+    start = cmc.solve(fluid)[0]
+    free = start.profile.select(FREE)
+    assert free.r.min() < 0.006 and np.sum(free.r < 0.05) <= 10
+    with pytest.raises(ValueError):
+        fe.GradedMap.from_profile((free.a - free.a[0]) / (free.a[-1] - free.a[0]), free.r)
+    gmap = fe.graded_map_for(start)
+    assert isinstance(gmap, fe.GradedMap) and gmap.ratio > 1000
+    xi = np.linspace(0, 1, 2001)
+    g, gx = gmap(xi)
+    assert g[0] == 0.0 and g[-1] == 1.0 and np.all(np.diff(g) > 0) and np.all(gx > 0)
+    assert np.max(np.abs(gmap.inverse(g) - xi)) <= 1e-13
+    # the fraction of xi (of elements) given to the part of the region where the start is narrow
+    u = (free.a - free.a[0]) / (free.a[-1] - free.a[0])
+    narrow_from = u[np.argmax(free.r < 0.05)]
+    assert 0.3 < 1.0 - gmap.inverse(narrow_from) < 0.7
+
+
+def test_narrow_neck_equilibrium_matches_shooting_and_cmc():
+    """Dc = 0.05 Rp: FE (defaults: P2, accuracy 1e-6) returns both equilibria, each matching one of
+    the independent shooting solver's (tol 1e-10) to 1e-6 (observed 5.8e-8 on the narrow neck,
+    4.3e-7 on the other) with estimates <= 1e-6; at mu = 0 the narrow neck against the exact fluid
+    solution: P2 converges at order 4 (3.7-4.3) and P3 reaches 1e-8 at 128 elements (observed
+    2.7e-9; P2 needs 1024 for 3e-9)."""
+    problem = narrow_neck_case()
+    found = fe.solve(problem)
+    reference = shooting.solve(problem, tol=1e-10)
+    assert len(found) == 2 and len(reference) == 2
+    for e in found:
+        ref = min(reference, key=lambda s: rel_error(e, s))
+        assert rel_error(e, ref) <= 1e-6 and e.info["error_estimate"] <= 1e-6 and e.info["warnings"] == []
+    neck = max(found, key=lambda e: e.internal_pressure_ratio)
+    assert 190 < neck.internal_pressure_ratio < 210 and neck.info["mesh"] == "graded"
+    assert neck.profile.select(FREE).r.min() < 0.01
+    fluid = dataclasses.replace(problem, mu=0.0)
+    exact = max(cmc.solve(fluid), key=lambda e: e.internal_pressure_ratio)
+
+    def neck_error(order, n):
+        out = fe.solve(fluid, order=order, elements=n, accuracy=None)
+        return min(rel_error(e, exact) for e in out)
+
+    errs = [neck_error(2, n) for n in (64, 128, 256)]
+    rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all((rates > 3.7) & (rates < 4.3)), rates
+    assert neck_error(3, 128) <= 1e-8

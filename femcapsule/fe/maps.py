@@ -144,10 +144,36 @@ def graded_map_for(equilibrium, threshold: float = 3.0):
     span = float(free.a[-1] - free.a[0])
     if not span > 0:
         return None
+    a, r = _resampled(free.s, free.a, r)
     try:
-        return GradedMap.from_profile((free.a - free.a[0]) / span, r)
+        return GradedMap.from_profile((a - free.a[0]) / span, r)
     except ValueError:
         return None
+
+
+RESAMPLE_FACTOR = 8
+
+
+def _resampled(s, a, r, factor: int = RESAMPLE_FACTOR):
+    """(a, r) of a profile resampled ``factor`` times more densely along its arc length s, by
+    shape-preserving (PCHIP) interpolation: r stays positive and a monotone.
+
+    Why: the map gives about as many elements to a neck as to the rest of the region, so the fit
+    of its density must see the neck well; a start sampled uniformly in arc length (the fluid
+    solution: 201 samples per half period) puts only a few samples across a neck of radius 0.005
+    (Dc = 0.05 Rp: 8 of 204), too few for the Chebyshev fit of the log-density, which then
+    oscillates (a non-monotone map: refused, and the start fell back to the uniform map, which
+    cannot resolve the neck). Profiles without usable arc lengths are returned as they are."""
+    from scipy.interpolate import PchipInterpolator
+
+    s, a, r = (np.asarray(x, dtype=float) for x in (s, a, r))
+    keep = np.concatenate([[True], np.diff(s) > 1e-12 * max(1.0, abs(s[-1] - s[0]))])
+    s, a, r = s[keep], a[keep], r[keep]
+    if s.size < 4 or not np.all(np.isfinite(s)) or np.any(np.diff(a) < 0):
+        return a, r
+    t = np.arange((s.size - 1) * factor + 1) / factor               # fractional sample index
+    s_fine = np.interp(t, np.arange(s.size), s)
+    return PchipInterpolator(s, a)(s_fine), PchipInterpolator(s, r)(s_fine)
 
 
 def material_map(kind, xi, a0: float, a1: float, cache: bool = False):

@@ -3,7 +3,7 @@
 Both are loops over scenes and methods that call the same solvers as ``femcapsule.solve``;
 they never reach into a solver's internals.
 
-Convergence (``converge``): each method and setting (FE order 1 and 2 over element counts,
+Convergence (``converge``): each method and setting (FE orders 1, 2 and 3 over element counts,
 shooting and solve_bvp over tolerances) is timed (the fastest of ``repeats`` runs, after one
 untimed warm-up run of the first setting) and its relative
 error on P_c, L, theta_c and the rim tension measured against a reference: the exact fluid
@@ -74,10 +74,14 @@ class ConvergenceStudy:
         return {c: [row.get(c) for row in self.rows] for c in CONVERGENCE_COLUMNS}
 
 
+# the FE orders of a convergence study (P4 adds little: P3 already meets the reference's 1e-13 floor at 64)
+FE_ORDERS = (1, 2, 3)
+
+
 def default_settings(quick: bool = False) -> list[tuple[str, dict]]:
     """The (method, options) runs of a convergence study."""
     elements = [4, 8, 16, 32] if quick else [4, 8, 16, 32, 64, 128, 256]
-    runs = [("fe", {"order": k, "elements": n}) for k in (1, 2) for n in elements]
+    runs = [("fe", {"order": k, "elements": n}) for k in FE_ORDERS for n in elements]
     tols = [1e-4, 1e-6, 1e-8] if quick else [1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10, 1e-11]
     runs += [("shooting", {"tol": t}) for t in tols]
     btols = [1e-3, 1e-5] if quick else [1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8]
@@ -101,7 +105,7 @@ def observed_orders(rows, quantity="err_tension") -> dict:
     """Least-squares slope of log(error) against log(elements) per FE order, on the points above
     the round-off floor (error > 1e-12) -- the observed convergence order."""
     orders = {}
-    for k in (1, 2):
+    for k in FE_ORDERS:
         pts = [(r["elements"], r[quantity]) for r in rows
                if r["method"] == "fe" and r["order"] == k and r["status"] == "ok" and r[quantity] > 1e-12]
         if len(pts) >= 3:

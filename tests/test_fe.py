@@ -692,3 +692,17 @@ def test_lagrange_element_is_nodal_and_spans_scikit_fems_spaces():
             assert transfer_plan(p, 8, p, 4)[0] == "inject"
     with pytest.raises(ValueError):
         ElementLineLagrange(0)
+
+
+def test_p3_reaches_1e8_with_fewer_unknowns_than_p2(red_cell_shooting):
+    """The default red cell at accuracy 1e-8 from 16 elements: P3 stops at 16 elements (297 unknowns;
+    true error against shooting 7.2e-9, estimate 6.3e-9), P2 refines to 128 (1545 unknowns,
+    3.1e-9): both meet 1e-8 and P3 needs fewer than a third of P2's unknowns (docs/accuracy.md)."""
+    best = scalars(red_cell_shooting)
+    found = {}
+    for order in (2, 3):
+        e = fe.solve(RED_CELL, order=order, elements=16, accuracy=1e-8)[0]
+        assert np.max(np.abs(scalars(e) - best) / np.abs(best)) <= 1e-8, order
+        assert e.info["error_estimate"] <= 1e-8 and e.info["warnings"] == []
+        found[order] = e.info["dofs"]
+    assert found[3] == 2 * 3 * (3 * 16 + 1) + 3 and 3 * found[3] < found[2], found

@@ -370,7 +370,7 @@ def test_accuracy_orders_come_from_the_convergence_table():
             rows.append(row)
     orders = observed_orders(rows)
     text = flat((DOCS / "accuracy.md").read_text(encoding="utf-8"))
-    assert f"P1 {orders['fe_p1']:.2f}, P2 {orders['fe_p2']:.2f}" in text
+    assert f"P1 {orders['fe_p1']:.2f}, P2 {orders['fe_p2']:.2f}, P3 {orders['fe_p3']:.2f}" in text
 
 
 def test_stability_summary_counts_the_generated_table():

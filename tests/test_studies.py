@@ -17,15 +17,16 @@ from .conftest import FLUID_RED_CELL
 
 
 def test_convergence_against_the_exact_fluid_solution(tmp_path):
-    """mu = 0: errors against the analytic solution, FE orders 2 (P1) and 4 (P2) observed."""
+    """mu = 0: errors against the analytic solution, FE orders 2 (P1), 4 (P2) and 6 (P3) observed."""
     scene = FLUID_RED_CELL
-    runs = [("fe", {"order": k, "elements": n}) for k in (1, 2) for n in (4, 8, 16, 32)]
+    runs = [("fe", {"order": k, "elements": n}) for k in (1, 2, 3) for n in (4, 8, 16, 32)]
     runs += [("shooting", {"tol": t}) for t in (1e-6, 1e-10)]
     study = converge(scene, runs, repeats=1, progress=False)
     assert study.reference_method == "cmc"
     assert all(r["status"] == "ok" for r in study.rows)
     assert 1.8 < study.orders["fe_p1"] < 2.2
     assert 3.6 < study.orders["fe_p2"] < 4.4
+    assert 5.2 < study.orders["fe_p3"] < 6.5     # the fit includes pre-asymptotic 4 elements
     fe2 = [r for r in study.rows if r["method"] == "fe" and r["order"] == 2]
     errs = [r["err_tension"] for r in fe2]
     assert errs == sorted(errs, reverse=True)  # monotone decrease with refinement

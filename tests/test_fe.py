@@ -479,6 +479,10 @@ def test_not_converged_carries_history():
 
 
 def test_invalid_arguments():
+    from femcapsule.fe.discretization import ORDERS
+    from femcapsule.scene import SOLVER_KEYS
+
+    assert SOLVER_KEYS["order"] == ORDERS       # a scene accepts exactly the orders the solver has
     with pytest.raises(ValueError):
         fe.solve(RED_CELL, order=5)
     with pytest.raises(ValueError):

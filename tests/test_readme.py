@@ -384,8 +384,10 @@ def test_stability_summary_counts_the_generated_table():
     assert (f"{len(rows)} runs ({cases} cases x 3 methods), {len(ok)} converged, {infeasible} ended in "
             f"InfeasibleGeometry and {not_converged} in NotConverged") in text
     checks = sorted((float(r[6].split()[0]) for r in ok), reverse=True)
-    bound = re.search(r"agrees with its independent method to (\S+) or better except one", text).group(1)
-    assert checks[0] > float(bound) >= checks[1] and f"{checks[1]:.1e}".replace("e-0", "e-") == bound
+    found = re.search(r"agrees with its independent method to (\S+) or better( except one)?", text)
+    bound, exceptions = found.group(1), 1 if found.group(2) else 0
+    assert checks[exceptions] <= float(bound) and f"{checks[exceptions]:.1e}".replace("e-0", "e-") == bound
+    assert exceptions == 0 or checks[0] > float(bound)
 
 
 def test_performance_numbers_come_from_the_benchmark_results():

@@ -320,8 +320,8 @@ def test_scene_replace_names_an_unknown_key():
                                      "volume, shear_modulus")
     with pytest.raises(SceneError, match=r"unknown key solver.metod; allowed in \[solver\]: method"):
         scene.replace(solver={"metod": "fe"})
-    with pytest.raises(SceneError, match="solver.order = 3: allowed values are 1, 2"):
-        scene.replace(solver={"order": 3})
+    with pytest.raises(SceneError, match="solver.order = 5: allowed values are 1, 2, 3, 4"):
+        scene.replace(solver={"order": 5})
     assert scene.replace(volume="120 um^3").volume == 120.0
     assert scene.replace(solver={"method": "shooting"}).solver.method == "shooting"
 

@@ -21,8 +21,9 @@ Two free-membrane regions are solved, each mapped to a fixed reference interval 
 
 ``p`` is twice the pressure difference (the normal balance is DeltaP = (tau_m k_m + tau_phi k_phi)/2).
 On each region the unknown fields are ``r(xi)``, ``theta(xi)`` and ``tau(xi) = tau_m`` in the
-continuous Lagrange space V_k (``ElementLineP1``/``ElementLineP2``); the test space W_{k-1} is the
-discontinuous space one degree lower (``ElementLineP0`` / ``ElementDG(ElementLineP1)``); this is
+continuous Lagrange space V_k (``ElementLineP1``/``ElementLineP2``; k = 3, 4: the nodal
+:class:`~femcapsule.fe.discretization.ElementLineLagrange`); the test space W_{k-1} is the
+discontinuous space one degree lower (``ElementLineP0`` / ``ElementDG(P_{k-1})``); this is
 the continuous-Galerkin (cG(k)) Petrov-Galerkin method. With ``s_xi = a_xi / (2 pi r)`` (arc length
 per unit xi) the weak equations are, for all ``v`` in W_{k-1} (:mod:`~femcapsule.fe.forms`, where
 their pointwise integrands are written, once),
@@ -73,7 +74,7 @@ tau_m = P_c + 1 there, tau_phi from the shear law; the cap's normal balance is t
 for mu > 0).
 
 Accuracy: cG(k) is superconvergent at the vertices; scalars (P_c, a_t, L, rim tension and angle)
-converge at O(h^(2k)) (P1: 2, P2: 4), observed in ``tests/test_fe.py``; mu = 0 reproduces
+converge at O(h^(2k)) (P1: 2, P2: 4, P3: 6, P4: 8), observed in ``tests/test_fe.py``; mu = 0 reproduces
 :mod:`femcapsule.cmc` at that rate (on the graded map too). Every result carries an a posteriori
 estimate, ``info["error_estimate"]`` (:mod:`~femcapsule.fe.estimate`: Richardson from the solution
 on half the elements), and is refined (powers of two, up to ``max_elements``) until the estimate is

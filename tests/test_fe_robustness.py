@@ -239,7 +239,7 @@ def test_narrow_neck_equilibrium_matches_shooting_and_cmc():
     the independent shooting solver's (tol 1e-10) to 1e-6 (observed 5.8e-8 on the narrow neck,
     4.3e-7 on the other) with estimates <= 1e-6; at mu = 0 the narrow neck against the exact fluid
     solution: P2 converges at order 4 (3.7-4.3) and P3 reaches 1e-8 at 128 elements (observed
-    2.7e-9; P2 needs 1024 for 3e-9)."""
+    4.0e-9; P2 needs 1024 for 3.2e-9)."""
     problem = narrow_neck_case()
     found = fe.solve(problem)
     reference = shooting.solve(problem, tol=1e-10)

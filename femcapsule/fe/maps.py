@@ -35,7 +35,8 @@ class GradedMap:
     elements where r is large), with r(u) taken from a start equilibrium (the fluid solution).
 
     Construction (smooth and monotone by design): h(xi) = log(du/dxi) of the equidistributing map
-    is fitted by a least-squares Chebyshev series of low degree (so the map is analytic: the FE
+    is fitted by a Chebyshev series of low degree (least squares; for a densely sampled start, the
+    truncated series of its interpolant) (so the map is analytic: the FE
     convergence order O(h^2k) of the scalars is kept), and g = int_0^xi e^h / int_0^1 e^h, evaluated
     through a Chebyshev interpolant of e^h of degree up to 256 (its tail below round-off dropped) and its exact integral (checked to 1e-13
     against the direct quadrature when built). g' > 0 holds by construction; it is verified on a
@@ -45,6 +46,7 @@ class GradedMap:
     """
 
     DEGREE = 256
+    FIT_POINTS = 512
 
     def __init__(self, h_coef: np.ndarray, source: str = ""):
         cheb = np.polynomial.chebyshev
@@ -127,7 +129,15 @@ class GradedMap:
         from numpy.polynomial import chebyshev as cheb
 
         deg = int(min(degree, max(2, u.size // 4)))
-        coef = cheb.chebfit(2.0 * xi - 1.0, h, deg)
+        if xi.size > cls.FIT_POINTS:
+            # a densely sampled start (graded_map_for resamples it): the Chebyshev series of h,
+            # interpolated at FIT_POINTS Chebyshev points in xi (the fit's own variable), truncated
+            # to degree ``deg`` -- near-best, like the least-squares fit, at the cost of a cosine
+            # transform instead of an SVD of (samples x deg) (tens of ms on a loaded machine)
+            x = chebyshev_points(cls.FIT_POINTS - 1)
+            coef = chebyshev_coefficients(np.interp(0.5 * (x + 1.0), xi, h))[:deg + 1]
+        else:
+            coef = cheb.chebfit(2.0 * xi - 1.0, h, deg)
         return cls(coef, source=f"monitor beta + r^-2 from a start, r in [{r.min():.3g}, {r.max():.3g}]")
 
 

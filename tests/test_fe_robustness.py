@@ -236,7 +236,7 @@ def test_narrow_neck_start_gets_a_graded_map():
 
 def test_narrow_neck_equilibrium_matches_shooting_and_cmc():
     """Dc = 0.05 Rp: FE (defaults: P2, accuracy 1e-6) returns both equilibria, each matching one of
-    the independent shooting solver's (tol 1e-10) to 1e-6 (observed 5.8e-8 on the narrow neck,
+    the independent shooting solver's (tol 1e-10) to 1e-6 (observed 5.9e-8 on the narrow neck,
     4.3e-7 on the other) with estimates <= 1e-6; at mu = 0 the narrow neck against the exact fluid
     solution: P2 converges at order 4 (3.7-4.3) and P3 reaches 1e-8 at 128 elements (observed
     4.0e-9; P2 needs 1024 for 3.2e-9)."""

@@ -374,7 +374,7 @@ def test_accuracy_orders_come_from_the_convergence_table():
             rows.append(row)
     orders = observed_orders(rows)
     text = flat((DOCS / "accuracy.md").read_text(encoding="utf-8"))
-    assert f"P1 {orders['fe_p1']:.2f}, P2 {orders['fe_p2']:.2f}" in text
+    assert f"P1 {orders['fe_p1']:.2f}, P2 {orders['fe_p2']:.2f}, P3 {orders['fe_p3']:.2f}" in text
 
 
 def test_stability_summary_counts_the_generated_table():
@@ -388,8 +388,10 @@ def test_stability_summary_counts_the_generated_table():
     assert (f"{len(rows)} runs ({cases} cases x 3 methods), {len(ok)} converged, {infeasible} ended in "
             f"InfeasibleGeometry and {not_converged} in NotConverged") in text
     checks = sorted((float(r[6].split()[0]) for r in ok), reverse=True)
-    bound = re.search(r"agrees with its independent method to (\S+) or better except one", text).group(1)
-    assert checks[0] > float(bound) >= checks[1] and f"{checks[1]:.1e}".replace("e-0", "e-") == bound
+    found = re.search(r"agrees with its independent method to (\S+) or better( except one)?", text)
+    bound, exceptions = found.group(1), 1 if found.group(2) else 0
+    assert checks[exceptions] <= float(bound) and f"{checks[exceptions]:.1e}".replace("e-0", "e-") == bound
+    assert exceptions == 0 or checks[0] > float(bound)
 
 
 def test_performance_numbers_come_from_the_benchmark_results():

@@ -21,8 +21,9 @@ Two free-membrane regions are solved, each mapped to a fixed reference interval 
 
 ``p`` is twice the pressure difference (the normal balance is DeltaP = (tau_m k_m + tau_phi k_phi)/2).
 On each region the unknown fields are ``r(xi)``, ``theta(xi)`` and ``tau(xi) = tau_m`` in the
-continuous Lagrange space V_k (``ElementLineP1``/``ElementLineP2``); the test space W_{k-1} is the
-discontinuous space one degree lower (``ElementLineP0`` / ``ElementDG(ElementLineP1)``); this is
+continuous Lagrange space V_k (``ElementLineP1``/``ElementLineP2``; k = 3, 4: the nodal
+:class:`~femcapsule.fe.discretization.ElementLineLagrange`); the test space W_{k-1} is the
+discontinuous space one degree lower (``ElementLineP0`` / ``ElementDG(P_{k-1})``); this is
 the continuous-Galerkin (cG(k)) Petrov-Galerkin method. With ``s_xi = a_xi / (2 pi r)`` (arc length
 per unit xi) the weak equations are, for all ``v`` in W_{k-1} (:mod:`~femcapsule.fe.forms`, where
 their pointwise integrands are written, once),
@@ -73,7 +74,7 @@ tau_m = P_c + 1 there, tau_phi from the shear law; the cap's normal balance is t
 for mu > 0).
 
 Accuracy: cG(k) is superconvergent at the vertices; scalars (P_c, a_t, L, rim tension and angle)
-converge at O(h^(2k)) (P1: 2, P2: 4), observed in ``tests/test_fe.py``; mu = 0 reproduces
+converge at O(h^(2k)) (P1: 2, P2: 4, P3: 6, P4: 8), observed in ``tests/test_fe.py``; mu = 0 reproduces
 :mod:`femcapsule.cmc` at that rate (on the graded map too). Every result carries an a posteriori
 estimate, ``info["error_estimate"]`` (:mod:`~femcapsule.fe.estimate`: Richardson from the solution
 on half the elements), and is refined (powers of two, up to ``max_elements``) until the estimate is
@@ -131,7 +132,7 @@ from .estimate import (MAX_ELEMENTS, UNUSABLE_ACCURACY_FACTOR, UNUSABLE_ESTIMATE
                        richardson_estimate)
 from .forms import FIELDS, R, TAU, THETA, skfem_forms
 from .maps import CAP_MAP, FREE_MAP, GradedMap, graded_map_for
-from .newton import newton
+from .newton import newton, residual_norm
 from .starts import fluid_plan, fluid_start_state, start_maps, state_from_equilibrium
 from .system import State, System
 
@@ -154,8 +155,10 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
     problem : Problem
         Dimensionless problem; ``problem.mu >= 0``, ``problem.reference`` gives r0(a),
         ``problem.pressureless`` selects P_c = 0 with the volume free (needs mu > 0).
-    order : {1, 2}
-        Lagrange order of the trial space (``ElementLineP1``, ``ElementLineP2``).
+    order : {1, 2, 3, 4}
+        Lagrange order k of the trial space (``ElementLineP1``, ``ElementLineP2``; P3 and P4: the
+        nodal :class:`~femcapsule.fe.discretization.ElementLineLagrange`). The scalars converge
+        at O(h^(2k)); P3 reaches 1e-8 with fewer unknowns than P2 (docs/accuracy.md).
     elements : int
         Elements per region (the cap and the free region each get ``elements`` cells) of the first
         solve; more when ``accuracy`` asks for refinement.
@@ -259,7 +262,9 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         info = {
             "iterations": len([h for h in history if h["damping"] > 0]),
             "final_stage_iterations": len(final) - 1,
-            "residual": history[-1]["residual"],
+            # the returned solution's own residual (the history's last entry can be the error
+            # estimate's half-mesh solve, converged only to the estimate's looser tolerance)
+            "residual": residual_norm(ev),
             "elements": system.disc.elements,
             "order": system.disc.order,
             "dofs": system.size,

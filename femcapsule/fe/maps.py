@@ -35,7 +35,8 @@ class GradedMap:
     elements where r is large), with r(u) taken from a start equilibrium (the fluid solution).
 
     Construction (smooth and monotone by design): h(xi) = log(du/dxi) of the equidistributing map
-    is fitted by a least-squares Chebyshev series of low degree (so the map is analytic: the FE
+    is fitted by a Chebyshev series of low degree (least squares; for a densely sampled start, the
+    truncated series of its interpolant) (so the map is analytic: the FE
     convergence order O(h^2k) of the scalars is kept), and g = int_0^xi e^h / int_0^1 e^h, evaluated
     through a Chebyshev interpolant of e^h of degree up to 256 (its tail below round-off dropped) and its exact integral (checked to 1e-13
     against the direct quadrature when built). g' > 0 holds by construction; it is verified on a
@@ -45,6 +46,7 @@ class GradedMap:
     """
 
     DEGREE = 256
+    FIT_POINTS = 512
 
     def __init__(self, h_coef: np.ndarray, source: str = ""):
         cheb = np.polynomial.chebyshev
@@ -127,7 +129,15 @@ class GradedMap:
         from numpy.polynomial import chebyshev as cheb
 
         deg = int(min(degree, max(2, u.size // 4)))
-        coef = cheb.chebfit(2.0 * xi - 1.0, h, deg)
+        if xi.size > cls.FIT_POINTS:
+            # a densely sampled start (graded_map_for resamples it): the Chebyshev series of h,
+            # interpolated at FIT_POINTS Chebyshev points in xi (the fit's own variable), truncated
+            # to degree ``deg`` -- near-best, like the least-squares fit, at the cost of a cosine
+            # transform instead of an SVD of (samples x deg) (tens of ms on a loaded machine)
+            x = chebyshev_points(cls.FIT_POINTS - 1)
+            coef = chebyshev_coefficients(np.interp(0.5 * (x + 1.0), xi, h))[:deg + 1]
+        else:
+            coef = cheb.chebfit(2.0 * xi - 1.0, h, deg)
         return cls(coef, source=f"monitor beta + r^-2 from a start, r in [{r.min():.3g}, {r.max():.3g}]")
 
 
@@ -144,10 +154,36 @@ def graded_map_for(equilibrium, threshold: float = 3.0):
     span = float(free.a[-1] - free.a[0])
     if not span > 0:
         return None
+    a, r = _resampled(free.s, free.a, r)
     try:
-        return GradedMap.from_profile((free.a - free.a[0]) / span, r)
+        return GradedMap.from_profile((a - free.a[0]) / span, r)
     except ValueError:
         return None
+
+
+RESAMPLE_FACTOR = 8
+
+
+def _resampled(s, a, r, factor: int = RESAMPLE_FACTOR):
+    """(a, r) of a profile resampled ``factor`` times more densely along its arc length s, by
+    shape-preserving (PCHIP) interpolation: r stays positive and a monotone.
+
+    Why: the map gives about as many elements to a neck as to the rest of the region, so the fit
+    of its density must see the neck well; a start sampled uniformly in arc length (the fluid
+    solution: 201 samples per half period) puts only a few samples across a neck of radius 0.005
+    (Dc = 0.05 Rp: 8 of 204), too few for the Chebyshev fit of the log-density, which then
+    oscillates (a non-monotone map: refused, and the start fell back to the uniform map, which
+    cannot resolve the neck). Profiles without usable arc lengths are returned as they are."""
+    from scipy.interpolate import PchipInterpolator
+
+    s, a, r = (np.asarray(x, dtype=float) for x in (s, a, r))
+    keep = np.concatenate([[True], np.diff(s) > 1e-12 * max(1.0, abs(s[-1] - s[0]))])
+    s, a, r = s[keep], a[keep], r[keep]
+    if s.size < 4 or not np.all(np.isfinite(s)) or np.any(np.diff(a) < 0):
+        return a, r
+    t = np.arange((s.size - 1) * factor + 1) / factor               # fractional sample index
+    s_fine = np.interp(t, np.arange(s.size), s)
+    return PchipInterpolator(s, a)(s_fine), PchipInterpolator(s, r)(s_fine)
 
 
 def material_map(kind, xi, a0: float, a1: float, cache: bool = False):

@@ -57,11 +57,16 @@ FLUID_MAX_NODES = 5000  # mesh cap of the solve at mu = 0 that starts the contin
 DEFAULT_TIME_LIMIT = 15.0
 STEP_MIN_NODES = 1500  # mesh cap of a continuation step: max(4 x its start mesh, this), <= max_nodes (a
 # step that needs more is too long: it fails cheaply and is halved)
-EARLY_TENSION_END = 0.1  # P_c + 1 below this and falling towards -1 before the target: stop there
 # locating where the seal is lost (Lcyl = 0) between two continuation steps: stop at |Lcyl| below
 # LOCATE_LCYL (units of Rp; about solve_bvp's own accuracy at tol 1e-8) or a bracket narrower
 # than LOCATE_WIDTH of the path, after at most LOCATE_SOLVES solve_bvp calls
 LOCATE_LCYL, LOCATE_WIDTH, LOCATE_SOLVES = 1e-9, 1e-11, 30
+# P_c + 1 below this and falling towards -1 before the target: the continuation hands over to
+# :func:`_approach_tension_floor` (the continuation's own meshes grow to ~1e4 nodes as the cap's
+# tension vanishes: each step starts from the last mesh and solve_bvp only adds nodes)
+EARLY_TENSION_END = 0.1
+TENSION_NODES = 401       # nodes of the fresh uniform mesh each solve of that approach starts from
+TENSION_SOLVES = 20       # its budget of solve_bvp calls before the location starts
 
 
 class _Timeout(Exception):
@@ -172,20 +177,22 @@ def _run(system, mesh, y, p, tol, max_nodes, deadline):
 
 
 def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, history, first_step=1.0, trace=None,
-              stop=None, seal_end=None):
+              stop=None, seal_end=None, tension_end=None):
     """Move a parameter from its start value (s = 0) to the target (s = 1) by adaptive steps.
 
     ``setter(s)`` sets the parameter of ``system``; each step starts from the last solution with
     the parameters extrapolated along the secant of the last two. The step is halved on failure
     and doubled on success; at most ``MAX_CONTINUATION_STEPS`` solve_bvp calls, and a step below
     ``MIN_CONTINUATION_STEP`` means the continuation has stalled (NotConverged). Every solution
-    found is appended to ``trace`` as ``(s, P_c, Lcyl)`` (the start included); ``stop(trace)``,
+    found is appended to ``trace`` as ``(s, P_c, Lcyl)`` (the start included); ``stop(trace, sol)``,
     called after each accepted step, may return the FamilyEnd (femcapsule.families) that ends
-    the path there (the family has visibly reached the end of the model).
+    the path there (the family has visibly reached the end of the model), or raise.
 
     ``seal_end(s)``: when given, a step across which the cylinder length changes sign (Lcyl >= 0
     to < 0) is not interpolated: the zero is located by :func:`_locate_seal_loss` (secant /
     Illinois on s, each iterate a solve_bvp) and the FamilyEnd ``seal_end(s*)`` is raised there.
+    ``tension_end(s)``: likewise where P_c + 1 falls through families.TENSION_FLOOR (the end of the
+    family where the tension in the pipette vanishes, located the same way).
     """
     s_done, step, sol = 0.0, first_step, sol_start
     previous = None  # (s, p) of the solution before the last one: the secant predictor
@@ -211,12 +218,21 @@ def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, hist
                 located = _locate_seal_loss(system, setter, (s_done, sol, lcyl_before), (s_new, trial, lcyl_after), tol,
                                             max_nodes, deadline, history)
                 raise seal_end(located).error()
+        if ok and tension_end is not None:
+            floor = families.TENSION_FLOOR
+            above = _pressure_and_cylinder(system, sol.p)[0] + 1.0 - floor
+            below = _pressure_and_cylinder(system, trial.p)[0] + 1.0 - floor
+            if above > 0.0 >= below:
+                located = _locate_seal_loss(system, setter, (s_done, sol, above), (s_new, trial, below), tol,
+                                            max_nodes, deadline, history,
+                                            value=lambda p: _pressure_and_cylinder(system, p)[0] + 1.0 - floor)
+                raise tension_end(located).error()
         if ok:
             previous = (s_done, sol.p)
             s_done, sol = s_new, trial
             if trace is not None:
                 trace.append((s_done, *_pressure_and_cylinder(system, sol.p)))
-                end = stop(trace) if stop is not None and s_done < 1.0 else None
+                end = stop(trace, sol) if stop is not None and s_done < 1.0 else None
                 if end is not None:
                     raise end.error()
             if s_done >= 1.0:
@@ -230,7 +246,7 @@ def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, hist
 
 
 def _locate_seal_loss(system: _System, setter, sealed, unsealed, tol, max_nodes, deadline, history,
-                      max_solves: int = LOCATE_SOLVES) -> float:
+                      max_solves: int = LOCATE_SOLVES, value=None) -> float:
     """The path value s* in (s_a, s_b) where Lcyl = 0, from a sealed solution ``(s_a, sol_a, Lcyl_a >= 0)``
     and an unsealed one ``(s_b, sol_b, Lcyl_b < 0)`` of consecutive steps.
 
@@ -240,7 +256,11 @@ def _locate_seal_loss(system: _System, setter, sealed, unsealed, tol, max_nodes,
     is narrower than LOCATE_WIDTH (relative); after ``max_solves`` solves, when a solve fails at
     both the secant and the bisection point, or when the deadline passes, it returns the secant of
     the last bracket (the seal is lost inside it). The system is left at s*.
+
+    ``value(p)``: the function whose zero is located instead of Lcyl (>= 0 on the ``sealed`` side,
+    < 0 on the other; the same stopping rules), e.g. P_c + 1 - families.TENSION_FLOOR.
     """
+    value = value or (lambda p: _pressure_and_cylinder(system, p)[1])
     (sa, sol_a, la), (sb, sol_b, lb) = sealed, unsealed
     fa, fb = la, lb  # Illinois weights of the bracket's values (la, lb: the values themselves)
     side = 0
@@ -264,7 +284,7 @@ def _locate_seal_loss(system: _System, setter, sealed, unsealed, tol, max_nodes,
                 break
         if got is None:
             break
-        lcyl = _pressure_and_cylinder(system, got.p)[1]
+        lcyl = value(got.p)
         if abs(lcyl) <= LOCATE_LCYL:
             return s
         if lcyl >= 0.0:
@@ -280,6 +300,65 @@ def _locate_seal_loss(system: _System, setter, sealed, unsealed, tol, max_nodes,
         if abs(sb - sa) <= LOCATE_WIDTH * max(abs(s), 1.0):
             break
     return sb - lb * (sb - sa) / (lb - la) if lb != la else 0.5 * (sa + sb)
+
+
+class _TensionNear(Exception):
+    """The shear continuation reached P_c + 1 < EARLY_TENSION_END, falling: ``sol`` the last
+    solution, ``path`` its last two (s, P_c, Lcyl)."""
+
+    def __init__(self, sol, path):
+        super().__init__("the tension in the pipette is vanishing")
+        self.sol, self.path = sol, path
+
+
+def _fresh(sol, nodes: int = TENSION_NODES):
+    """(mesh, y) of ``sol`` resampled on a uniform mesh of ``nodes`` nodes (solve_bvp refines from there)."""
+    mesh = np.linspace(0.0, 1.0, nodes)
+    return mesh, sol.sol(mesh)
+
+
+def _approach_tension_floor(system: _System, sol, path, target_mu: float, tol, max_nodes, deadline, history) -> float:
+    """mu where P_c + 1 falls through families.TENSION_FLOOR, from the continuation's last solution
+    ``sol`` (``path``: its last two (s, P_c, Lcyl), s = mu / target_mu, P_c + 1 falling).
+
+    Steps in mu aimed just beyond the floor, predicted by extrapolating sqrt(P_c + 1) linearly
+    (P_c + 1 ~ c (mu* - mu)^2 near the end), each a solve_bvp started from the last solution
+    resampled on a fresh uniform mesh (:func:`_fresh`); a failed step is halved. Once a solution
+    is at or below the floor, the crossing is located by :func:`_locate_seal_loss` on
+    P_c + 1 - TENSION_FLOOR (Illinois, solve_bvp solves). Returns the located mu; NotConverged
+    when no solution below the floor is found within TENSION_SOLVES solves."""
+    floor = families.TENSION_FLOOR
+    pressure = lambda p: _pressure_and_cylinder(system, p)[0] + 1.0 - floor
+
+    def set_mu(s):
+        system.mu = s * target_mu
+
+    (s0, p0, _), (s1, _, _) = path
+    s_prev, g_prev = s0, p0 + 1.0 - floor
+    s_done, g_done = s1, pressure(sol.p)
+    step = None
+    for _ in range(TENSION_SOLVES):
+        if step is None:
+            w0, w1 = math.sqrt(max(g_prev + floor, 0.0)), math.sqrt(max(g_done + floor, 0.0))
+            if not w0 > w1:
+                raise NotConverged("bvp: P_c + 1 is not falling towards the tension floor", history)
+            s_floor = s_done + (w1 - math.sqrt(floor)) * (s_done - s_prev) / (w0 - w1)
+            step = 1.1 * (s_floor - s_done)
+        s_new = s_done + step
+        set_mu(s_new)
+        mesh, y = _fresh(sol)
+        trial, ok = _run(system, mesh, y, sol.p, tol, max_nodes, deadline)
+        history.append(float(np.max(trial.rms_residuals)) if trial.rms_residuals.size else math.nan)
+        if not ok:
+            step *= 0.5
+            continue
+        g_new = pressure(trial.p)
+        if g_new <= 0.0:
+            located = _locate_seal_loss(system, set_mu, (s_done, sol, g_done), (s_new, trial, g_new), tol, max_nodes,
+                                        deadline, history, value=pressure)
+            return located * target_mu
+        s_prev, g_prev, s_done, g_done, sol, step = s_done, g_done, s_new, g_new, trial, None
+    raise NotConverged("bvp: no solution below the tension floor found", history)
 
 
 def _pressure_and_cylinder(system, p):
@@ -410,18 +489,26 @@ def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, family: int, tol,
             def set_mu(s):
                 system.mu = s * problem.mu
 
-            def physical_end(path):
-                # stop where the family visibly ends: the seal lost, or P_c + 1 < 0.1 and falling to -1
-                return families.classify_end([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in path],
-                                             problem.mu, mu_parameter, tension_end=EARLY_TENSION_END,
-                                             rp_um=problem.pipette_radius_um)
+            def physical_end(path, sol):
+                # stop where the family visibly ends: the seal lost, or P_c + 1 < 0.1 and falling to
+                # -1, where the end is approached and located by fresh solves (_TensionNear)
+                end = families.classify_end([(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in path],
+                                            problem.mu, mu_parameter, tension_end=EARLY_TENSION_END,
+                                            rp_um=problem.pipette_radius_um)
+                if end is not None and end.kind == families.TENSION_VANISHES and path[-1][1] > -1.0:
+                    raise _TensionNear(sol, path[-2:])
+                return end
 
             def seal_end(s):
                 return families.cannot_seal(s * problem.mu, mu_parameter, problem.mu)
 
+            def tension_end(s):
+                return families.tension_vanishes(s * problem.mu, mu_parameter, problem.mu)
+
             stage = "shear"
             sol = _continue(system, set_mu, sol, tol, max_nodes, deadline, history,
-                            first_step=0.5, trace=trace, stop=physical_end, seal_end=seal_end)
+                            first_step=0.5, trace=trace, stop=physical_end, seal_end=seal_end,
+                            tension_end=tension_end)
             path = "fluid start continued in mu"
         if problem.pressureless:
             stage = "pressure"
@@ -435,6 +522,15 @@ def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, family: int, tol,
             sol = _continue(system, set_pressure, sol, tol, max_nodes, deadline, history)
             path += ", then in Pc to 0"
         calls += len(history)
+    except _TensionNear as near:
+        try:
+            at = _approach_tension_floor(system, near.sol, near.path, problem.mu, tol, max_nodes, deadline, history)
+        except NotConverged:
+            at = None     # the approach failed: the end as the continuation extrapolates it
+        end = families.tension_vanishes(at, mu_parameter, problem.mu) if at is not None else families.classify_end(
+            [(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in trace], problem.mu, mu_parameter,
+            tension_end=EARLY_TENSION_END, rp_um=problem.pipette_radius_um)
+        return "infeasible", families.labelled(end, origin)
     except InfeasibleGeometry as exc:
         end = getattr(exc, "family_end", None) or families.FamilyEnd(families.FOLD, None, str(exc))
         return "infeasible", families.labelled(end, origin)

@@ -140,25 +140,68 @@ def test_fe_locates_the_same_end(ends, name):
     assert unlabelled(end.message) == unlabelled(shot.message)
 
 
-def test_tension_vanishing_end_is_approached_tangentially():
-    """mu = 40 on the red cell: P_c -> -1 along the family near mu ~ 3 (the hard end of the model).
-    A 1e-5 agreement of this end is not achievable: the tension vanishes tangentially
-    (P_c + 1 ~ (mu* - mu)^2), and the shooting cap problem is ill-conditioned as it does (cond ~ 1e6
-    near P_c = -0.8: Newton converges only linearly, the continuation's steps shrink to 1e-3 of the
-    path), so neither ODE method reaches the located event (P_c + 1 = 1e-3): shooting stops where
-    P_c + 1 < 0.25 and falling, bvp where P_c + 1 < 0.1, and both extrapolate sqrt(P_c + 1)
-    linearly to 0 (families.classify_end, rule 3). Achieved: shooting 2.90 (from mu = 2.23), bvp
-    2.94 (from mu = 2.5); the FE solution (P2/64) has P_c = -0.982 at mu = 2.8 and P_c + 1 < 1e-5
-    beyond mu = 3.15. So: the same kind and wording, the ends within 3 % of each other and in
-    [2.6, 3.3]."""
+TENSION_END_MU = 3.0337685   # FE, located on P2/64 ... P2/2048 (3.03376848); bvp 3.03376849
+
+
+@pytest.fixture(scope="module")
+def tension_ends():
+    """(FE end, bvp end, shooting end) of the red cell followed towards mu = 40."""
     problem = Problem(mu=40.0, **RED_CELL)
-    shot = end_of(shooting.solve, problem)
-    colloc = end_of(bvp.solve, problem, tol=1e-6, time_limit=120.0)
-    assert shot.kind == colloc.kind == "pipette_tension_vanishes"
-    assert 2.6 < shot.at < 3.3 and colloc.at == pytest.approx(shot.at, rel=0.03)
-    assert unlabelled(shot.message).startswith("no equilibrium: the tension in the pipette vanishes (Pc/Pp -> -1)")
+    return (end_of(fe.solve, problem), end_of(bvp.solve, problem, tol=1e-6, time_limit=120.0),
+            end_of(shooting.solve, problem))
+
+
+@pytest.mark.slow
+def test_tension_vanishing_end_is_located_alike(tension_ends):
+    """mu = 40 on the red cell: the family ends where the tension in the pipette vanishes, near
+    mu ~ 3. P_c + 1 falls like c (mu* - mu)^2 (sqrt(P_c + 1) linear in mu to 1e-2 on P2/64 from
+    mu = 2.96 to 3.07), a tangential approach, so the end is *located* as an event, the crossing
+    of P_c + 1 = families.TENSION_FLOOR (1e-3: a transversal root, dP_c/dmu = -0.030 there), not
+    extrapolated. FE locates it by the secant method on mu between its continuation steps, on
+    P2/64 and again on 128 ... 2048 elements (3.0363, 3.0342, 3.03380, 3.033767, 3.0337684,
+    3.03376848: the slope magnifies the error of P_c by 1/0.030 in mu, so the coarse mesh is 1e-3
+    off); bvp (solve_bvp at tol 1e-6, its own continuation from the fluid start to P_c + 1 < 0.1,
+    then fresh solves aimed at the floor and the Illinois method on P_c + 1 - 1e-3) puts it at
+    3.03376849: achieved 2e-9 relative, asked 1e-5. Same kind, same words.
+
+    Shooting cannot locate this end: its cap problem is ill-conditioned as the cap's tension
+    vanishes (cond ~ 1e6 near P_c = -0.8; from the FE equilibrium at mu = 3.0, P_c + 1 = 2.0e-3,
+    the cap cannot even be integrated; at mu = 2.5 Newton stalls at a residual of 5e-8). Its
+    continuation stops at P_c + 1 < 0.25 (mu = 2.23) and extrapolates sqrt(P_c + 1) linearly:
+    2.90, 4.4 % before the located end; it names the same kind in the same words, and its value
+    is asked only to lie within 5 % before the located one."""
+    finite, colloc, shot = tension_ends
+    assert finite.kind == colloc.kind == shot.kind == "pipette_tension_vanishes"
+    assert finite.at == pytest.approx(TENSION_END_MU, rel=1e-6)
+    assert colloc.at == pytest.approx(finite.at, rel=AGREE)
+    assert 0.95 * finite.at < shot.at < finite.at
     tail = "before the target shear modulus = 0.5 mN/m (mu = 40): the family ends there"
-    assert unlabelled(shot.message).endswith(tail) and unlabelled(colloc.message).endswith(tail)
+    for end in tension_ends:
+        message = unlabelled(end.message)
+        assert message.startswith("no equilibrium: the tension in the pipette vanishes (Pc/Pp -> -1)")
+        assert message.endswith(tail)
+    assert unlabelled(colloc.message) == unlabelled(finite.message)
+
+
+def test_tension_vanishing_end_is_where_the_floor_is_crossed():
+    """The located end is where P_c + 1 = TENSION_FLOOR, checked by an independent solve: FE
+    (accuracy 1e-9: P2/1024, estimate 9e-10) 1e-3 below the located mu has P_c + 1 = 1.02487e-3,
+    the slope's prediction (1e-3 + 0.0249 * 1e-3 from the located end), and solve_bvp (tol 1e-6)
+    started from it agrees (P_c to 3e-9, asked 1e-8); at targets beyond the end (mu = 3.2, 3.5,
+    5) FE reports the same end, at the same value (asked 1e-7). (Not established: for targets
+    just past the end, 3.034 < mu < ~3.13, FE can stall short of it -- NotConverged at mu = 3.044
+    -- or, within ~2.6e-3 of it, name the end without a located value, ``at`` None, where only
+    the refined mesh falls below the floor.)"""
+    below = Problem(mu=TENSION_END_MU - 1e-3, **RED_CELL)
+    eq = fe.solve(below, accuracy=1e-9)[0]
+    assert eq.info["error_estimate"] < 1e-8
+    check = bvp.verify(eq, tol=1e-6)
+    assert eq.internal_pressure_ratio + 1.0 == pytest.approx(1.02487e-3, rel=1e-4)
+    assert check.internal_pressure_ratio == pytest.approx(eq.internal_pressure_ratio, abs=1e-8)
+    for mu in (3.2, 3.5, 5.0):
+        beyond = end_of(fe.solve, Problem(mu=mu, **RED_CELL))
+        assert beyond.kind == "pipette_tension_vanishes"
+        assert beyond.at == pytest.approx(TENSION_END_MU, rel=1e-7)
 
 
 # ---- a family that folds back at P_bar ~ 208 (issue 15, item 4: "FE answers 'continuation stalled

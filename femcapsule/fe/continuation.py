@@ -130,6 +130,12 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
             mu_end = _locate_seal_loss(system, set_parameter, prev, state, points[-2], last, tol=tol,
                                        max_iterations=max_iterations, history=history)
             raise families.cannot_seal(mu_end, parameter, target).error()
+        if last.pc is not None and last.pc + 1.0 <= families.TENSION_FLOOR < points[-2].pc + 1.0:
+            # the tension in the pipette falls through the floor of the model: a located event
+            # (P_c + 1 - TENSION_FLOOR crosses zero transversally), not an extrapolation
+            mu_end = locate_tension_floor(system, prev, state, points[-2].mu, last.mu, tol=tol,
+                                          max_iterations=max_iterations, history=history)
+            raise families.tension_vanishes(mu_end, parameter, target).error()
         end = families.classify_end(points[-2:], target, parameter, rp_um=rp) \
             if last.pc is not None and last.pc <= -1.0 else None
         if end is not None:
@@ -257,6 +263,83 @@ def _locate_seal_loss(system: System, set_parameter, prev, state1: State, p0: Pa
     return mu0 + x * (mu1 - mu0)
 
 
+# locating the end where the tension in the pipette vanishes (P_c + 1 = families.TENSION_FLOOR):
+# the secant on mu stops at this relative step; the location is repeated on meshes of twice the
+# elements until two successive meshes agree to TENSION_MESH_RTOL (relative, in mu), up to
+# TENSION_MAX_ELEMENTS. Why refine: P_c + 1 ~ c (mu* - mu)^2 approaches the floor with a small
+# slope (dP_c/dmu ~ 0.024 on the red cell at P_c + 1 = 1e-3), so P_c's discretisation error is
+# magnified ~40 times in mu: P2/64 puts the event 1.6e-3 off, P2/256 ~6e-6, P2/512 ~4e-7.
+TENSION_LOCATE_RTOL = 1e-11
+TENSION_MESH_RTOL = 1e-7
+TENSION_MAX_ELEMENTS = 2048
+TENSION_LOCATE_SOLVES = 30
+
+
+def _secant_on_floor(system: System, states, *, tol, max_iterations, history):
+    """mu where P_c + 1 = TENSION_FLOOR on ``system``'s mesh, by the secant method from the two
+    (mu, state) pairs ``states`` (converged on this mesh, any side of the event), each iterate a
+    Newton solve at fixed mu from the state extrapolated along the secant of the two latest.
+    Returns (mu, state at mu) or raises NotConverged (a solve failed, or no convergence in
+    TENSION_LOCATE_SOLVES solves)."""
+    (m0, x0), (m1, x1) = states
+    g0, g1 = x0.pc + 1.0 - families.TENSION_FLOOR, x1.pc + 1.0 - families.TENSION_FLOOR
+    for _ in range(TENSION_LOCATE_SOLVES):
+        if g1 == g0:
+            raise NotConverged("locating the tension floor: two equal pressures (no secant)")
+        m2 = m1 - g1 * (m1 - m0) / (g1 - g0)
+        if abs(m2 - m1) <= TENSION_LOCATE_RTOL * max(abs(m2), 1e-12):
+            return m2, x1
+        u0, s0 = system.pack(x0)
+        u1, s1 = system.pack(x1)
+        f = (m2 - m1) / (m1 - m0)
+        guess = system.unpack(u1 + f * (u1 - u0), s1 + f * (s1 - s0), x1)
+        system.mu = m2
+        x2, _, _ = newton(system, guess, tol=tol, max_iterations=max_iterations, history=history,
+                          stage=f"locating Pc/Pp + 1 = {families.TENSION_FLOOR:g}, mu={m2:.10g}")
+        (m0, x0, g0), (m1, x1, g1) = (m1, x1, g1), (m2, x2, x2.pc + 1.0 - families.TENSION_FLOOR)
+    raise NotConverged("locating the tension floor: the secant did not converge")
+
+
+def locate_tension_floor(system: System, prev, state1: State, mu0: float, mu1: float, *, tol, max_iterations,
+                         history) -> float:
+    """mu where the family's P_c + 1 falls through families.TENSION_FLOOR, between the converged
+    path points at ``mu0`` (``prev`` = (t, field unknowns, scalar unknowns), above the floor) and
+    ``mu1`` (``state1``, at or below it), located on ``system``'s mesh and then on meshes of 2, 4 ...
+    times its elements (same order and maps) until two agree to TENSION_MESH_RTOL or the mesh
+    reaches TENSION_MAX_ELEMENTS (see there). Returns the finest mesh's value; when a refinement
+    fails, the last mesh's (and when even the first secant fails, the linear interpolation of
+    P_c + 1 between the two points). ``system`` is left at its own mesh, at mu1."""
+    _, u0, s0 = prev
+    state0 = system.unpack(u0, s0, state1)
+    floor = families.TENSION_FLOOR
+    g0, g1 = state0.pc + 1.0 - floor, state1.pc + 1.0 - floor
+    located = mu0 + (mu1 - mu0) * g0 / (g0 - g1) if g0 != g1 else mu1
+    mesh, pairs = system, [(mu0, state0), (mu1, state1)]
+    before = None
+    try:
+        while True:
+            at, near = _secant_on_floor(mesh, pairs, tol=tol, max_iterations=max_iterations, history=history)
+            before, located = located if mesh is not system else None, at
+            if before is not None and abs(located - before) <= TENSION_MESH_RTOL * abs(located):
+                break
+            elements = 2 * mesh.disc.elements
+            if elements > TENSION_MAX_ELEMENTS:
+                break
+            fine = mesh.like(discretization(mesh.disc.order, elements))
+            # two starts on the finer mesh, at the located value and 1e-4 of it below
+            pairs = []
+            for m in (located * (1.0 - 1e-4), located):
+                fine.mu = m
+                solved, _, _ = newton(fine, transfer(mesh, near, fine), tol=tol, max_iterations=max_iterations,
+                                      history=history, stage=f"tension floor on P{fine.disc.order}/{elements}, mu={m:.10g}")
+                pairs.append((m, solved))
+            mesh = fine
+    except (NotConverged, ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError):
+        pass
+    system.mu = mu1
+    return located
+
+
 def path_point(system: System, state: State) -> PathPoint:
     """The :class:`PathPoint` of a state on a continuation path (P_c None where it is prescribed:
     the pressure-less paths)."""
@@ -301,6 +384,9 @@ def reach_mu(system: System, start: State, start_mu: float, target_mu: float, *,
                 if state.cylinder_length < 0.0 <= start.cylinder_length:
                     # the family loses its seal on the way: follow it on this mesh to locate where
                     history[-1]["note"] = "the seal is lost before the target: locating where on this mesh"
+                elif pc_fixed is None and state.pc + 1.0 <= families.TENSION_FLOOR < start.pc + 1.0:
+                    # the tension in the pipette falls through the floor on the way: likewise
+                    history[-1]["note"] = "the tension vanishes before the target: locating where on this mesh"
                 elif same_family(state, coarse_state, system.problem):
                     half = coarse if (coarse_system.disc.order == system.disc.order
                                       and 2 * coarse_system.disc.elements == system.disc.elements) else None

@@ -82,7 +82,9 @@ MEANING = {
 # gets ill-conditioned, cond ~ 1e6, as its tension vanishes)
 TENSION_END = 0.25
 # P_c + 1 at or below this on a converged equilibrium: the tension has vanished for all practical
-# purposes (the FE solution has P_c + 1 < 1e-5 beyond mu ~ 3.15 on the red cell)
+# purposes. It is also where FE and bvp *locate* that end (the crossing of P_c + 1 = TENSION_FLOOR,
+# transversal although P_c + 1 ~ c (mu* - mu)^2 touches 0 tangentially: red cell mu = 3.0337685;
+# beyond, the FE solutions with P_c + 1 < 1e-5 are mesh-limited, the cap's tension vanishing)
 TENSION_FLOOR = 1e-3
 # Lcyl / Rp below this on a path that stalled: the sealed family ends there
 SEAL_NEAR = 1e-2

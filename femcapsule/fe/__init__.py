@@ -80,8 +80,8 @@ on half the elements), and is refined (powers of two, up to ``max_elements``) un
 below ``accuracy``; else ``info["warnings"]`` says so (``tests/test_fe_robustness.py``).
 
 Ends of the families (InfeasibleGeometry, not NotConverged): the cylinder shrinking to zero (cannot
-seal); P_c -> -1 along the continuation in mu (the tension in the pipette vanishes; on the red cell
-near mu ~ 3.1); the pressure-less family losing its seal or turning back (fold in the volume) at
+seal); P_c -> -1 along the continuation in mu (the tension in the pipette vanishes: located where
+P_c + 1 crosses families.TENSION_FLOOR, on meshes refined until the value settles; red cell mu = 3.0337685); the pressure-less family losing its seal or turning back (fold in the volume) at
 too little shear (red cell: exists for mu >~ 1.1).
 
 Package layout (one concept per module; imports point down this list)

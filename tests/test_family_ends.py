@@ -29,7 +29,8 @@ import pytest
 
 from femcapsule import Scene, bvp, cmc, fe, parameters, shooting
 from femcapsule.errors import InfeasibleGeometry
-from femcapsule.geometry import Problem
+from femcapsule.geometry import Problem, SphereReference
+from femcapsule.result import CAP, FREE
 from femcapsule.shooter import Shooter
 
 AGREE = 1e-5  # relative agreement of located ends in the parameter
@@ -187,18 +188,17 @@ def test_tension_vanishing_end_is_where_the_floor_is_crossed():
     """The located end is where P_c + 1 = TENSION_FLOOR, checked by an independent solve: FE
     (accuracy 1e-9: P2/1024, estimate 9e-10) 1e-3 below the located mu has P_c + 1 = 1.02487e-3,
     the slope's prediction (1e-3 + 0.0249 * 1e-3 from the located end), and solve_bvp (tol 1e-6)
-    started from it agrees (P_c to 3e-9, asked 1e-8); at targets beyond the end (mu = 3.2, 3.5,
-    5) FE reports the same end, at the same value (asked 1e-7). (Not established: for targets
-    just past the end, 3.034 < mu < ~3.13, FE can stall short of it -- NotConverged at mu = 3.044
-    -- or, within ~2.6e-3 of it, name the end without a located value, ``at`` None, where only
-    the refined mesh falls below the floor.)"""
+    started from it agrees (P_c to 3e-9, asked 1e-8). At targets beyond the end FE reports the
+    same end at the same value (asked 1e-7, achieved 1e-13): 1e-4 beyond (where only the refined
+    mesh falls below the floor: located from the refined solution, fe.check_refined), 0.01 beyond
+    (P2/64 Newton stagnates near the end: the path goes on with 4 times the elements), 0.5 beyond."""
     below = Problem(mu=TENSION_END_MU - 1e-3, **RED_CELL)
     eq = fe.solve(below, accuracy=1e-9)[0]
     assert eq.info["error_estimate"] < 1e-8
     check = bvp.verify(eq, tol=1e-6)
     assert eq.internal_pressure_ratio + 1.0 == pytest.approx(1.02487e-3, rel=1e-4)
     assert check.internal_pressure_ratio == pytest.approx(eq.internal_pressure_ratio, abs=1e-8)
-    for mu in (3.2, 3.5, 5.0):
+    for mu in (TENSION_END_MU + 1e-4, TENSION_END_MU + 0.01, TENSION_END_MU + 0.5):
         beyond = end_of(fe.solve, Problem(mu=mu, **RED_CELL))
         assert beyond.kind == "pipette_tension_vanishes"
         assert beyond.at == pytest.approx(TENSION_END_MU, rel=1e-7)
@@ -316,3 +316,49 @@ def test_fig1_follow_from_an_fe_equilibrium():
     branch = shooting.follow(scene, "contact.diameter", start, bounds=(4.0, 4.5), direction=-1.0)
     fold = next(e for e in branch.events if e.kind == "fold")
     assert fold.point.lam == pytest.approx(FIG1_FOLD_DC_UM, rel=1e-7)
+
+
+# ---- where the membrane first goes into compression (for the lead's decision on issue 15) -------
+HOOP_COMPRESSION_MU = 1.2057103   # the cylinder's smallest hoop tension crosses zero (FE and bvp alike)
+
+
+def cylinder_hoop_minimum(eq) -> float:
+    """The smallest hoop tension on the cylinder, exactly (units of Pp Rp / 2): tau_m = P_c + 1
+    there and tau_phi = tau_m - mu (r0^2 - 1 / r0^2) with r = 1 (the shear law,
+    femcapsule.membrane), smallest where r0 is largest on [a_cap, a_t] (the equator of the
+    reference sphere, a = A / 2, when the cylinder holds it)."""
+    ref = SphereReference(eq.problem.area)
+    a = np.clip(eq.problem.area / 2, eq.cap_area, eq.wall_exit)
+    r0sq = float(ref.radius_squared(a))
+    return eq.internal_pressure_ratio + 1.0 - eq.problem.mu * (r0sq - 1.0 / r0sq)
+
+
+def test_hoop_tension_turns_compressive_long_before_the_end():
+    """On the red cell the hoop tension on the cylinder, tau_phi = P_c + 1 - mu (r0^2 - r0^-2),
+    crosses zero at mu = 1.2057103 (P_bar = 1.66), far before the tension in the pipette vanishes
+    (mu = 3.034): from there on the membrane on the wall is compressed around its circumference
+    (wrinkling, outside a model without bending stiffness), and the free region follows at mu ~
+    1.22 (its sampled minimum 0.027 at mu = 1.2068, 0.0077 at 1.215), the cap near mu ~ 1.9. The
+    crossing, by a secant on FE solutions (accuracy 1e-8) and on solve_bvp solutions started from
+    them (tol 1e-8), agrees to 1e-6 (achieved 1.2e-10); the cap and the free region are still in
+    tension there. Not an end of the family in the model of physics.md (compression is not listed
+    among its ends; Pc < 0 buckling is a flag): recorded for the lead's decision."""
+    def hoop(method, mu):
+        eq = fe.solve(Problem(mu=mu, **RED_CELL), accuracy=1e-8)[0]
+        return cylinder_hoop_minimum(bvp.verify(eq, tol=1e-8) if method == "bvp" else eq)
+
+    crossings = {}
+    for method in ("fe", "bvp"):
+        (m0, g0), (m1, g1) = [(mu, hoop(method, mu)) for mu in (1.20, 1.21)]
+        assert g0 > 0.0 > g1
+        while abs(m1 - m0) > 1e-9:      # the secant method on the hoop minimum (smooth in mu)
+            m0, g0, m1 = m1, g1, m1 - g1 * (m1 - m0) / (g1 - g0)
+            g1 = hoop(method, m1)
+        crossings[method] = m1
+    assert crossings["fe"] == pytest.approx(HOOP_COMPRESSION_MU, rel=1e-5)
+    assert crossings["bvp"] == pytest.approx(crossings["fe"], rel=1e-6)
+    at = fe.solve(Problem(mu=HOOP_COMPRESSION_MU, **RED_CELL), accuracy=1e-8)[0]
+    prof = at.profile
+    assert abs(cylinder_hoop_minimum(at)) < 1e-4
+    assert prof.select(CAP).tau_phi.min() > 0.5 and prof.select(FREE).tau_phi.min() > 0.01
+    assert prof.tau_m.min() > 1.0 and at.internal_pressure_ratio + 1.0 > 1.3

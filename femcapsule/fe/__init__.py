@@ -124,7 +124,7 @@ from ..geometry import HEMISPHERE_AREA, Problem
 from ..result import Equilibrium
 from . import numba_policy, pressureless
 from .bordered import Border, bordered_solve
-from .continuation import reach_mu
+from .continuation import locate_floor_from, reach_mu
 from ..geometry import fast_reference
 from .discretization import Discretization, discretization
 from .estimate import (MAX_ELEMENTS, UNUSABLE_ACCURACY_FACTOR, UNUSABLE_ESTIMATE, estimate_and_refine,
@@ -247,7 +247,7 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
                 system, state, ev, report, final_eq = estimate_and_refine(
                     system, state, ev, tol=tol, accuracy=accuracy, max_elements=max_elements, history=history,
                     half=half)
-                check_feasible(problem, state)
+                check_refined(problem, system, state, tol=tol, max_iterations=max_iterations, history=history)
                 break
             except (NotConverged, InfeasibleGeometry) as exc:
                 failures.append(exc)
@@ -316,6 +316,37 @@ def check_feasible(problem: Problem, state: State) -> None:
     on the wall has negative length (cannot seal) or the tension in the pipette vanishes
     (:func:`femcapsule.families.check_sealed`)."""
     families.check_sealed(problem, state.pc, state.cylinder_length)
+
+
+# the second solve of :func:`check_refined`, this fraction of mu before the target
+FLOOR_SECOND_POINT = 1e-3
+
+
+def check_refined(problem: Problem, system: System, state: State, *, tol, max_iterations, history) -> None:
+    """:func:`check_feasible` for the refined solution. Where only the refinement takes P_c + 1
+    through families.TENSION_FLOOR (targets just past the end of the family: the solve's first
+    mesh puts that end later), the end is located from there (a second solve FLOOR_SECOND_POINT
+    of mu before the target, then :func:`continuation.locate_floor_from`) and raised with its
+    value, as the continuation raises it."""
+    try:
+        check_feasible(problem, state)
+    except InfeasibleGeometry as exc:
+        end = getattr(exc, "family_end", None)
+        if end is None or end.kind != families.TENSION_VANISHES or problem.mu <= 0.0:
+            raise
+        target = float(problem.mu)
+        second_mu = target * (1.0 - FLOOR_SECOND_POINT)
+        try:
+            system.mu = second_mu
+            second, _, _ = newton(system, state, tol=tol, max_iterations=max_iterations, history=history,
+                                  stage=f"mu={second_mu:.10g} (locating the tension floor)")
+        except NotConverged:
+            raise exc from None
+        finally:
+            system.mu = target
+        at = locate_floor_from(system, (second_mu, second), (target, state), tol=tol, max_iterations=max_iterations,
+                               history=history)
+        raise families.tension_vanishes(at, families.shear_modulus(problem), target).error() from None
 
 
 def _distinct(solutions: list[Equilibrium], rtol: float = 1e-8) -> list[Equilibrium]:

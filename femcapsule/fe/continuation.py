@@ -83,6 +83,7 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
     parameter = families.shear_modulus(system.problem)
     rp = system.problem.pipette_radius_um
     ev = None
+    resolved = (state, t)   # the last point with P_c + 1 >= TENSION_END (or the start)
     while t < 1.0:
         t_next = min(1.0, t + dt)
         set_parameter(system, t_next)
@@ -103,6 +104,16 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
         except NotConverged as exc:
             dt *= 0.5
             if dt < min_step:
+                if (in_mu_only and len(points) >= 2 and points[-1].pc is not None and points[-2].pc is not None
+                        and points[-1].pc < points[-2].pc and state.pc + 1.0 < families.TENSION_END
+                        and TENSION_REFINE * system.disc.elements <= TENSION_MAX_ELEMENTS):
+                    # the tension in the pipette is vanishing and the cap's layer at the wall is no
+                    # longer resolved (Newton stagnates at residuals ~1e-4 on P2/64 near P_c + 1 =
+                    # 2e-3): follow the rest of the path on a finer mesh
+                    # (from the last point with P_c + 1 >= TENSION_END: closer to the end the coarse
+                    # solution is too far from the fine one to start Newton)
+                    return _follow_finer(system, *resolved, set_parameter, tol=tol, max_iterations=max_iterations,
+                                         history=history, describe=describe, min_step=min_step)
                 end = families.classify_end(points, target, parameter, stalled_at=system.mu, rp_um=rp)
                 if end is not None:
                     raise end.error() from None
@@ -122,6 +133,8 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
         prev = (t, *system.pack(state))
         state, t = new_state, t_next
         points.append(path_point(system, state))
+        if system.pc_fixed is None and state.pc + 1.0 >= families.TENSION_END:
+            resolved = (state, t)
         # the family ends where the cylinder length crosses zero (a solution exists only with
         # Lcyl >= 0: following it through unsealed shapes costs most of an infeasible solve and
         # reports nothing physical) or where P_c reaches -1
@@ -142,6 +155,33 @@ def follow(system: System, state: State, set_parameter, *, tol, max_iterations, 
             raise end.error()
         dt = min(2.0 * dt, max_step)
     return state, ev
+
+
+TENSION_REFINE = 4        # a path stalled as the tension vanishes goes on with this many times the elements
+
+
+def _follow_finer(system: System, state: State, t: float, set_parameter, *, tol, max_iterations, history, describe,
+                  min_step):
+    """The rest of a path (from ``t``, where ``state`` is converged on ``system``) followed on a
+    mesh of TENSION_REFINE times the elements (same order and maps): returns (state, ev) at the
+    path's end on ``system``'s own mesh (a Newton solve from the finer solution), or raises what
+    the finer path raises (its located end: InfeasibleGeometry); NotConverged when the finer
+    solution cannot be brought back to ``system``'s mesh."""
+    fine = system.like(discretization(system.disc.order, TENSION_REFINE * system.disc.elements))
+    set_parameter(fine, t)
+    start, _, _ = newton(fine, transfer(system, state, fine), tol=tol, max_iterations=max_iterations, history=history,
+                         stage=f"{describe(t)} on P{fine.disc.order}/{fine.disc.elements}")
+    span = 1.0 - t
+
+    def rest(sys_, tau):
+        set_parameter(sys_, t + tau * span)
+
+    fine_state, _ = follow(fine, start, rest, tol=tol, max_iterations=max_iterations, history=history,
+                           describe=lambda tau: f"{describe(t + tau * span)} on P{fine.disc.order}/{fine.disc.elements}",
+                           min_step=min(0.5, min_step / span))
+    set_parameter(system, 1.0)
+    return newton(system, transfer(fine, fine_state, system), tol=tol, max_iterations=max_iterations,
+                  history=history, stage=f"{describe(1.0)} (from P{fine.disc.order}/{fine.disc.elements})")[:2]
 
 
 SEAL_LOSS_TOL = 1e-10     # mu of a located seal loss, relative
@@ -304,13 +344,21 @@ def locate_tension_floor(system: System, prev, state1: State, mu0: float, mu1: f
                          history) -> float:
     """mu where the family's P_c + 1 falls through families.TENSION_FLOOR, between the converged
     path points at ``mu0`` (``prev`` = (t, field unknowns, scalar unknowns), above the floor) and
-    ``mu1`` (``state1``, at or below it), located on ``system``'s mesh and then on meshes of 2, 4 ...
-    times its elements (same order and maps) until two agree to TENSION_MESH_RTOL or the mesh
-    reaches TENSION_MAX_ELEMENTS (see there). Returns the finest mesh's value; when a refinement
-    fails, the last mesh's (and when even the first secant fails, the linear interpolation of
-    P_c + 1 between the two points). ``system`` is left at its own mesh, at mu1."""
+    ``mu1`` (``state1``, at or below it): :func:`locate_floor_from` with these two."""
     _, u0, s0 = prev
-    state0 = system.unpack(u0, s0, state1)
+    return locate_floor_from(system, (mu0, system.unpack(u0, s0, state1)), (mu1, state1), tol=tol,
+                             max_iterations=max_iterations, history=history)
+
+
+def locate_floor_from(system: System, first, second, *, tol, max_iterations, history) -> float:
+    """mu where P_c + 1 = families.TENSION_FLOOR on the family through the two (mu, state) pairs
+    ``first`` and ``second`` (converged on ``system``'s mesh, near the event, either side),
+    located on ``system``'s mesh and then on meshes of 2, 4 ... times its elements (same order and
+    maps) until two agree to TENSION_MESH_RTOL or the mesh reaches TENSION_MAX_ELEMENTS (see
+    there). Returns the finest mesh's value; when a refinement fails, the last mesh's (and when
+    even the first secant fails, the linear interpolation of P_c + 1 between the two pairs).
+    ``system`` is left at its own mesh, at the second pair's mu."""
+    (mu0, state0), (mu1, state1) = first, second
     floor = families.TENSION_FLOOR
     g0, g1 = state0.pc + 1.0 - floor, state1.pc + 1.0 - floor
     located = mu0 + (mu1 - mu0) * g0 / (g0 - g1) if g0 != g1 else mu1

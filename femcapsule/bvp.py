@@ -317,16 +317,19 @@ def _fresh(sol, nodes: int = TENSION_NODES):
     return mesh, sol.sol(mesh)
 
 
-def _approach_tension_floor(system: _System, sol, path, target_mu: float, tol, max_nodes, deadline, history) -> float:
-    """mu where P_c + 1 falls through families.TENSION_FLOOR, from the continuation's last solution
-    ``sol`` (``path``: its last two (s, P_c, Lcyl), s = mu / target_mu, P_c + 1 falling).
+def _approach_tension_floor(system: _System, sol, path, target_mu: float, tol, max_nodes, deadline, history,
+                            trace):
+    """Go on from the continuation's last solution ``sol`` (``path``: its last two (s, P_c, Lcyl),
+    s = mu / target_mu, P_c + 1 falling) to where P_c + 1 falls through families.TENSION_FLOOR.
 
     Steps in mu aimed just beyond the floor, predicted by extrapolating sqrt(P_c + 1) linearly
-    (P_c + 1 ~ c (mu* - mu)^2 near the end), each a solve_bvp started from the last solution
-    resampled on a fresh uniform mesh (:func:`_fresh`); a failed step is halved. Once a solution
-    is at or below the floor, the crossing is located by :func:`_locate_seal_loss` on
-    P_c + 1 - TENSION_FLOOR (Illinois, solve_bvp solves). Returns the located mu; NotConverged
-    when no solution below the floor is found within TENSION_SOLVES solves."""
+    (P_c + 1 ~ c (mu* - mu)^2 near the end), no further than the target, each a solve_bvp started
+    from the last solution resampled on a fresh uniform mesh (:func:`_fresh`); a failed step is
+    halved; solutions are appended to ``trace``. Once a solution is at or below the floor, the
+    crossing is located by :func:`_locate_seal_loss` on P_c + 1 - TENSION_FLOOR (Illinois,
+    solve_bvp solves) and raised as the ``pipette_tension_vanishes`` FamilyEnd (InfeasibleGeometry).
+    Returns the solution at the target when the family reaches it above the floor; NotConverged
+    when neither happens within TENSION_SOLVES solves."""
     floor = families.TENSION_FLOOR
     pressure = lambda p: _pressure_and_cylinder(system, p)[0] + 1.0 - floor
 
@@ -344,7 +347,7 @@ def _approach_tension_floor(system: _System, sol, path, target_mu: float, tol, m
                 raise NotConverged("bvp: P_c + 1 is not falling towards the tension floor", history)
             s_floor = s_done + (w1 - math.sqrt(floor)) * (s_done - s_prev) / (w0 - w1)
             step = 1.1 * (s_floor - s_done)
-        s_new = s_done + step
+        s_new = min(1.0, s_done + step)
         set_mu(s_new)
         mesh, y = _fresh(sol)
         trial, ok = _run(system, mesh, y, sol.p, tol, max_nodes, deadline)
@@ -353,10 +356,14 @@ def _approach_tension_floor(system: _System, sol, path, target_mu: float, tol, m
             step *= 0.5
             continue
         g_new = pressure(trial.p)
+        trace.append((s_new, *_pressure_and_cylinder(system, trial.p)))
         if g_new <= 0.0:
             located = _locate_seal_loss(system, set_mu, (s_done, sol, g_done), (s_new, trial, g_new), tol, max_nodes,
                                         deadline, history, value=pressure)
-            return located * target_mu
+            parameter = families.shear_modulus(system.problem)
+            raise families.tension_vanishes(located * target_mu, parameter, target_mu).error()
+        if s_new >= 1.0:
+            return trial
         s_prev, g_prev, s_done, g_done, sol, step = s_done, g_done, s_new, g_new, trial, None
     raise NotConverged("bvp: no solution below the tension floor found", history)
 
@@ -506,9 +513,15 @@ def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, family: int, tol,
                 return families.tension_vanishes(s * problem.mu, mu_parameter, problem.mu)
 
             stage = "shear"
-            sol = _continue(system, set_mu, sol, tol, max_nodes, deadline, history,
-                            first_step=0.5, trace=trace, stop=physical_end, seal_end=seal_end,
-                            tension_end=tension_end)
+            try:
+                sol = _continue(system, set_mu, sol, tol, max_nodes, deadline, history,
+                                first_step=0.5, trace=trace, stop=physical_end, seal_end=seal_end,
+                                tension_end=tension_end)
+            except _TensionNear as near:
+                # the solution at the target, or the located end raised (InfeasibleGeometry);
+                # NotConverged: the end as the continuation extrapolates it (below)
+                sol = _approach_tension_floor(system, near.sol, near.path, problem.mu, tol, max_nodes, deadline,
+                                              history, trace)
             path = "fluid start continued in mu"
         if problem.pressureless:
             stage = "pressure"
@@ -522,15 +535,6 @@ def _follow(problem: Problem, cap: str, fluid_eq: Equilibrium, family: int, tol,
             sol = _continue(system, set_pressure, sol, tol, max_nodes, deadline, history)
             path += ", then in Pc to 0"
         calls += len(history)
-    except _TensionNear as near:
-        try:
-            at = _approach_tension_floor(system, near.sol, near.path, problem.mu, tol, max_nodes, deadline, history)
-        except NotConverged:
-            at = None     # the approach failed: the end as the continuation extrapolates it
-        end = families.tension_vanishes(at, mu_parameter, problem.mu) if at is not None else families.classify_end(
-            [(s * problem.mu, p_c, lcyl) for s, p_c, lcyl in trace], problem.mu, mu_parameter,
-            tension_end=EARLY_TENSION_END, rp_um=problem.pipette_radius_um)
-        return "infeasible", families.labelled(end, origin)
     except InfeasibleGeometry as exc:
         end = getattr(exc, "family_end", None) or families.FamilyEnd(families.FOLD, None, str(exc))
         return "infeasible", families.labelled(end, origin)

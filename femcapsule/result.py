@@ -417,6 +417,18 @@ class Equilibrium:
                     on_wall[idx[pick]] = True
         return self.internal_pressure_ratio + 1.0 - prof.tau_phi[on_wall] / 2.0
 
+    def _wall_hoop_tension(self, samples: int = 257) -> np.ndarray:
+        """tau_phi on the cylinder on a fine sampling of [a_cap, a_t] (r = 1, tau_m = P_c + 1 there,
+        the shear law of femcapsule.membrane): its minimum, where r0 is largest, can lie between the
+        profile's few cylinder points."""
+        from .membrane import stretch, tau_phi_from_tau_m
+
+        if not self.cylinder_length > 0 or self.problem.mu == 0 or self.bending is not None:
+            return np.empty(0)  # (with bending the wall's tension is the method's: its profile has it)
+        a = np.linspace(self.cap_area, self.wall_exit, samples)
+        lam = stretch(np.ones_like(a), self.problem.reference.radius_squared(a))
+        return tau_phi_from_tau_m(self.internal_pressure_ratio + 1.0, lam, self.problem.mu)
+
     # ---- validity ------------------------------------------------------------------------
     @property
     def warnings(self) -> "Warnings":
@@ -434,6 +446,16 @@ class Equilibrium:
             out.append(
                 f"negative wall reaction (min N = {reaction.min() * p.suction_Pa:.4g} Pa, N/Pp = "
                 f"{reaction.min():.6g}): the membrane would leave the pipette wall"
+            )
+        tensions = np.concatenate([self.profile.tau_m, self.profile.tau_phi, self._wall_hoop_tension()])
+        if tensions.size and tensions.min() < -1e-9:
+            # an ideal membrane cannot carry compression: it wrinkles (the family goes on in the
+            # model, e.g. the red cell's hoop tension on the wall turns negative at mu = 1.206, long
+            # before its end where the tension in the pipette vanishes at mu = 3.034)
+            which = "hoop" if tensions.min() < self.profile.tau_m.min(initial=math.inf) else "meridional"
+            out.append(
+                f"compressive {which} tension (min {tensions.min() * p.tension_scale_mN_per_m:.4g} mN/m, "
+                f"{tensions.min():.4g} Pp Rp / 2): the membrane would wrinkle (outside the model)"
             )
         free = self.profile.select(FREE)
         if free.z.size:

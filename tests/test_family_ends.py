@@ -362,3 +362,13 @@ def test_hoop_tension_turns_compressive_long_before_the_end():
     assert abs(cylinder_hoop_minimum(at)) < 1e-4
     assert prof.select(CAP).tau_phi.min() > 0.5 and prof.select(FREE).tau_phi.min() > 0.01
     assert prof.tau_m.min() > 1.0 and at.internal_pressure_ratio + 1.0 > 1.3
+
+
+def test_compression_is_a_validity_warning_from_the_located_crossing():
+    """The warning "compressive hoop tension" appears from the located crossing on (mu = 1.2057103,
+    test above), not before: 1e-4 below it the equilibrium has no warning, 1e-4 above it has it, on
+    the cylinder, where the profile's few wall points would miss the minimum."""
+    below, above = (fe.solve(Problem(mu=HOOP_COMPRESSION_MU * (1 + d), **RED_CELL))[0] for d in (-1e-4, 1e-4))
+    assert not [w for w in below.warnings if "compressive" in w]
+    assert [w for w in above.warnings if w.startswith("compressive hoop tension")]
+    assert np.min(above.profile.tau_phi) > 0  # the sampled profile itself is still in tension

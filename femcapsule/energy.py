@@ -153,7 +153,17 @@ def _analyse(eq: Equilibrium) -> Analysis:
 def annotate(eq: Equilibrium) -> Equilibrium:
     """Set ``eq.energy``, ``eq.release_rate`` and ``eq.stability`` from :func:`analyse` (in place;
     returns ``eq``). A Ritz problem that cannot be solved leaves them None and says so in the
-    equilibrium's warnings: the equilibrium itself is not in question."""
+    equilibrium's warnings: the equilibrium itself is not in question.
+
+    With bending (``eq.bending`` set) the Ritz functional, which has no bending energy, does not
+    apply: E and G are the bending method's own (``info["potential_energy"]``, ``info["release_rate"]``:
+    quadrature of the solution and a central difference of E in the contact, checked against the
+    contact-curvature identity G = kappa_bar Dk^2 / 4 in tests/test_fe_bending.py), and the stability
+    is not established (said in the warnings)."""
+    if eq.bending is not None:
+        eq.energy, eq.release_rate = eq.info.get("potential_energy"), eq.info.get("release_rate")
+        eq.info.warnings.append("stability not established: the Ritz check of the energy has no bending energy")
+        return eq
     try:
         found = analyse(eq)
     except (ValueError, ArithmeticError, np.linalg.LinAlgError, FloatingPointError) as exc:

@@ -83,8 +83,8 @@ PATHS = {"cmc": "exact fluid solution", "fe": "fluid equilibrium at this scene c
 
 REGISTRY = {m.name: m for m in (
     Method("cmc", "cmc", "exact fluid solution (unduloids), every equilibrium", fluid_only=True),
-    Method("fe", "fe", "finite elements (scikit-fem), shear", ("order", "elements", "cap", "tolerance"),
-           start="equilibrium"),
+    Method("fe", "fe", "finite elements (scikit-fem), shear and bending", ("order", "elements", "cap", "tolerance"),
+           start="equilibrium", bending=True),
     Method("shooting", "shooting", "shooting (DOP853 + Newton), shear", ("cap", "tolerance"), start="unknowns"),
     Method("bvp", "bvp", "collocation (scipy solve_bvp), shear", ("cap", "tolerance")),
 )}

@@ -103,6 +103,10 @@ Package layout (one concept per module; imports point down this list)
 ``pressureless``      the paths to the pressure-less variant (P_c = 0)
 ``postprocess``       arc length, height, Profile and Equilibrium of a solution
 ``estimate``          Richardson error estimate and refinement
+``bending``           shear + Helfrich bending: the mixed cG(k) system (fields r, theta, k_m, Q,
+                      tau_m), exact complex-step Jacobian, Newton (docs/model.md, "Bending")
+``bending_solve``     its start from kappa = 0, continuation in kappa, estimate, energy E and G,
+                      the Equilibrium with its Bending record
 ``__init__``          :func:`solve`: starts, solve, feasibility, estimate, info, merging
 ====================  ===========================================================================
 
@@ -154,6 +158,10 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
     problem : Problem
         Dimensionless problem; ``problem.mu >= 0``, ``problem.reference`` gives r0(a),
         ``problem.pressureless`` selects P_c = 0 with the volume free (needs mu > 0).
+        ``problem.kappa > 0`` solves the model with bending stiffness
+        (:func:`femcapsule.fe.bending_solve.solve`: the result at kappa = 0 continued in kappa; the
+        options ``mesh`` is ignored, ``tol`` raised to >= 1e-10 and ``max_elements`` capped at 2048
+        there; ValueError with ``problem.pressureless`` or ``cap = "hemisphere"``).
     order : {1, 2}
         Lagrange order of the trial space (``ElementLineP1``, ``ElementLineP2``).
     elements : int
@@ -211,6 +219,15 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
     """
     if cap not in CAP_MODELS:
         raise ValueError(f"cap must be one of {CAP_MODELS}, got {cap!r}")
+    if problem.kappa > 0:
+        # shear + bending: the mixed formulation of fe/bending.py, continued in kappa from this
+        # function's own result at kappa = 0 (so kappa = 0 is exactly the code path below)
+        if problem.pressureless:
+            raise ValueError("the pressure-less variant has no bending model (capsule.bending_modulus must be 0)")
+        from .bending_solve import solve as solve_bending
+
+        return solve_bending(problem, order=order, elements=elements, cap=cap, tol=max(tol, 1e-10),
+                             accuracy=accuracy, max_elements=min(max_elements, 2048), initial=initial)
     if mesh not in MESH_MODES:
         raise ValueError(f"mesh must be one of {MESH_MODES}, got {mesh!r}")
     if accuracy is not None and not (accuracy > 0):

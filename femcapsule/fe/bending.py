@@ -1,0 +1,322 @@
+"""The shear + Helfrich bending equilibrium by finite elements: a mixed cG(k) formulation with the
+meridional curvature k and the transverse shear Q as extra fields (docs/model.md, "Bending").
+
+Dimensionless as the rest of :mod:`femcapsule.fe` (lengths / Rp, tensions / (Pp Rp / 2),
+kappa_bar = 2 kappa / (Pp Rp^3) = ``problem.kappa``). On each region (the cap in the pipette and
+the free region, each mapped to xi in [0, 1]) the fields r, theta, k (= dtheta/ds), Q (= kappa_bar
+d(k + k_phi)/ds, the transverse shear) and tau (= tau_m, the meridional stress resultant) are in
+the continuous Lagrange space V_k (k = 1, 2), tested with the discontinuous space one degree lower
+(Legendre polynomials per element): the cG(k) Petrov-Galerkin method of the package, now for five
+first-order equations in s (s_xi = a_xi / (2 pi r)):
+
+    r'  = cos(theta)
+    theta' = k
+    k'  = Q / kappa_bar - cos(theta) (k - k_phi) / r                 (M = kappa_bar (k + k_phi), Q = M')
+    Q'  = tau k + tau_phi k_phi - p - Q cos(theta) / r              (normal balance)
+    F'  = 0,  F = r (tau sin(theta) - Q cos(theta)) - p r^2 / 2      (axial balance, conservation form)
+
+with k_phi = sin(theta) / r, tau_phi = tau - D(lambda_phi^2) - kappa_bar (k_phi^2 - k^2) (the shear law
+of :mod:`femcapsule.membrane` plus the Helfrich in-plane stress) and p = 2 (P_c + 1) in the cap,
+2 P_c in the free region. Boundary conditions (physics.md): cap: r(0) = 0, theta(0) = 0, Q(0) = 0
+(regular pole), r(1) = 1, theta(1) = pi/2, k(1) = 0 (meets the wall, curvature continuous); free:
+r(0) = 1, theta(0) = pi/2, k(0) = 0, tau(0) = P_c + 1 (leaves the wall; the wall's line reaction is
+radial so the axial force, here tau_m, is continuous; Q may jump), r(1) = rc, theta(1) = pi + alpha
+(tangent to the sphere; k(1) is free: the curvature jump is an output). Scalars a_cap, a_t, P_c
+with the volume constraint. Count per region: 5 k N weak rows + 6 boundary rows = 5 (k N + 1) + 1.
+
+The Jacobian is exact: each element's rows depend only on its own nodal values and the region's
+scalars, so a complex-step derivative per local unknown, taken on all elements at once (5 (k + 1)
++ 3 evaluations of the vectorised element residual), gives every element Jacobian to round-off.
+Everything here is plain arithmetic (complex-safe); r0(a)^2 of the reference is extended to complex
+a by its exact derivative. Failure modes: r <= 0 at a quadrature point gives a non-finite
+residual (Newton backtracks); kappa_bar <= 0 is refused (ValueError).
+
+Mesh: a_cap g_c(xi)^2 in the cap, g_c = xi + beta sin(pi xi) / pi (clustered at the wall end),
+a_t + g_f(xi) (a_rim - a_t) in the free region, g_f = xi - beta sin(2 pi xi) / (2 pi) (clustered at both
+ends): end elements 1 - beta times the mean, for the boundary layers of width sqrt(kappa_bar / tau).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ..errors import NotConverged
+from ..geometry import HALF_PI, TWO_PI, Problem
+from ..membrane import shear_difference_x
+
+N_FIELDS = 5
+R, THETA, K, Q, TAU = range(N_FIELDS)
+REGIONS = ("cap", "free")
+COMPLEX_STEP = 1e-30
+# a residual within this factor of the tolerance that Newton cannot reduce further is round-off (the
+# curvature rows carry Q / kappa_bar: their round-off is ~1e-16 / kappa_bar): accepted as converged
+ROUND_OFF = 100.0
+
+
+@functools.lru_cache(maxsize=8)
+def element_plan(order: int):
+    """Local nodes eta_j = j / order, Gauss points (order + 2) and weights on [0, 1], the Lagrange
+    trial basis and its eta-derivative there (n_nodes, G), the Legendre test basis (order, G), its
+    derivative, and its values at eta = 0 and 1 (order,)."""
+    eta = np.linspace(0.0, 1.0, order + 1)
+    x, w = np.polynomial.legendre.leggauss(order + 2)
+    g, wg = 0.5 * (x + 1.0), 0.5 * w
+    basis, dbasis = lagrange(eta, g)
+    tests = [np.polynomial.legendre.Legendre.basis(j, domain=[0.0, 1.0]) for j in range(order)]
+    v = np.array([t(g) for t in tests])
+    dv = np.array([t.deriv()(g) for t in tests])
+    ends = np.array([[t(0.0), t(1.0)] for t in tests])
+    return eta, g, wg, basis, dbasis, v, dv, ends
+
+
+def lagrange(nodes, x):
+    """Lagrange basis on ``nodes`` and its derivative at the points ``x``: two (len(nodes), len(x))."""
+    x = np.asarray(x, dtype=float)
+    n = len(nodes)
+    val, der = np.ones((n, x.size)), np.zeros((n, x.size))
+    for i in range(n):
+        others = [j for j in range(n) if j != i]
+        denom = np.prod([nodes[i] - nodes[j] for j in others])
+        val[i] = np.prod([x - nodes[j] for j in others], axis=0) / denom if others else 1.0
+        for m in others:
+            der[i] += np.prod([x - nodes[j] for j in others if j != m], axis=0) / denom
+    return val, der
+
+
+def grading(xi, beta: float, kind: str):
+    """(g, g') of the graded maps of the module docstring (kind "cap": clustered at xi = 1; "free":
+    at both ends). beta in [0, 1): 0 is uniform."""
+    if kind == "cap":
+        return xi + beta * np.sin(math.pi * xi) / math.pi, 1.0 + beta * np.cos(math.pi * xi)
+    return xi - beta * np.sin(TWO_PI * xi) / TWO_PI, 1.0 - beta * np.cos(TWO_PI * xi)
+
+
+def material(kind: str, xi, beta: float, a0, a1):
+    """a(xi), a_xi for a region (cap: a = a1 g^2 with a0 = 0; free: a = a0 + g (a1 - a0))."""
+    g, gx = grading(xi, beta, kind)
+    if kind == "cap":
+        return a1 * g * g, 2.0 * a1 * g * gx
+    return a0 + g * (a1 - a0), gx * (a1 - a0)
+
+
+class BendingSystem:
+    """Residual and exact sparse Jacobian of the bending equilibrium of ``problem`` on ``elements``
+    elements of order ``order`` per region, mesh grading ``beta``, bending modulus ``kappa``
+    (kappa_bar; can be changed between solves for continuation).
+
+    Unknown vector: cap fields (5, n) then free fields (5, n) (n = order elements + 1 nodes, field
+    major), then a_cap, a_t, P_c. Rows: per region 5 (order elements) weak rows (equation major)
+    then its 6 boundary rows; last the volume row."""
+
+    def __init__(self, problem: Problem, order: int, elements: int, beta: float, kappa: float):
+        if order not in (1, 2):
+            raise ValueError(f"order must be 1 or 2, got {order!r}")
+        if not kappa > 0:
+            raise ValueError(f"kappa_bar must be > 0, got {kappa!r}")
+        self.problem, self.order, self.elements, self.beta, self.kappa = problem, order, elements, beta, kappa
+        self.nodes_per_region = order * elements + 1
+        self.size = 2 * N_FIELDS * self.nodes_per_region + 3
+        self.h = 1.0 / elements
+        self.plan = element_plan(order)
+        g = self.plan[1]
+        self.xi_q = (np.arange(elements)[:, None] + g[None, :]) * self.h        # (N, G)
+        self.xi_nodes = np.linspace(0.0, 1.0, self.nodes_per_region)
+        self.alpha = problem.contact_half_angle
+        self._pattern = None
+
+    # ---- layout ------------------------------------------------------------------------------
+    def split(self, u):
+        n = self.nodes_per_region
+        cap = u[: N_FIELDS * n].reshape(N_FIELDS, n)
+        free = u[N_FIELDS * n: 2 * N_FIELDS * n].reshape(N_FIELDS, n)
+        return cap, free, u[-3], u[-2], u[-1]
+
+    def element_values(self, fields):
+        """(N, 5, order + 1) nodal values of each element from (5, n) region fields."""
+        idx = self.order * np.arange(self.elements)[:, None] + np.arange(self.order + 1)[None, :]
+        return fields[:, idx].transpose(1, 0, 2)
+
+    def region_scalars(self, region, a_cap, a_t, pc):
+        if region == "cap":
+            return 0.0, a_cap, 2.0 * (pc + 1.0)
+        return a_t, self.problem.rim_area, 2.0 * pc
+
+    def r0sq(self, a):
+        """r0(a)^2, extended to complex a by its derivative (exact for a complex step)."""
+        ref = self.problem.reference
+        if np.iscomplexobj(a):
+            ar = a.real
+            return ref.radius_squared(ar) + 1j * a.imag * ref.d_radius_squared(ar)
+        return ref.radius_squared(a)
+
+    # ---- the element residual ----------------------------------------------------------------
+    def element_residual(self, region, ue, a0, a1, p):
+        """Weak rows (N, 5, order) and volume contributions (N,) of every element of a region."""
+        _, _, wg, basis, dbasis, v, dv, ends = self.plan
+        kap, mu = self.kappa, self.problem.mu
+        u = ue @ basis                                  # (N, 5, G)
+        u_xi = (ue @ dbasis) / self.h
+        r, th, k, q, tau = (u[:, i] for i in range(N_FIELDS))
+        a, a_xi = material(region, self.xi_q, self.beta, a0, a1)
+        s_xi = a_xi / (TWO_PI * r)
+        c, s = np.cos(th), np.sin(th)
+        kphi = s / r
+        tau_phi = tau - shear_difference_x(r * r / self.r0sq(a), mu) - kap * (kphi * kphi - k * k)
+        f = (c, k, q / kap - c * (k - kphi) / r, tau * k + tau_phi * kphi - p - q * c / r)
+        rows = np.empty((ue.shape[0], N_FIELDS, self.order), dtype=np.result_type(ue, a0, a1, p))
+        for i in range(4):
+            rows[:, i, :] = ((u_xi[:, i] - s_xi * f[i]) * wg) @ v.T
+        axial = r * (tau * s - q * c) - 0.5 * p * r * r
+        # the axial force at the element's ends, from the end nodes (exact conservation at vertices)
+        fe = [ue[:, R, j] * (ue[:, TAU, j] * np.sin(ue[:, THETA, j]) - ue[:, Q, j] * np.cos(ue[:, THETA, j]))
+              - 0.5 * p * ue[:, R, j] ** 2 for j in (0, -1)]
+        rows[:, 4, :] = (fe[1][:, None] * ends[:, 1] - fe[0][:, None] * ends[:, 0] - (axial * wg) @ dv.T) / self.h
+        volume = ((0.5 * r * s * a_xi) * wg).sum(axis=1) * self.h
+        return rows, volume
+
+    # ---- global residual and Jacobian --------------------------------------------------------
+    def boundary_rows(self, cap, free, pc):
+        rc = self.problem.contact_radius
+        return np.array([cap[R, 0], cap[THETA, 0], cap[Q, 0], cap[R, -1] - 1.0, cap[THETA, -1] - HALF_PI, cap[K, -1],
+                         free[R, 0] - 1.0, free[THETA, 0] - HALF_PI, free[K, 0], free[TAU, 0] - pc - 1.0,
+                         free[R, -1] - rc, free[THETA, -1] - math.pi - self.alpha])
+
+    def residual(self, u, jacobian: bool = False):
+        """(residual vector, sparse Jacobian or None, region volumes dict)."""
+        cap, free, a_cap, a_t, pc = self.split(u)
+        bc = self.boundary_rows(cap, free, pc)
+        parts, volumes = [], {}
+        for ir, (region, fields) in enumerate(zip(REGIONS, (cap, free))):
+            a0, a1, p = self.region_scalars(region, a_cap, a_t, pc)
+            rows, vol = self.element_residual(region, self.element_values(fields), a0, a1, p)
+            volumes[region] = float(vol.sum())
+            parts.append(rows.transpose(1, 0, 2).reshape(-1))
+            parts.append(bc[6 * ir: 6 * ir + 6])
+        prob = self.problem
+        parts.append([volumes["cap"] + 0.5 * (a_t - a_cap) + volumes["free"] - prob.indent_volume - prob.volume])
+        res = np.concatenate([np.asarray(x, dtype=float) for x in parts])
+        return res, (self.jacobian(u) if jacobian else None), volumes
+
+    def jacobian(self, u):
+        """The exact Jacobian (complex step per local unknown on all elements at once), CSC."""
+        cap, free, a_cap, a_t, pc = self.split(u)
+        n, N, kk = self.nodes_per_region, self.elements, self.order
+        nrow_region = N_FIELDS * kk * N + 6
+        vol_row = 2 * nrow_region
+        col_scalar = {"a_cap": self.size - 3, "a_t": self.size - 2, "pc": self.size - 1}
+        rows_i, cols_i, vals = [], [], []
+        e = np.arange(N)
+        # row index of (element, equation, test) in the region block
+        row_of = (np.arange(N_FIELDS)[None, :, None] * (kk * N) + kk * e[:, None, None]
+                  + np.arange(kk)[None, None, :])
+        for ir, (region, fields) in enumerate(zip(REGIONS, (cap, free))):
+            ue = self.element_values(fields).astype(complex)
+            a0, a1, p = self.region_scalars(region, a_cap, a_t, pc)
+            roff, coff = ir * nrow_region, ir * N_FIELDS * n
+            for fld in range(N_FIELDS):
+                for j in range(kk + 1):
+                    pert = ue.copy()
+                    pert[:, fld, j] += 1j * COMPLEX_STEP
+                    drows, dvol = (x.imag / COMPLEX_STEP for x in self.element_residual(region, pert, a0, a1, p))
+                    col = coff + fld * n + kk * e + j                       # (N,)
+                    rows_i.append((roff + row_of).ravel())
+                    cols_i.append(np.broadcast_to(col[:, None, None], drows.shape).ravel())
+                    vals.append(drows.ravel())
+                    rows_i.append(np.full(N, vol_row))
+                    cols_i.append(col)
+                    vals.append(dvol)
+            # the region's scalars: its free boundaries and P_c (through p)
+            scal = [("a_cap", (a0, a1 + 1j * COMPLEX_STEP, p))] if region == "cap" else \
+                [("a_t", (a0 + 1j * COMPLEX_STEP, a1, p))]
+            dp = 2.0 * 1j * COMPLEX_STEP
+            scal.append(("pc", (a0, a1, p + dp)))
+            for name, (b0, b1, bp) in scal:
+                drows, dvol = (x.imag / COMPLEX_STEP for x in self.element_residual(region, ue, b0, b1, bp))
+                rows_i.append((roff + row_of).ravel())
+                cols_i.append(np.full(drows.size, col_scalar[name]))
+                vals.append(drows.ravel())
+                rows_i.append(np.array([vol_row]))
+                cols_i.append(np.array([col_scalar[name]]))
+                vals.append(np.array([dvol.sum()]))
+        # boundary rows (linear)
+        bc_cols = [(0, R, 0), (0, THETA, 0), (0, Q, 0), (0, R, -1), (0, THETA, -1), (0, K, -1),
+                   (1, R, 0), (1, THETA, 0), (1, K, 0), (1, TAU, 0), (1, R, -1), (1, THETA, -1)]
+        for i, (ir, fld, node) in enumerate(bc_cols):
+            row = ir * nrow_region + N_FIELDS * kk * N + i % 6
+            rows_i.append(np.array([row]))
+            cols_i.append(np.array([ir * N_FIELDS * n + fld * n + (node % n)]))
+            vals.append(np.array([1.0]))
+        rows_i.append(np.array([nrow_region + N_FIELDS * kk * N + 3]))       # tau(0) - P_c - 1
+        cols_i.append(np.array([col_scalar["pc"]]))
+        vals.append(np.array([-1.0]))
+        rows_i.append(np.array([vol_row, vol_row]))                           # the cylinder's (a_t - a_cap) / 2
+        cols_i.append(np.array([col_scalar["a_t"], col_scalar["a_cap"]]))
+        vals.append(np.array([0.5, -0.5]))
+        jac = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows_i), np.concatenate(cols_i))),
+                            shape=(self.size, self.size))
+        return jac.tocsc()
+
+    # ---- values anywhere ---------------------------------------------------------------------
+    def evaluate_at(self, fields, xi):
+        """Field values (5, len(xi)) and their xi-derivatives at points xi of [0, 1]."""
+        xi = np.atleast_1d(np.asarray(xi, dtype=float))
+        el = np.minimum((xi * self.elements).astype(int), self.elements - 1)
+        eta = xi * self.elements - el
+        b, db = lagrange(self.plan[0], eta)                                   # (k + 1, M)
+        ue = self.element_values(fields)[el]                                  # (M, 5, k + 1)
+        val = np.einsum("mfj,jm->fm", ue, b)
+        der = np.einsum("mfj,jm->fm", ue, db) / self.h
+        return val, der
+
+
+def newton(system: BendingSystem, u0, *, tol: float = 1e-10, max_iterations: int = 40, history=None):
+    """Newton's method with the exact Jacobian and backtracking on the max-norm of the residual.
+
+    Returns (u, residual norms, volumes). NotConverged (with the residual history) if the norm does not
+    fall below ``tol`` (or below ``ROUND_OFF * tol`` where Newton stagnates at round-off); a step that
+    does not decrease the residual is halved (up to 2^-10)."""
+    u = np.array(u0, dtype=float)
+    res, _, vols = system.residual(u)
+    norm = float(np.max(np.abs(res))) if np.all(np.isfinite(res)) else math.inf
+    norms = [norm]
+    for _ in range(max_iterations):
+        if norm < tol:
+            break
+        jac = system.jacobian(u)
+        try:
+            du = spla.spsolve(jac, -res)
+        except RuntimeError as exc:              # singular Jacobian
+            raise NotConverged(f"bending FE: singular Jacobian ({exc})", history=norms) from None
+        if not np.all(np.isfinite(du)):
+            raise NotConverged("bending FE: singular Jacobian", history=norms)
+        t = 1.0
+        while t > 2.0 ** -10:
+            trial = u + t * du
+            res_t, _, vols_t = system.residual(trial)
+            norm_t = float(np.max(np.abs(res_t))) if np.all(np.isfinite(res_t)) else math.inf
+            if norm_t < (1.0 - 1e-4 * t) * norm or (t == 1.0 and norm_t < 10 * norm and norm < 1e-6):
+                break
+            t *= 0.5
+        else:
+            if norm < ROUND_OFF * tol:          # at the round-off floor (the Q / kappa rows): converged
+                break
+            raise NotConverged(f"bending FE: line search failed at residual {norm:.3g}", history=norms)
+        if norm < ROUND_OFF * tol and norm_t > 0.5 * norm:
+            # no progress at the round-off floor: the iterate is converged (keep the better one)
+            if norm_t < norm:
+                u, res, vols, norm = trial, res_t, vols_t, norm_t
+            norms.append(norm)
+            break
+        u, res, vols, norm = trial, res_t, vols_t, norm_t
+        norms.append(norm)
+        if history is not None:
+            history.append({"stage": f"kappa {system.kappa:.6g}", "iteration": len(norms) - 1, "residual": norm,
+                            "damping": t})
+    if not norm < ROUND_OFF * tol or (norm >= tol and len(norms) < 2):
+        raise NotConverged(f"bending FE: Newton did not converge (residual {norm:.3g})", history=norms)
+    return u, norms, vols

@@ -1,0 +1,363 @@
+"""Solving the bending equilibrium (:mod:`femcapsule.fe.bending`): the start from the model without
+bending, the continuation in kappa, the Richardson estimate and refinement, the energy E and the
+Equilibrium with its :class:`~femcapsule.result.Bending` record.
+
+Start (continuation from kappa = 0): the FE equilibrium without bending (today's code path,
+``fe.solve`` at kappa = 0) is interpolated onto the nodes (k from its normal balance, Q = 0) and
+the leading-order boundary layers of width lambda = sqrt(kappa_bar / tau) are added to it: at the
+rim theta -> pi + alpha (the tangent jump of the model without bending spread over lambda, with
+its k and Q = tau dtheta), at the two wall junctions k -> 0. This is the kappa -> 0 asymptotic
+solution; Newton starts from it at the target kappa_bar, or, if that fails, at kappa_bar / 4^j
+(j <= 4), and the solution is continued up to the target in steps of a factor 2 (halved on failure).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from ..errors import NotConverged
+from ..geometry import HALF_PI, TWO_PI, Problem
+from ..membrane import shear_difference_x, strain_energy_x
+from ..result import CAP, CYLINDER, FREE, Bending, Equilibrium, Profile
+from .bending import K, N_FIELDS, Q, R, REGIONS, TAU, THETA, BendingSystem, material, newton
+
+GRADING_PER_LAYER = 8.0    # 1 - beta = 8 lambda (clipped): about 4 P2 elements per layer width at 64 elements
+MIN_END_FRACTION = 0.02
+
+
+def grading_for(kappa: float, tension: float) -> float:
+    """beta of the graded maps for boundary layers of width sqrt(kappa / tension)."""
+    lam = math.sqrt(kappa / max(tension, 1e-3))
+    return 1.0 - min(1.0, max(MIN_END_FRACTION, GRADING_PER_LAYER * lam))
+
+
+def layer_start(system: BendingSystem, eq0: Equilibrium) -> np.ndarray:
+    """The unknown vector of the kappa -> 0 asymptotic start from ``eq0`` (an equilibrium without
+    bending of the same problem; module docstring)."""
+    kap, prob = system.kappa, system.problem
+    prof = eq0.profile
+    a_cap, a_t, pc = eq0.cap_area, prob.rim_area - eq0.free_area, eq0.internal_pressure_ratio
+    out = []
+    for region, code, a0, a1, p in (("cap", CAP, 0.0, a_cap, 2.0 * (pc + 1.0)), ("free", FREE, a_t, prob.rim_area, 2.0 * pc)):
+        sel = prof.region == code
+        a_p = prof.a[sel]
+        keep = np.concatenate([[True], np.diff(a_p) > 0])
+        a_p = a_p[keep]
+        # the cap in sqrt(a) (r, theta ~ sqrt(a) at the pole), the free region in a
+        var = np.sqrt(a_p) if region == "cap" else a_p
+        spl = {name: CubicSpline(var, getattr(prof, name)[sel][keep]) for name in ("r", "theta", "tau_m", "tau_phi", "s")}
+        a_n = material(region, system.xi_nodes, system.beta, a0, a1)[0]
+        x = np.sqrt(a_n) if region == "cap" else a_n
+        r, th, tau, tphi, s = (spl[n](x) for n in ("r", "theta", "tau_m", "tau_phi", "s"))
+        if region == "cap":
+            r[0], th[0] = 0.0, 0.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            kphi = np.where(r > 0, np.sin(th) / np.where(r > 0, r, 1.0), 0.0)
+            k = np.where(r > 0, (p - tphi * kphi) / tau, p / (tau + tphi))      # normal balance without bending
+        q = np.zeros_like(r)
+        s = s - s[0]
+        if region == "cap":
+            lam = math.sqrt(kap / tau[-1])
+            layer = np.exp(-(s[-1] - s) / lam)
+            k0 = k[-1]
+            k, q = k - k0 * layer, q - kap * k0 / lam * layer
+        else:
+            lam = math.sqrt(kap / tau[0])
+            layer = np.exp(-s / lam)
+            k0 = k[0]
+            k, q = k - k0 * layer, q + kap * k0 / lam * layer
+            lam = math.sqrt(kap / tau[-1])
+            layer = np.exp(-(s[-1] - s) / lam)
+            jump = math.pi + system.alpha - th[-1]
+            th, k, q = th + jump * layer, k + jump / lam * layer, q + tau * jump * layer
+        fields = np.zeros((N_FIELDS, len(r)))
+        fields[R], fields[THETA], fields[K], fields[Q], fields[TAU] = r, th, k, q, tau
+        out.append(fields.ravel())
+    return np.concatenate(out + [[a_cap, a_t, pc]])
+
+
+START_ELEMENTS = 64
+
+
+def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, beta: float, *, tol: float,
+                history: list):
+    """(system, u) at problem.kappa on ``elements`` elements by continuation from the start of
+    :func:`layer_start`.
+
+    The continuation runs on at most :data:`START_ELEMENTS` elements, and the solution is then carried
+    to finer meshes by doubling (interpolated start, Newton): Newton started from the layer start
+    directly on a fine mesh can converge to a spurious discrete solution (seen at 256 P2 elements on
+    the red cell: residual 1e-12, curvature jump 7 % off, gone on refinement), which the mesh
+    continuation avoids."""
+    target = float(problem.kappa)
+    kap, failure = target, None
+    start_elements = min(elements, START_ELEMENTS)
+    for _ in range(5):
+        system = BendingSystem(problem, order, start_elements, beta, kap)
+        try:
+            u, _, _ = newton(system, layer_start(system, eq0), tol=tol, history=history)
+            break
+        except NotConverged as exc:
+            failure, kap = exc, kap / 4.0
+    else:
+        raise failure
+    step = 2.0
+    while kap < target:
+        trial = min(target, kap * step)
+        system.kappa = trial
+        try:
+            u, _, _ = newton(system, u, tol=tol, history=history)
+            kap = trial
+        except NotConverged as exc:
+            step = math.sqrt(step)
+            if step < 1.01:
+                raise NotConverged(f"bending FE: continuation in kappa stalled at kappa_bar = {kap:.3g}",
+                                   history=exc.history) from None
+    system.kappa = target
+    while system.elements < elements:
+        finer = BendingSystem(problem, order, min(elements, 2 * system.elements), beta, target)
+        u, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history)
+        system = finer
+    return system, u
+
+
+def transfer(system: BendingSystem, u, new: BendingSystem) -> np.ndarray:
+    """u of ``system`` evaluated at the nodes of ``new`` (same maps; exact for a coarser mesh)."""
+    cap, free, a_cap, a_t, pc = system.split(u)
+    parts = [system.evaluate_at(f, new.xi_nodes)[0].ravel() for f in (cap, free)]
+    return np.concatenate(parts + [[a_cap, a_t, pc]])
+
+
+def arc_and_height(system: BendingSystem, region: str, fields, a0, a1):
+    """s and z at the nodes of a region from its start (Gauss quadrature between consecutive nodes)."""
+    x, w = np.polynomial.legendre.leggauss(8)
+    xn = system.xi_nodes
+    left, width = xn[:-1], np.diff(xn)
+    pts = (left[:, None] + 0.5 * width[:, None] * (x[None, :] + 1.0)).ravel()
+    val, _ = system.evaluate_at(fields, pts)
+    _, a_xi = material(region, pts, system.beta, a0, a1)
+    s_xi = a_xi / (TWO_PI * val[R])
+    ds = (s_xi.reshape(len(left), -1) * w).sum(axis=1) * 0.5 * width
+    dz = ((s_xi * np.sin(val[THETA])).reshape(len(left), -1) * w).sum(axis=1) * 0.5 * width
+    return np.concatenate([[0.0], np.cumsum(ds)]), np.concatenate([[0.0], np.cumsum(dz)])
+
+
+def region_integral(system: BendingSystem, region: str, fields, a0, a1, integrand):
+    """int integrand(a, values) da over a region by the system's Gauss quadrature."""
+    _, g, wg, basis, *_ = system.plan
+    ue = system.element_values(fields)
+    u = ue @ basis
+    a, a_xi = material(region, system.xi_q, system.beta, a0, a1)
+    vals = [u[:, i] for i in range(N_FIELDS)]
+    return float(((integrand(a, vals) * a_xi) * wg).sum() * system.h)
+
+
+def energies(system: BendingSystem, u):
+    """(E, bending energy) in units of Pp Rp^3 (physics.md, "Energy"): E = W_el - Pp V_bore up to a
+    constant = shear + bending energy of cap, cylinder, free region and contact, minus V_cap minus
+    pi (Lcyl + free length - h). Bending energy (kappa_bar / 4) int (k_m + k_phi)^2 da."""
+    prob, kap, mu = system.problem, system.kappa, system.problem.mu
+    cap, free, a_cap, a_t, pc = system.split(u)
+    ref = prob.reference
+
+    def shear(a, v):
+        return 0.5 * strain_energy_x(v[R] ** 2 / system.r0sq(a), mu)
+
+    def bend(a, v):
+        return 0.25 * kap * (v[K] + np.sin(v[THETA]) / v[R]) ** 2
+
+    w_shear = w_bend = 0.0
+    for region, f, a0, a1 in (("cap", cap, 0.0, a_cap), ("free", free, a_t, prob.rim_area)):
+        w_shear += region_integral(system, region, f, a0, a1, shear)
+        w_bend += region_integral(system, region, f, a0, a1, bend)
+    x, w = np.polynomial.legendre.leggauss(64)
+    # cylinder: r = 1, k_m = 0, k_phi = 1
+    a = a_cap + 0.5 * (a_t - a_cap) * (x + 1.0)
+    w_shear += 0.5 * (a_t - a_cap) * float(np.sum(w * 0.5 * strain_energy_x(1.0 / ref.radius_squared(a), mu)))
+    w_bend += 0.25 * kap * (a_t - a_cap)
+    # contact: the ring at a lies on the sphere at polar angle phi, A - a = 2 pi Rs^2 (1 - cos phi)
+    rs, area = prob.sphere_radius, prob.area
+    a = prob.rim_area + 0.5 * prob.contact_area * (x + 1.0)
+    cos_phi = 1.0 - (area - a) / (TWO_PI * rs * rs)
+    r2 = rs * rs * (1.0 - cos_phi * cos_phi)
+    w_shear += 0.5 * prob.contact_area * float(np.sum(w * 0.5 * strain_energy_x(r2 / ref.radius_squared(a), mu)))
+    w_bend += 0.25 * kap * (2.0 / rs) ** 2 * prob.contact_area
+    _, z_cap = arc_and_height(system, "cap", cap, 0.0, a_cap)
+    _, z_free = arc_and_height(system, "free", free, a_t, prob.rim_area)
+    _, _, vols = system.residual(u)
+    lcyl = (a_t - a_cap) / TWO_PI
+    work = vols["cap"] + math.pi * (lcyl + z_free[-1] - prob.contact_height)
+    return w_shear + w_bend - work, w_bend
+
+
+CONTACT_STEP = 1e-4        # relative step in rc of the central difference of E
+
+
+def release_rate(system: BendingSystem, u, *, tol: float, step: float = CONTACT_STEP) -> float:
+    """G = dE/dA_c along the family at fixed Pp, A, V (units of Pp Rp) by a central difference of E
+    (:func:`energies`) between the equilibria at rc (1 +- step), solved on the same mesh from ``u``.
+    At equilibrium it equals the contact-curvature value kappa_bar Dk^2 / 4 (tests/test_fe_bending.py).
+    NotConverged if a neighbour does not converge."""
+    prob = system.problem
+    values, areas = [], []
+    for sign in (1.0, -1.0):
+        moved = replace(prob, contact_radius=prob.contact_radius * (1.0 + sign * step))
+        other = BendingSystem(moved, system.order, system.elements, system.beta, system.kappa)
+        start = u.copy()
+        start[-2] += moved.rim_area - prob.rim_area        # keep the free region's area
+        un, _, _ = newton(other, start, tol=tol)
+        values.append(energies(other, un)[0])
+        areas.append(moved.contact_area)
+    return (values[0] - values[1]) / (areas[0] - areas[1])
+
+
+SCALARS = ("P_c", "L", "curvature_jump", "outer_rim_tension")
+
+
+def build(system: BendingSystem, u, info: dict) -> Equilibrium:
+    """The Equilibrium (with its Bending record and k_m profile) of a solution ``u``."""
+    prob, kap, mu = system.problem, system.kappa, system.problem.mu
+    cap, free, a_cap, a_t, pc = system.split(u)
+    lcyl = (a_t - a_cap) / TWO_PI
+    parts = []
+    s_cap, z_cap = arc_and_height(system, "cap", cap, 0.0, a_cap)
+    s_free, z_free = arc_and_height(system, "free", free, a_t, prob.rim_area)
+    _, _, vols = system.residual(u)
+    z0, s0 = z_cap[-1] + max(lcyl, 0.0), s_cap[-1] + max(lcyl, 0.0)
+    for code, f, a0, a1, s, z in ((CAP, cap, 0.0, a_cap, s_cap, z_cap), (FREE, free, a_t, prob.rim_area, s0 + s_free, z0 + z_free)):
+        region = "cap" if code == CAP else "free"
+        a = material(region, system.xi_nodes, system.beta, a0, a1)[0]
+        parts.append((code, a, s, z, f[R], f[THETA], f[K], f[TAU]))
+        if code == CAP and lcyl > 0:
+            a_y = np.linspace(a_cap, a_t, 9)
+            dz = (a_y - a_cap) / TWO_PI
+            one = np.ones_like(a_y)
+            parts.append((CYLINDER, a_y, s_cap[-1] + dz, z_cap[-1] + dz, one, np.full_like(a_y, HALF_PI), 0.0 * a_y,
+                          np.full_like(a_y, pc + 1.0)))
+    code = np.concatenate([np.full(p[1].shape, p[0]) for p in parts])
+    a, s, z, r, th, k, tau = (np.concatenate([p[i] for p in parts]) for i in range(1, 8))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam_phi = np.sqrt(r * r / prob.reference.radius_squared(a))
+    if r[0] == 0:                     # the pole: r / r0 -> its limit, taken from the next node (0/0 here)
+        lam_phi[0] = lam_phi[1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kphi = np.where(r > 0, np.sin(th) / np.where(r > 0, r, 1.0), k)
+    tau_phi = tau - shear_difference_x(lam_phi ** 2, mu) - kap * (kphi ** 2 - k ** 2)
+    profile = Profile(a=a, s=s, r=r, z=z, theta=th, tau_m=tau, tau_phi=tau_phi, lambda_m=1.0 / lam_phi,
+                      lambda_phi=lam_phi, region=code, k_m=k)
+    rc = prob.contact_radius
+    k_rim, th_rim, tau_rim = free[K, -1], free[THETA, -1], free[TAU, -1]
+    kphi_rim = math.sin(th_rim) / rc
+    outer = tau_rim - 0.5 * kap * (kphi_rim ** 2 - k_rim ** 2)
+    lam = math.sqrt(kap / outer) if outer > 0 else math.inf
+    # the branch of the free meridian just outside the boundary layer: theta 4 lambda before the rim
+    s_out = max(s_free[-1] - 4.0 * lam, 0.0)
+    th_out = float(np.interp(s_out, s_free, free[THETA]))
+    sine = (pc * rc * rc + 1.0) / (rc * outer) if outer > 0 else math.inf
+    warnings = list(info.get("warnings", []))
+    if sine > 1.0:
+        # the tension-only balance has no angle at rc: the outer meridian turns (theta = pi/2) within
+        # about a layer width of the perimeter; the apparent angle is then taken as pi/2
+        warnings.append(f"apparent contact angle not defined: rc tau_hat_c sin(theta_app) = P_c rc^2 + 1 needs "
+                        f"sin = {sine:.4g} > 1 (outer meridian turns within the boundary layer); theta_app = 90 deg used")
+        sine = 1.0
+    apparent = math.pi - math.asin(sine) if th_out > HALF_PI else math.asin(sine)
+    energy, w_bend = energies(system, u)
+    bending = Bending(curvature_jump=float(k_rim + 1.0 / prob.sphere_radius), rim_curvature=float(k_rim),
+                      apparent_rim_angle=apparent, outer_rim_tension=float(outer), bending_energy=float(w_bend),
+                      layer_width=lam)
+    info = {**info, "potential_energy": float(energy), "warnings": warnings}
+    return Equilibrium(
+        problem=prob, method="fe", internal_pressure_ratio=float(pc), cap_area=float(a_cap),
+        cap_volume=float(vols["cap"]), cap_length=float(z_cap[-1]), free_area=float(prob.rim_area - a_t),
+        free_volume=float(vols["free"]), free_length=float(z_free[-1]), free_reach=float(np.max(z_free)),
+        rim_angle=float(th_rim), rim_tension=float(outer), profile=profile, info=info, bending=bending)
+
+
+def scalars(eq: Equilibrium) -> np.ndarray:
+    """The quantities the Richardson estimate watches (:data:`SCALARS`)."""
+    return np.array([eq.internal_pressure_ratio, eq.length, eq.bending.curvature_jump, eq.bending.outer_rim_tension])
+
+
+def richardson(system: BendingSystem, u, *, tol: float, half=None):
+    """(relative estimate, the half-mesh solution) of the discretisation error of :data:`SCALARS`:
+    max |Q_N - Q_{N/2}| / ((2^(2k) - 1) (1 + |Q_N|)), the half-mesh solution by Newton from ``u``
+    restricted to its nodes (``half``: (system, u) already solved there). (None, None) if it fails."""
+    if half is None:
+        coarse = BendingSystem(system.problem, system.order, system.elements // 2, system.beta, system.kappa)
+        try:
+            uc, _, _ = newton(coarse, transfer(system, u, coarse), tol=tol)
+        except NotConverged:
+            return None, None
+        half = (coarse, uc)
+    fine_q, coarse_q = scalars(build(system, u, {})), scalars(build(*half, {}))
+    rate = 2.0 ** (2 * system.order) - 1.0
+    return float(np.max(np.abs(fine_q - coarse_q) / (rate * (1.0 + np.abs(fine_q))))), half
+
+
+def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "free", tol: float = 1e-10,
+          accuracy: float | None = 1e-6, max_elements: int = 1024, initial=None, **_ignored) -> list[Equilibrium]:
+    """Equilibria of ``problem`` with shear and bending (``problem.kappa`` > 0) by finite elements.
+
+    Each equilibrium without bending (``fe.solve`` at kappa = 0, or ``initial`` when it is one)
+    is continued in kappa (:func:`reach_kappa`) on the graded mesh for its boundary layers, then
+    refined (elements doubled, up to ``max_elements``) until the Richardson estimate of P_c, L, the
+    curvature jump and tau_hat_c is below ``accuracy`` (else a warning in ``info["warnings"]``).
+    Units and outputs as :func:`femcapsule.fe.solve`, plus ``Equilibrium.bending``.
+
+    Raises NotConverged when no start reaches the target kappa; ValueError for ``cap`` other than
+    "free" (Berk & Evans' hemisphere has no bending model) or an invalid ``order``.
+    """
+    from . import solve as fe_solve
+
+    if cap != "free":
+        raise ValueError("the bending model solves the cap as a free membrane (cap = \"free\")")
+    plain = replace(problem, kappa=0.0)
+    if initial is not None:
+        initial = [e for e in (initial if isinstance(initial, (list, tuple)) else [initial]) if e.bending is None]
+    starts = initial or fe_solve(plain, order=order, accuracy=accuracy)
+    results, failures = [], []
+    for eq0 in starts:
+        eq0 = replace(eq0, problem=plain) if eq0.problem != plain else eq0
+        history: list = []
+        beta = grading_for(problem.kappa, min(eq0.rim_tension, eq0.internal_pressure_ratio + 1.0))
+        try:
+            system, u = reach_kappa(problem, eq0, order, elements, beta, tol=tol, history=history)
+        except NotConverged as exc:
+            failures.append(exc)
+            continue
+        estimate, half = richardson(system, u, tol=tol)
+        meshes, warnings = [system.elements], []
+        while accuracy is not None and (estimate is None or estimate > accuracy) and system.elements * 2 <= max_elements:
+            finer = BendingSystem(problem, order, system.elements * 2, beta, system.kappa)
+            try:
+                uf, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history)
+            except NotConverged as exc:
+                failures.append(exc)
+                break
+            estimate, _ = richardson(finer, uf, tol=tol, half=(system, u))
+            system, u = finer, uf
+            meshes.append(system.elements)
+        if accuracy is not None and (estimate is None or estimate > accuracy):
+            warnings.append(f"bending FE: discretisation error estimate {estimate} above the accuracy {accuracy:g} "
+                            f"at {system.elements} elements per region")
+        info = {"iterations": len(history), "residual": history[-1]["residual"] if history else None,
+                "elements": system.elements, "order": order, "dofs": system.size, "cap_model": cap,
+                "history": history, "mesh": "graded", "grading_ratio": (1.0 + beta) / (1.0 - beta),
+                "error_estimate": estimate, "accuracy": accuracy, "refinements": meshes, "warnings": warnings,
+                "assembly": "numpy", "path": "equilibrium without bending continued in the bending modulus",
+                "kappa_start": history[0]["stage"] if history else None}
+        try:
+            info["release_rate"] = float(release_rate(system, u, tol=tol))
+        except NotConverged as exc:
+            warnings.append(f"energy release rate not established: a neighbouring contact did not converge ({exc})")
+            info["release_rate"] = None
+        results.append(build(system, u, info))
+    if not results:
+        raise failures[0]
+    results.sort(key=lambda e: e.free_area)
+    return results

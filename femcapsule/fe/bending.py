@@ -13,11 +13,18 @@ first-order equations in s (s_xi = a_xi / (2 pi r)):
     theta' = k
     k'  = Q / kappa_bar - cos(theta) (k - k_phi) / r                 (M = kappa_bar (k + k_phi), Q = M')
     Q'  = tau k + tau_phi k_phi - p - Q cos(theta) / r              (normal balance)
-    F'  = 0,  F = r (tau sin(theta) - Q cos(theta)) - p r^2 / 2      (axial balance, conservation form)
+    cap:  F' = 0,  F = r (tau sin(theta) - Q cos(theta)) - p r^2 / 2  (axial balance, conservation form)
+    free: (r tau)' = tau_phi cos(theta) - r k Q                       (tangential balance)
 
 with k_phi = sin(theta) / r, tau_phi = tau - D(lambda_phi^2) - kappa_bar (k_phi^2 - k^2) (the shear law
 of :mod:`femcapsule.membrane` plus the Helfrich in-plane stress) and p = 2 (P_c + 1) in the cap,
-2 P_c in the free region. Boundary conditions (physics.md): cap: r(0) = 0, theta(0) = 0, Q(0) = 0
+2 P_c in the free region. The two forms of the last equation are equivalent (dF/ds = sin(theta) times
+the tangential residual, given the normal balance); the axial one is regular at the pole, the
+tangential one where the meridian is horizontal (theta = pi, inside the rim layer whenever the
+tangent turns past pi towards pi + alpha), where F does not determine tau: with F in the free region
+the isotropic tension of a fluid membrane drifted by 1e-5 to 1e-3 in the rim layer and converged
+erratically; with the tangential form it is uniform to 4e-9 (256 P2 elements), falling as O(h^4).
+Boundary conditions (physics.md): cap: r(0) = 0, theta(0) = 0, Q(0) = 0
 (regular pole), r(1) = 1, theta(1) = pi/2, k(1) = 0 (meets the wall, curvature continuous); free:
 r(0) = 1, theta(0) = pi/2, k(0) = 0, tau(0) = P_c + 1 (leaves the wall; the wall's line reaction is
 radial so the axial force, here tau_m, is continuous; Q may jump), r(1) = rc, theta(1) = pi + alpha
@@ -171,11 +178,19 @@ class BendingSystem:
         rows = np.empty((ue.shape[0], N_FIELDS, self.order), dtype=np.result_type(ue, a0, a1, p))
         for i in range(4):
             rows[:, i, :] = ((u_xi[:, i] - s_xi * f[i]) * wg) @ v.T
-        axial = r * (tau * s - q * c) - 0.5 * p * r * r
-        # the axial force at the element's ends, from the end nodes (exact conservation at vertices)
-        fe = [ue[:, R, j] * (ue[:, TAU, j] * np.sin(ue[:, THETA, j]) - ue[:, Q, j] * np.cos(ue[:, THETA, j]))
-              - 0.5 * p * ue[:, R, j] ** 2 for j in (0, -1)]
-        rows[:, 4, :] = (fe[1][:, None] * ends[:, 1] - fe[0][:, None] * ends[:, 0] - (axial * wg) @ dv.T) / self.h
+        if region == "free":
+            # tangential balance (r tau)' = tau_phi cos(theta) - r k Q, divided by r: regular where the
+            # meridian is horizontal (theta = pi inside the rim layer), where the axial force
+            # F = r (tau sin(theta) - Q cos(theta)) - p r^2 / 2 no longer determines tau
+            tangential = u_xi[:, TAU] + tau * u_xi[:, R] / r - s_xi * (tau_phi * c / r - k * q)
+            rows[:, 4, :] = (tangential * wg) @ v.T
+        else:
+            # axial balance in conservation form (regular at the pole, where F = 0), F evaluated at the
+            # element's ends from the end nodes: conserved exactly at the vertices
+            axial = r * (tau * s - q * c) - 0.5 * p * r * r
+            fe = [ue[:, R, j] * (ue[:, TAU, j] * np.sin(ue[:, THETA, j]) - ue[:, Q, j] * np.cos(ue[:, THETA, j]))
+                  - 0.5 * p * ue[:, R, j] ** 2 for j in (0, -1)]
+            rows[:, 4, :] = (fe[1][:, None] * ends[:, 1] - fe[0][:, None] * ends[:, 0] - (axial * wg) @ dv.T) / self.h
         volume = ((0.5 * r * s * a_xi) * wg).sum(axis=1) * self.h
         return rows, volume
 

@@ -18,6 +18,7 @@ from dataclasses import replace
 
 import numpy as np
 from scipy.interpolate import CubicSpline
+from scipy.optimize import brentq
 
 from ..errors import NotConverged
 from ..geometry import HALF_PI, TWO_PI, Problem
@@ -25,7 +26,9 @@ from ..membrane import shear_difference_x, strain_energy_x
 from ..result import CAP, CYLINDER, FREE, Bending, Equilibrium, Profile
 from .bending import K, N_FIELDS, Q, R, REGIONS, TAU, THETA, BendingSystem, material, newton
 
-GRADING_PER_LAYER = 8.0    # 1 - beta = 8 lambda (clipped): about 4 P2 elements per layer width at 64 elements
+# 1 - beta = 3 lambda (clipped): on the red cell the rim curvature's error is then ~17 times smaller
+# than with 8 lambda at the same number of elements (both converge at O(h^4) with P2)
+GRADING_PER_LAYER = 3.0
 MIN_END_FRACTION = 0.02
 
 
@@ -146,6 +149,30 @@ def arc_and_height(system: BendingSystem, region: str, fields, a0, a1):
     return np.concatenate([[0.0], np.cumsum(ds)]), np.concatenate([[0.0], np.cumsum(dz)])
 
 
+def reach(system: BendingSystem, fields, a0, a1, z) -> float:
+    """The largest z of the free region (from its start): at an interior maximum, the point where
+    theta = pi, located on the element polynomials (brentq) and its z integrated there; a node
+    maximum alone would converge at O(h^2) only."""
+    i = int(np.argmax(z))
+    if i in (0, len(z) - 1):
+        return float(z[i])
+    xn = system.xi_nodes
+
+    def theta_minus_pi(x):
+        return float(system.evaluate_at(fields, [x])[0][THETA, 0] - math.pi)
+
+    lo, hi = (xn[i - 1], xn[i]) if theta_minus_pi(xn[i]) > 0 else (xn[i], xn[i + 1])
+    if theta_minus_pi(lo) * theta_minus_pi(hi) > 0:
+        return float(z[i])
+    top = brentq(theta_minus_pi, lo, hi, xtol=1e-15)
+    x, w = np.polynomial.legendre.leggauss(8)
+    base = int(np.searchsorted(xn, lo))
+    pts = lo + 0.5 * (top - lo) * (x + 1.0)
+    val, _ = system.evaluate_at(fields, pts)
+    _, a_xi = material("free", pts, system.beta, a0, a1)
+    return float(z[base] + 0.5 * (top - lo) * np.sum(w * a_xi / (TWO_PI * val[R]) * np.sin(val[THETA])))
+
+
 def region_integral(system: BendingSystem, region: str, fields, a0, a1, integrand):
     """int integrand(a, values) da over a region by the system's Gauss quadrature."""
     _, g, wg, basis, *_ = system.plan
@@ -240,10 +267,10 @@ def build(system: BendingSystem, u, info: dict) -> Equilibrium:
                           np.full_like(a_y, pc + 1.0)))
     code = np.concatenate([np.full(p[1].shape, p[0]) for p in parts])
     a, s, z, r, th, k, tau = (np.concatenate([p[i] for p in parts]) for i in range(1, 8))
+    r[0], th[0] = 0.0, 0.0            # the pole's boundary values (satisfied to round-off by Newton)
     with np.errstate(divide="ignore", invalid="ignore"):
         lam_phi = np.sqrt(r * r / prob.reference.radius_squared(a))
-    if r[0] == 0:                     # the pole: r / r0 -> its limit, taken from the next node (0/0 here)
-        lam_phi[0] = lam_phi[1]
+    lam_phi[0] = lam_phi[1]           # the pole: r / r0 -> its limit, taken from the next node (0/0 here)
     with np.errstate(divide="ignore", invalid="ignore"):
         kphi = np.where(r > 0, np.sin(th) / np.where(r > 0, r, 1.0), k)
     tau_phi = tau - shear_difference_x(lam_phi ** 2, mu) - kap * (kphi ** 2 - k ** 2)
@@ -274,7 +301,7 @@ def build(system: BendingSystem, u, info: dict) -> Equilibrium:
     return Equilibrium(
         problem=prob, method="fe", internal_pressure_ratio=float(pc), cap_area=float(a_cap),
         cap_volume=float(vols["cap"]), cap_length=float(z_cap[-1]), free_area=float(prob.rim_area - a_t),
-        free_volume=float(vols["free"]), free_length=float(z_free[-1]), free_reach=float(np.max(z_free)),
+        free_volume=float(vols["free"]), free_length=float(z_free[-1]), free_reach=reach(system, free, a_t, prob.rim_area, z_free),
         rim_angle=float(th_rim), rim_tension=float(outer), profile=profile, info=info, bending=bending)
 
 
@@ -295,7 +322,7 @@ def richardson(system: BendingSystem, u, *, tol: float, half=None):
             return None, None
         half = (coarse, uc)
     fine_q, coarse_q = scalars(build(system, u, {})), scalars(build(*half, {}))
-    rate = 2.0 ** (2 * system.order) - 1.0
+    rate = 2.0 ** (2 * system.order) - 1.0          # the nodal rate O(h^2k), observed for all four
     return float(np.max(np.abs(fine_q - coarse_q) / (rate * (1.0 + np.abs(fine_q))))), half
 
 

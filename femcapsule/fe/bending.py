@@ -53,7 +53,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..errors import NotConverged
-from ..geometry import HALF_PI, TWO_PI, Problem
+from ..geometry import HALF_PI, TWO_PI, Problem, fast_reference
 from ..membrane import shear_difference_x
 
 N_FIELDS = 5
@@ -134,7 +134,7 @@ class BendingSystem:
         self.xi_q = (np.arange(elements)[:, None] + g[None, :]) * self.h        # (N, G)
         self.xi_nodes = np.linspace(0.0, 1.0, self.nodes_per_region)
         self.alpha = problem.contact_half_angle
-        self._pattern = None
+        self.reference = _fast_reference(problem.reference)
 
     # ---- layout ------------------------------------------------------------------------------
     def split(self, u):
@@ -155,7 +155,7 @@ class BendingSystem:
 
     def r0sq(self, a):
         """r0(a)^2, extended to complex a by its derivative (exact for a complex step)."""
-        ref = self.problem.reference
+        ref = self.reference
         if np.iscomplexobj(a):
             ar = a.real
             return ref.radius_squared(ar) + 1j * a.imag * ref.d_radius_squared(ar)
@@ -287,6 +287,12 @@ class BendingSystem:
         val = np.einsum("mfj,jm->fm", ue, b)
         der = np.einsum("mfj,jm->fm", ue, db) / self.h
         return val, der
+
+
+@functools.lru_cache(maxsize=8)
+def _fast_reference(reference):
+    """The verified Chebyshev proxy of a costly reference shape (geometry.fast_reference), once per shape."""
+    return fast_reference(reference)
 
 
 def newton(system: BendingSystem, u0, *, tol: float = 1e-10, max_iterations: int = 40, history=None):

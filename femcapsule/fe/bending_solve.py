@@ -189,7 +189,7 @@ def energies(system: BendingSystem, u):
     pi (Lcyl + free length - h). Bending energy (kappa_bar / 4) int (k_m + k_phi)^2 da."""
     prob, kap, mu = system.problem, system.kappa, system.problem.mu
     cap, free, a_cap, a_t, pc = system.split(u)
-    ref = prob.reference
+    ref = system.reference
 
     def shear(a, v):
         return 0.5 * strain_energy_x(v[R] ** 2 / system.r0sq(a), mu)
@@ -225,21 +225,24 @@ CONTACT_STEP = 1e-4        # relative step in rc of the central difference of E
 
 
 def release_rate(system: BendingSystem, u, *, tol: float, step: float = CONTACT_STEP) -> float:
-    """G = dE/dA_c along the family at fixed Pp, A, V (units of Pp Rp) by a central difference of E
-    (:func:`energies`) between the equilibria at rc (1 +- step), solved on the same mesh from ``u``.
-    At equilibrium it equals the contact-curvature value kappa_bar Dk^2 / 4 (tests/test_fe_bending.py).
+    """G = dE/dA_c along the family at fixed Pp, A, V (units of Pp Rp): dE/drc by the five-point
+    central difference of E (:func:`energies`) at rc (1 + j step), j = -2..2 (error O(step^4): the
+    three-point one was 3e-5 off at Dc = 3.5 um on the red cell, where E(rc) bends strongly), the
+    neighbours solved on the same mesh from ``u``, divided by dA_c/drc = 2 pi Rs tan(alpha). At
+    equilibrium it equals the contact-curvature value kappa_bar Dk^2 / 4 (tests/test_fe_bending.py).
     NotConverged if a neighbour does not converge."""
     prob = system.problem
-    values, areas = [], []
-    for sign in (1.0, -1.0):
-        moved = replace(prob, contact_radius=prob.contact_radius * (1.0 + sign * step))
+    h = prob.contact_radius * step
+    values = {}
+    for j in (-2, -1, 1, 2):
+        moved = replace(prob, contact_radius=prob.contact_radius + j * h)
         other = BendingSystem(moved, system.order, system.elements, system.beta, system.kappa)
         start = u.copy()
         start[-2] += moved.rim_area - prob.rim_area        # keep the free region's area
         un, _, _ = newton(other, start, tol=tol)
-        values.append(energies(other, un)[0])
-        areas.append(moved.contact_area)
-    return (values[0] - values[1]) / (areas[0] - areas[1])
+        values[j] = energies(other, un)[0]
+    de_drc = (8.0 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12.0 * h)
+    return de_drc / (TWO_PI * prob.sphere_radius * math.tan(prob.contact_half_angle))
 
 
 SCALARS = ("P_c", "L", "curvature_jump", "outer_rim_tension")
@@ -269,7 +272,7 @@ def build(system: BendingSystem, u, info: dict) -> Equilibrium:
     a, s, z, r, th, k, tau = (np.concatenate([p[i] for p in parts]) for i in range(1, 8))
     r[0], th[0] = 0.0, 0.0            # the pole's boundary values (satisfied to round-off by Newton)
     with np.errstate(divide="ignore", invalid="ignore"):
-        lam_phi = np.sqrt(r * r / prob.reference.radius_squared(a))
+        lam_phi = np.sqrt(r * r / system.reference.radius_squared(a))
     lam_phi[0] = lam_phi[1]           # the pole: r / r0 -> its limit, taken from the next node (0/0 here)
     with np.errstate(divide="ignore", invalid="ignore"):
         kphi = np.where(r > 0, np.sin(th) / np.where(r > 0, r, 1.0), k)

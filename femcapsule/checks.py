@@ -55,6 +55,10 @@ TOLERANCES = {
     "fe": Tolerance(1e-9, 1e-8, 1e-1),
 }
 DEFAULT_TOLERANCE = Tolerance(1e-7, 1e-7, 1e-7)  # a method not listed above
+# with bending the free region's axial force is not conserved exactly at the FE vertices (tau comes from
+# the tangential balance there): it carries the discretisation error, observed 2e-7 to 7e-7 at the
+# default accuracy 1e-6 on the red cell; the cap's (conservation form) stays exact
+BENDING_NODE_TOLERANCE = 1e-5
 
 
 def non_finite_paths(document, path: str = "") -> list[str]:
@@ -98,14 +102,19 @@ def check_equilibrium(eq, tol: float, node_tol: float | None = None, sample_tol:
     * volume: cap + pi Lcyl + free - indent = V [sum of the magnitudes of the terms];
     * Lcyl >= -tol A (else the capsule does not seal), P_c > -1 (else no equilibrium exists);
     * axial force balance: r tau_m sin(theta) = P_c r^2 + 1 at every free-region sample and
-      tau_m sin(theta) = (P_c + 1) r at every cap sample [|P_c| r^2 + 1, |P_c + 1| (r + 1)];
+      tau_m sin(theta) = (P_c + 1) r at every cap sample [|P_c| r^2 + 1, |P_c + 1| (r + 1)]; with
+      bending (``eq.bending`` set) tau_m sin(theta) - Q cos(theta) in place of tau_m sin(theta), Q the
+      profile's transverse shear, and the free region's node tolerance at least
+      :data:`BENDING_NODE_TOLERANCE`;
     * the free region starts on the wall (r = 1, theta = pi/2) and ends at r = rc with the
       reported rim angle [1] and rim tension [1 + |tau_rim|]; z at the rim is the sum of the
       reported lengths [1 + their magnitudes];
     * kinematics: lambda_m lambda_phi = 1 [1] everywhere, lambda_phi = r / r0(a) [lambda_phi]
       in the free region where r0 > 1e-3 (near the pole r0 -> 0 and the quotient is ill-posed);
     * shear law on the free region: tau_m - tau_phi = mu (lambda_m^2 - lambda_phi^2)
-      [|tau_m| + mu (lambda_m^2 + lambda_phi^2)], to ``node_tol``;
+      [|tau_m| + mu (lambda_m^2 + lambda_phi^2)], to ``node_tol``; with bending plus the Helfrich
+      stress kappa_bar (k_phi^2 - k_m^2) (k_phi = sin(theta) / r), and the rim tension is the
+      isotropic tau_m - (kappa_bar / 2)(k_phi^2 - k_m^2) at the rim;
     * every number in ``to_dict()`` and ``profile_table()`` finite, ``json_text()`` succeeds
       (an exception there is reported as a violation, not raised).
 
@@ -156,9 +165,15 @@ def check_equilibrium(eq, tol: float, node_tol: float | None = None, sample_tol:
     step = order if (isinstance(elements, int) and isinstance(order, int) and order > 0
                      and free.a.size == elements * order + 1) else 1
 
-    def balance(name, residual, scale_):
+    bending = eq.bending is not None and free.q is not None and free.k_m is not None
+    if eq.bending is not None and not bending:
+        bad.append("an equilibrium with bending has no transverse shear or curvature in its profile")
+    kappa = p.kappa if bending else 0.0
+
+    def balance(name, residual, scale_, node_limit=None):
         ratio = np.abs(residual) / scale_
-        for where, limit, picked in (("nodes", node_tol, ratio[::step]), ("samples", sample_tol, ratio)):
+        node_limit = node_tol if node_limit is None else node_limit
+        for where, limit, picked in (("nodes", node_limit, ratio[::step]), ("samples", sample_tol, ratio)):
             if not np.all(picked <= limit):
                 i = int(np.nanargmax(np.where(np.isfinite(ratio), ratio, np.inf)))
                 bad.append(f"axial force balance in the {name} violated at the {where}: relative residual "
@@ -166,10 +181,14 @@ def check_equilibrium(eq, tol: float, node_tol: float | None = None, sample_tol:
                 return
 
     with np.errstate(all="ignore"):
-        axial = free.r * free.tau_m * np.sin(free.theta) - (pc * free.r**2 + 1.0)
-        balance("free region", axial, np.abs(pc) * free.r**2 + 1.0)
+        # the axial force of the membrane across a ring: tau_m t + Q n pulls, n = (sin, -cos)
+        pull = free.tau_m * np.sin(free.theta) - (free.q * np.cos(free.theta) if bending else 0.0)
+        axial = free.r * pull - (pc * free.r**2 + 1.0)
+        balance("free region", axial, np.abs(pc) * free.r**2 + 1.0,
+                max(node_tol, BENDING_NODE_TOLERANCE) if bending else None)
         if cap.a.size:
-            axial_cap = cap.tau_m * np.sin(cap.theta) - (pc + 1.0) * cap.r
+            pull_cap = cap.tau_m * np.sin(cap.theta) - (cap.q * np.cos(cap.theta) if bending else 0.0)
+            axial_cap = pull_cap - (pc + 1.0) * cap.r
             balance("cap", axial_cap, abs(pc + 1.0) * (cap.r + 1.0))
             close("a at the end of the cap", cap.a[-1], eq.cap_area, area)
         close("a where the free region leaves the wall", free.a[0], eq.wall_exit, area)
@@ -178,7 +197,9 @@ def check_equilibrium(eq, tol: float, node_tol: float | None = None, sample_tol:
         close("theta where the free region leaves the wall", free.theta[0], math.pi / 2, 1.0)
         close("r at the rim", free.r[-1], p.contact_radius, 1.0)
         close("theta at the rim", free.theta[-1], eq.rim_angle, 1.0)
-        close("tau_m at the rim", free.tau_m[-1], eq.rim_tension, 1.0 + abs(eq.rim_tension))
+        k_phi = np.sin(free.theta) / free.r
+        helfrich = kappa * (k_phi**2 - free.k_m**2) if bending else 0.0 * free.r
+        close("tau_m at the rim", free.tau_m[-1] - 0.5 * helfrich[-1], eq.rim_tension, 1.0 + abs(eq.rim_tension))
         close("z at the rim", free.z[-1], eq.cap_length + lcyl + eq.free_length,
               1.0 + abs(eq.cap_length) + abs(lcyl) + abs(eq.free_length))
         if not np.all(np.abs(prof.lambda_m * prof.lambda_phi - 1.0) <= tol):
@@ -188,8 +209,8 @@ def check_equilibrium(eq, tol: float, node_tol: float | None = None, sample_tol:
         if np.any(ok) and not np.all(np.abs(free.lambda_phi[ok] - free.r[ok] / r0[ok]) <= tol * free.lambda_phi[ok]):
             bad.append("lambda_phi != r / r0(a) in the free region")
         # the neo-Hookean shear law, written out here (not taken from femcapsule.membrane)
-        shear = free.tau_m - free.tau_phi - p.mu * (free.lambda_m**2 - free.lambda_phi**2)
-        shear_scale = np.abs(free.tau_m) + p.mu * (free.lambda_m**2 + free.lambda_phi**2)
+        shear = free.tau_m - free.tau_phi - p.mu * (free.lambda_m**2 - free.lambda_phi**2) - helfrich
+        shear_scale = np.abs(free.tau_m) + p.mu * (free.lambda_m**2 + free.lambda_phi**2) + np.abs(helfrich)
         if not np.all(np.abs(shear) <= node_tol * shear_scale):
             bad.append(f"shear law violated in the free region: max residual {np.max(np.abs(shear)):.3g}")
     return bad

@@ -47,6 +47,9 @@ class Profile:
     region: np.ndarray
     k_m: np.ndarray | None = None
     """Meridional curvature d(theta)/ds, units of 1/Rp (set by the bending methods; None otherwise)."""
+    q: np.ndarray | None = None
+    """Transverse shear Q = dM/ds, M = kappa (k_m + k_phi), units of Pp Rp / 2 (set by the bending
+    methods; None otherwise): the axial force with bending is r (tau_m sin(theta) - Q cos(theta))."""
 
     def __repr__(self) -> str:
         counts = ", ".join(f"{REGION_NAMES[k]} {int(np.sum(self.region == k))}" for k in REGION_NAMES
@@ -57,7 +60,7 @@ class Profile:
         """The points of one region."""
         keep = self.region == region
         return Profile(**{k: getattr(self, k)[keep] for k in PROFILE_FIELDS}, region=self.region[keep],
-                       k_m=None if self.k_m is None else self.k_m[keep])
+                       k_m=None if self.k_m is None else self.k_m[keep], q=None if self.q is None else self.q[keep])
 
     @staticmethod
     def concatenate(parts) -> "Profile":
@@ -68,6 +71,7 @@ class Profile:
             **{k: np.concatenate([getattr(p, k) for p in parts]) for k in PROFILE_FIELDS},
             region=np.concatenate([p.region for p in parts]),
             k_m=np.concatenate([p.k_m for p in parts]) if curvature else None,
+            q=np.concatenate([p.q for p in parts]) if parts and all(p.q is not None for p in parts) else None,
         )
 
 
@@ -478,6 +482,7 @@ class Equilibrium:
             lambda_m=1.0 / lam_phi, lambda_phi=lam_phi, region=np.full(r.shape, CONTACT),
             # on the sphere k_m = k_phi = -1/Rs (it indents the capsule)
             k_m=None if prof.k_m is None else np.full(r.shape, -1.0 / rs),
+            q=None if prof.q is None else np.zeros_like(r),        # uniform curvature: no shear
         )
         return Profile.concatenate([prof, contact])
 

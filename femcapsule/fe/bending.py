@@ -162,18 +162,24 @@ class BendingSystem:
         return ref.radius_squared(a)
 
     # ---- the element residual ----------------------------------------------------------------
-    def element_residual(self, region, ue, a0, a1, p):
-        """Weak rows (N, 5, order) and volume contributions (N,) of every element of a region."""
+    def geometry(self, region, a0, a1):
+        """(a_xi, r0(a)^2) at the quadrature points of a region (they depend on its scalars only)."""
+        a, a_xi = material(region, self.xi_q, self.beta, a0, a1)
+        return a_xi, self.r0sq(a)
+
+    def element_residual(self, region, ue, a0, a1, p, geometry=None):
+        """Weak rows (N, 5, order) and volume contributions (N,) of every element of a region
+        (``geometry``: :meth:`geometry` of the same scalars, when already known)."""
         _, _, wg, basis, dbasis, v, dv, ends = self.plan
         kap, mu = self.kappa, self.problem.mu
         u = ue @ basis                                  # (N, 5, G)
         u_xi = (ue @ dbasis) / self.h
         r, th, k, q, tau = (u[:, i] for i in range(N_FIELDS))
-        a, a_xi = material(region, self.xi_q, self.beta, a0, a1)
+        a_xi, r0sq = self.geometry(region, a0, a1) if geometry is None else geometry
         s_xi = a_xi / (TWO_PI * r)
         c, s = np.cos(th), np.sin(th)
         kphi = s / r
-        tau_phi = tau - shear_difference_x(r * r / self.r0sq(a), mu) - kap * (kphi * kphi - k * k)
+        tau_phi = tau - shear_difference_x(r * r / r0sq, mu) - kap * (kphi * kphi - k * k)
         f = (c, k, q / kap - c * (k - kphi) / r, tau * k + tau_phi * kphi - p - q * c / r)
         rows = np.empty((ue.shape[0], N_FIELDS, self.order), dtype=np.result_type(ue, a0, a1, p))
         for i in range(4):
@@ -233,11 +239,13 @@ class BendingSystem:
             ue = self.element_values(fields).astype(complex)
             a0, a1, p = self.region_scalars(region, a_cap, a_t, pc)
             roff, coff = ir * nrow_region, ir * N_FIELDS * n
+            geometry = self.geometry(region, a0, a1)        # the same for every field perturbation
             for fld in range(N_FIELDS):
                 for j in range(kk + 1):
                     pert = ue.copy()
                     pert[:, fld, j] += 1j * COMPLEX_STEP
-                    drows, dvol = (x.imag / COMPLEX_STEP for x in self.element_residual(region, pert, a0, a1, p))
+                    drows, dvol = (x.imag / COMPLEX_STEP
+                                   for x in self.element_residual(region, pert, a0, a1, p, geometry))
                     col = coff + fld * n + kk * e + j                       # (N,)
                     rows_i.append((roff + row_of).ravel())
                     cols_i.append(np.broadcast_to(col[:, None, None], drows.shape).ravel())
@@ -251,7 +259,8 @@ class BendingSystem:
             dp = 2.0 * 1j * COMPLEX_STEP
             scal.append(("pc", (a0, a1, p + dp)))
             for name, (b0, b1, bp) in scal:
-                drows, dvol = (x.imag / COMPLEX_STEP for x in self.element_residual(region, ue, b0, b1, bp))
+                geo = geometry if name == "pc" else None
+                drows, dvol = (x.imag / COMPLEX_STEP for x in self.element_residual(region, ue, b0, b1, bp, geo))
                 rows_i.append((roff + row_of).ravel())
                 cols_i.append(np.full(drows.size, col_scalar[name]))
                 vals.append(drows.ravel())

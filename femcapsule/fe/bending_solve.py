@@ -102,7 +102,7 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
     for _ in range(5):
         system = BendingSystem(problem, order, start_elements, beta, kap)
         try:
-            u, _, _ = newton(system, layer_start(system, eq0), tol=tol, history=history)
+            u, _, _ = newton(system, layer_start(system, eq0), tol=tol, history=history, max_iterations=25)
             break
         except NotConverged as exc:
             failure, kap = exc, kap / 4.0
@@ -113,7 +113,8 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
         trial = min(target, kap * step)
         system.kappa = trial
         try:
-            u, _, _ = newton(system, u, tol=tol, history=history)
+            # a step from a neighbouring kappa converges in a few iterations or not at all
+            u, _, _ = newton(system, u, tol=tol, history=history, max_iterations=12)
             kap = trial
         except NotConverged as exc:
             step = math.sqrt(step)
@@ -261,15 +262,15 @@ def build(system: BendingSystem, u, info: dict) -> Equilibrium:
     for code, f, a0, a1, s, z in ((CAP, cap, 0.0, a_cap, s_cap, z_cap), (FREE, free, a_t, prob.rim_area, s0 + s_free, z0 + z_free)):
         region = "cap" if code == CAP else "free"
         a = material(region, system.xi_nodes, system.beta, a0, a1)[0]
-        parts.append((code, a, s, z, f[R], f[THETA], f[K], f[TAU]))
+        parts.append((code, a, s, z, f[R], f[THETA], f[K], f[TAU], f[Q]))
         if code == CAP and lcyl > 0:
             a_y = np.linspace(a_cap, a_t, 9)
             dz = (a_y - a_cap) / TWO_PI
             one = np.ones_like(a_y)
             parts.append((CYLINDER, a_y, s_cap[-1] + dz, z_cap[-1] + dz, one, np.full_like(a_y, HALF_PI), 0.0 * a_y,
-                          np.full_like(a_y, pc + 1.0)))
+                          np.full_like(a_y, pc + 1.0), 0.0 * a_y))
     code = np.concatenate([np.full(p[1].shape, p[0]) for p in parts])
-    a, s, z, r, th, k, tau = (np.concatenate([p[i] for p in parts]) for i in range(1, 8))
+    a, s, z, r, th, k, tau, q = (np.concatenate([p[i] for p in parts]) for i in range(1, 9))
     r[0], th[0] = 0.0, 0.0            # the pole's boundary values (satisfied to round-off by Newton)
     with np.errstate(divide="ignore", invalid="ignore"):
         lam_phi = np.sqrt(r * r / system.reference.radius_squared(a))
@@ -278,7 +279,7 @@ def build(system: BendingSystem, u, info: dict) -> Equilibrium:
         kphi = np.where(r > 0, np.sin(th) / np.where(r > 0, r, 1.0), k)
     tau_phi = tau - shear_difference_x(lam_phi ** 2, mu) - kap * (kphi ** 2 - k ** 2)
     profile = Profile(a=a, s=s, r=r, z=z, theta=th, tau_m=tau, tau_phi=tau_phi, lambda_m=1.0 / lam_phi,
-                      lambda_phi=lam_phi, region=code, k_m=k)
+                      lambda_phi=lam_phi, region=code, k_m=k, q=q)
     rc = prob.contact_radius
     k_rim, th_rim, tau_rim = free[K, -1], free[THETA, -1], free[TAU, -1]
     kphi_rim = math.sin(th_rim) / rc

@@ -105,7 +105,7 @@ def check_equilibrium(eq, tol: float, node_tol: float | None = None, sample_tol:
       tau_m sin(theta) = (P_c + 1) r at every cap sample [|P_c| r^2 + 1, |P_c + 1| (r + 1)]; with
       bending (``eq.bending`` set) tau_m sin(theta) - Q cos(theta) in place of tau_m sin(theta), Q the
       profile's transverse shear, and the free region's node tolerance at least
-      :data:`BENDING_NODE_TOLERANCE`;
+      :data:`BENDING_NODE_TOLERANCE` and 10 times the accuracy the solve asked for;
     * the free region starts on the wall (r = 1, theta = pi/2) and ends at r = rc with the
       reported rim angle [1] and rim tension [1 + |tau_rim|]; z at the rim is the sum of the
       reported lengths [1 + their magnitudes];
@@ -184,8 +184,9 @@ def check_equilibrium(eq, tol: float, node_tol: float | None = None, sample_tol:
         # the axial force of the membrane across a ring: tau_m t + Q n pulls, n = (sin, -cos)
         pull = free.tau_m * np.sin(free.theta) - (free.q * np.cos(free.theta) if bending else 0.0)
         axial = free.r * pull - (pc * free.r**2 + 1.0)
-        balance("free region", axial, np.abs(pc) * free.r**2 + 1.0,
-                max(node_tol, BENDING_NODE_TOLERANCE) if bending else None)
+        accuracy = eq.info.get("accuracy")
+        bending_limit = max(node_tol, BENDING_NODE_TOLERANCE, 10.0 * accuracy if isinstance(accuracy, float) else 0.0)
+        balance("free region", axial, np.abs(pc) * free.r**2 + 1.0, bending_limit if bending else None)
         if cap.a.size:
             pull_cap = cap.tau_m * np.sin(cap.theta) - (cap.q * np.cos(cap.theta) if bending else 0.0)
             axial_cap = pull_cap - (pc + 1.0) * cap.r

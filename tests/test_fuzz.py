@@ -75,14 +75,16 @@ class HypothesisChooser:
 
 
 def _fluid_only(case):
-    """Keep the bulk fast: the fluid solver only (mu > 0 must then be rejected by method cmc)."""
+    """Keep the bulk fast: the fluid solver only (mu > 0 or a bending modulus must then be rejected by
+    method cmc; scenes with bending through fe: test_bending_scenes_through_fe_end_verified_or_documented)."""
     scene = case["scene"]
     solver = scene.get("solver")
     capsule = scene.get("capsule")
     shear = magnitude(capsule.get("shear_modulus"), "mN/m") if isinstance(capsule, dict) else None
+    bending = magnitude(capsule.get("bending_modulus"), "J") if isinstance(capsule, dict) else None
     if isinstance(solver, dict) and solver.get("method") in SHEAR_METHODS:
         solver["method"] = "cmc"
-    elif shear and (solver is None or isinstance(solver, dict) and solver.get("method", "auto") == "auto"):
+    elif (shear or bending) and (solver is None or isinstance(solver, dict) and solver.get("method", "auto") == "auto"):
         scene.setdefault("solver", {})["method"] = "cmc"  # "auto" would pick fe for mu > 0
     return case
 
@@ -128,6 +130,21 @@ def test_shear_scenes_through_fe_end_verified_or_documented(data, shear_modulus)
     scene = case["scene"]
     scene["capsule"]["shear_modulus"] = shear_modulus
     scene["solver"] = {"method": "fe", "elements": 32}
+    outcome = run_case(scene, 60.0)
+    assert outcome.status in ACCEPTABLE, _describe(case, outcome)
+
+
+@pytest.mark.slow
+@settings(max_examples=6, derandomize=True, database=None, deadline=None, phases=NO_SHRINK,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data(), log_bending=st.floats(-20.0, -18.3), shear_modulus=st.sampled_from((0.0, 6e-3)))
+def test_bending_scenes_through_fe_end_verified_or_documented(data, log_bending, shear_modulus):
+    """Planted fluid scenes given a bending modulus (1e-20 to 5e-19 J) and no or a red cell's shear,
+    solved by "fe" (method auto); verified (checks with the transverse shear) or documented."""
+    case = generate_scene(HypothesisChooser(data), shear_methods=(), mutation_probability=0.0, kind="planted")
+    scene = case["scene"]
+    scene["capsule"]["bending_modulus"] = 10.0 ** log_bending
+    scene["capsule"]["shear_modulus"] = shear_modulus
     outcome = run_case(scene, 60.0)
     assert outcome.status in ACCEPTABLE, _describe(case, outcome)
 

@@ -160,7 +160,7 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         ``problem.pressureless`` selects P_c = 0 with the volume free (needs mu > 0).
         ``problem.kappa > 0`` solves the model with bending stiffness
         (:func:`femcapsule.fe.bending_solve.solve`: the result at kappa = 0 continued in kappa; the
-        options ``mesh`` is ignored, ``tol`` raised to >= 1e-10 and ``max_elements`` capped at 2048
+        options ``mesh`` is ignored, ``tol`` raised to >= 1e-10 and ``max_elements`` capped at 1024
         there; ValueError with ``problem.pressureless`` or ``cap = "hemisphere"``).
     order : {1, 2}
         Lagrange order of the trial space (``ElementLineP1``, ``ElementLineP2``).
@@ -227,7 +227,7 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         from .bending_solve import solve as solve_bending
 
         return solve_bending(problem, order=order, elements=elements, cap=cap, tol=max(tol, 1e-10),
-                             accuracy=accuracy, max_elements=min(max_elements, 2048), initial=initial)
+                             accuracy=accuracy, max_elements=min(max_elements, 1024), initial=initial)
     if mesh not in MESH_MODES:
         raise ValueError(f"mesh must be one of {MESH_MODES}, got {mesh!r}")
     if accuracy is not None and not (accuracy > 0):

@@ -17,10 +17,12 @@ import math
 from dataclasses import replace
 
 import numpy as np
+import scipy.sparse.linalg as spla
 from scipy.interpolate import CubicSpline
 from scipy.optimize import brentq
 
-from ..errors import NotConverged
+from .. import families
+from ..errors import InfeasibleGeometry, NotConverged
 from ..geometry import HALF_PI, TWO_PI, Problem
 from ..membrane import shear_difference_x, strain_energy_x
 from ..result import CAP, CYLINDER, FREE, Bending, Equilibrium, Profile
@@ -223,6 +225,7 @@ def energies(system: BendingSystem, u):
 
 
 CONTACT_STEP = 1e-4        # relative step in rc of the central difference of E
+UNUSABLE_FACTOR = 10.0     # a result whose estimate exceeds this times the accuracy is rejected
 
 
 def release_rate(system: BendingSystem, u, *, tol: float, step: float = CONTACT_STEP) -> float:
@@ -235,12 +238,19 @@ def release_rate(system: BendingSystem, u, *, tol: float, step: float = CONTACT_
     prob = system.problem
     h = prob.contact_radius * step
     values = {}
+    lu = spla.splu(system.jacobian(u))       # chord iterations: the neighbours are 1e-4 away
     for j in (-2, -1, 1, 2):
         moved = replace(prob, contact_radius=prob.contact_radius + j * h)
         other = BendingSystem(moved, system.order, system.elements, system.beta, system.kappa)
-        start = u.copy()
-        start[-2] += moved.rim_area - prob.rim_area        # keep the free region's area
-        un, _, _ = newton(other, start, tol=tol)
+        un = u.copy()
+        un[-2] += moved.rim_area - prob.rim_area           # keep the free region's area
+        for _ in range(10):
+            res = other.residual(un)[0]
+            if not np.max(np.abs(res)) > tol:
+                break
+            un = un - lu.solve(res)
+        else:
+            un, _, _ = newton(other, un, tol=tol)          # too far for the chord: full Newton
         values[j] = energies(other, un)[0]
     de_drc = (8.0 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12.0 * h)
     return de_drc / (TWO_PI * prob.sphere_radius * math.tan(prob.contact_half_angle))
@@ -315,8 +325,9 @@ def scalars(eq: Equilibrium) -> np.ndarray:
 
 
 def richardson(system: BendingSystem, u, *, tol: float, half=None):
-    """(relative estimate, the half-mesh solution) of the discretisation error of :data:`SCALARS`:
-    max |Q_N - Q_{N/2}| / ((2^(2k) - 1) (1 + |Q_N|)), the half-mesh solution by Newton from ``u``
+    """(relative estimate, the half-mesh solution) of the discretisation error: the larger of the
+    Richardson estimate of :data:`SCALARS`, max |Q_N - Q_{N/2}| / ((2^(2k) - 1) (1 + |Q_N|)), and the
+    :func:`axial_defect`; the half-mesh solution by Newton from ``u``
     restricted to its nodes (``half``: (system, u) already solved there). (None, None) if it fails."""
     if half is None:
         coarse = BendingSystem(system.problem, system.order, system.elements // 2, system.beta, system.kappa)
@@ -327,7 +338,20 @@ def richardson(system: BendingSystem, u, *, tol: float, half=None):
         half = (coarse, uc)
     fine_q, coarse_q = scalars(build(system, u, {})), scalars(build(*half, {}))
     rate = 2.0 ** (2 * system.order) - 1.0          # the nodal rate O(h^2k), observed for all four
-    return float(np.max(np.abs(fine_q - coarse_q) / (rate * (1.0 + np.abs(fine_q))))), half
+    richardson_estimate = float(np.max(np.abs(fine_q - coarse_q) / (rate * (1.0 + np.abs(fine_q)))))
+    return max(richardson_estimate, axial_defect(system, u)), half
+
+
+def axial_defect(system: BendingSystem, u) -> float:
+    """max over the free region's vertices of |F - 1| / (|P_c| r^2 + 1), F = r (tau sin(theta) -
+    Q cos(theta)) - P_c r^2 the axial force (exactly 1 in the continuum; with the tangential form of
+    the tau equation it carries the discretisation error, largest in the rim layer): a direct error
+    indicator, part of the estimate so that a result within ``accuracy`` passes the checks'
+    axial-force test (femcapsule.checks) too."""
+    _, free, _, _, pc = system.split(u)
+    r, th, q, tau = (free[i, ::system.order] for i in (R, THETA, Q, TAU))
+    axial = r * (tau * np.sin(th) - q * np.cos(th)) - pc * r * r - 1.0
+    return float(np.max(np.abs(axial) / (abs(pc) * r * r + 1.0)))
 
 
 def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "free", tol: float = 1e-10,
@@ -340,8 +364,11 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
     curvature jump and tau_hat_c is below ``accuracy`` (else a warning in ``info["warnings"]``).
     Units and outputs as :func:`femcapsule.fe.solve`, plus ``Equilibrium.bending``.
 
-    Raises NotConverged when no start reaches the target kappa; ValueError for ``cap`` other than
-    "free" (Berk & Evans' hemisphere has no bending model) or an invalid ``order``.
+    Raises InfeasibleGeometry when the start without bending has none or every converged state has
+    Lcyl < 0 or P_c <= -1 (:func:`femcapsule.families.check_sealed`); NotConverged when no start
+    reaches the target kappa, or the error estimate of every result stays above 10 accuracy
+    (:data:`UNUSABLE_FACTOR`) at ``max_elements``; ValueError for ``cap`` other than "free" (Berk & Evans'
+    hemisphere has no bending model) or an invalid ``order``.
     """
     from . import solve as fe_solve
 
@@ -358,7 +385,8 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         beta = grading_for(problem.kappa, min(eq0.rim_tension, eq0.internal_pressure_ratio + 1.0))
         try:
             system, u = reach_kappa(problem, eq0, order, elements, beta, tol=tol, history=history)
-        except NotConverged as exc:
+            families.check_sealed(problem, u[-1], (u[-2] - u[-3]) / TWO_PI)
+        except (NotConverged, InfeasibleGeometry) as exc:
             failures.append(exc)
             continue
         estimate, half = richardson(system, u, tol=tol)
@@ -373,7 +401,21 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
             estimate, _ = richardson(finer, uf, tol=tol, half=(system, u))
             system, u = finer, uf
             meshes.append(system.elements)
-        if accuracy is not None and (estimate is None or estimate > accuracy):
+        try:
+            families.check_sealed(problem, u[-1], (u[-2] - u[-3]) / TWO_PI)
+        except InfeasibleGeometry as exc:
+            failures.append(exc)
+            continue
+        # stricter than without bending (100 accuracy): the free region's axial force is conserved only
+        # to the discretisation error here, so an estimate far above the target is a wrong profile
+        unusable = UNUSABLE_FACTOR * accuracy if accuracy is not None else None
+        if unusable is not None and (estimate is None or estimate > unusable):
+            # no usable estimate, or the finest mesh is still far from the target: not an answer
+            failures.append(NotConverged(f"bending FE result rejected: discretisation error estimate {estimate} "
+                                         f"at {system.elements} elements per region (P_c = {u[-1]:.6g})",
+                                         history=[h["residual"] for h in history]))
+            continue
+        if accuracy is not None and estimate > accuracy:
             warnings.append(f"bending FE: discretisation error estimate {estimate} above the accuracy {accuracy:g} "
                             f"at {system.elements} elements per region")
         info = {"iterations": len(history), "residual": history[-1]["residual"] if history else None,
@@ -389,6 +431,7 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
             info["release_rate"] = None
         results.append(build(system, u, info))
     if not results:
-        raise failures[0]
+        infeasible = [f for f in failures if isinstance(f, InfeasibleGeometry)]
+        raise (infeasible or failures)[0]
     results.sort(key=lambda e: e.free_area)
     return results

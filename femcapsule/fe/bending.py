@@ -305,6 +305,13 @@ def _fast_reference(reference):
 
 
 def newton(system: BendingSystem, u0, *, tol: float = 1e-10, max_iterations: int = 40, history=None):
+    """Newton's method (:func:`_newton`), with floating-point warnings silenced: a failed trial step is
+    non-finite, and the line search tells it."""
+    with np.errstate(all="ignore"):
+        return _newton(system, u0, tol=tol, max_iterations=max_iterations, history=history)
+
+
+def _newton(system: BendingSystem, u0, *, tol: float, max_iterations: int, history):
     """Newton's method with the exact Jacobian and backtracking on the max-norm of the residual.
 
     Returns (u, residual norms, volumes). NotConverged (with the residual history) if the norm does not

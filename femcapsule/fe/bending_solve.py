@@ -240,20 +240,34 @@ def release_rate(system: BendingSystem, u, *, tol: float, step: float = CONTACT_
     values = {}
     lu = spla.splu(system.jacobian(u))       # chord iterations: the neighbours are 1e-4 away
     for j in (-2, -1, 1, 2):
-        moved = replace(prob, contact_radius=prob.contact_radius + j * h)
-        other = BendingSystem(moved, system.order, system.elements, system.beta, system.kappa)
-        un = u.copy()
-        un[-2] += moved.rim_area - prob.rim_area           # keep the free region's area
-        for _ in range(10):
-            res = other.residual(un)[0]
-            if not np.max(np.abs(res)) > tol:
-                break
-            un = un - lu.solve(res)
-        else:
-            un, _, _ = newton(other, un, tol=tol)          # too far for the chord: full Newton
-        values[j] = energies(other, un)[0]
+        with np.errstate(all="ignore"):      # a diverging chord is non-finite, and told below
+            values[j] = _neighbour_energy(system, u, prob, replace(prob, contact_radius=prob.contact_radius + j * h),
+                                          lu, tol)
     de_drc = (8.0 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12.0 * h)
-    return de_drc / (TWO_PI * prob.sphere_radius * math.tan(prob.contact_half_angle))
+    rate = de_drc / (TWO_PI * prob.sphere_radius * math.tan(prob.contact_half_angle))
+    if not math.isfinite(rate):
+        raise NotConverged("bending FE: the energy of a neighbouring contact is not finite")
+    return rate
+
+
+def _neighbour_energy(system, u, prob, moved, lu, tol) -> float:
+    """E of the equilibrium at the contact of ``moved``, from ``u`` by chord iterations (else Newton)."""
+    other = BendingSystem(moved, system.order, system.elements, system.beta, system.kappa)
+    start = u.copy()
+    start[-2] += moved.rim_area - prob.rim_area        # keep the free region's area
+    un, previous, converged = start, math.inf, False
+    for _ in range(10):
+        res = other.residual(un)[0]
+        norm = float(np.max(np.abs(res))) if np.all(np.isfinite(res)) else math.inf
+        if norm <= tol:
+            converged = True
+            break
+        if not norm < previous:                        # the chord diverges: stop it
+            break
+        previous, un = norm, un - lu.solve(res)
+    if not converged:
+        un, _, _ = newton(other, start, tol=tol)       # too far for the chord: full Newton
+    return energies(other, un)[0]
 
 
 SCALARS = ("P_c", "L", "curvature_jump", "outer_rim_tension")

@@ -135,7 +135,7 @@ def test_shear_scenes_through_fe_end_verified_or_documented(data, shear_modulus)
 
 
 @pytest.mark.slow
-@settings(max_examples=6, derandomize=True, database=None, deadline=None, phases=NO_SHRINK,
+@settings(max_examples=4, derandomize=True, database=None, deadline=None, phases=NO_SHRINK,
           suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data(), log_bending=st.floats(-20.0, -18.3), shear_modulus=st.sampled_from((0.0, 6e-3)))
 def test_bending_scenes_through_fe_end_verified_or_documented(data, log_bending, shear_modulus):

@@ -168,36 +168,39 @@ class BendingSystem:
         return a_xi, self.r0sq(a)
 
     def element_residual(self, region, ue, a0, a1, p, geometry=None):
-        """Weak rows (N, 5, order) and volume contributions (N,) of every element of a region
-        (``geometry``: :meth:`geometry` of the same scalars, when already known)."""
+        """Weak rows (..., N, 5, order) and volume contributions (..., N) of every element of a region
+        from nodal values ``ue`` (..., N, 5, order + 1): leading axes are a batch (the Jacobian
+        evaluates all its perturbations at once). ``geometry``: :meth:`geometry` of the same scalars,
+        when already known."""
         _, _, wg, basis, dbasis, v, dv, ends = self.plan
         kap, mu = self.kappa, self.problem.mu
-        u = ue @ basis                                  # (N, 5, G)
+        u = ue @ basis                                  # (..., N, 5, G)
         u_xi = (ue @ dbasis) / self.h
-        r, th, k, q, tau = (u[:, i] for i in range(N_FIELDS))
+        r, th, k, q, tau = (u[..., i, :] for i in range(N_FIELDS))
         a_xi, r0sq = self.geometry(region, a0, a1) if geometry is None else geometry
         s_xi = a_xi / (TWO_PI * r)
         c, s = np.cos(th), np.sin(th)
         kphi = s / r
         tau_phi = tau - shear_difference_x(r * r / r0sq, mu) - kap * (kphi * kphi - k * k)
         f = (c, k, q / kap - c * (k - kphi) / r, tau * k + tau_phi * kphi - p - q * c / r)
-        rows = np.empty((ue.shape[0], N_FIELDS, self.order), dtype=np.result_type(ue, a0, a1, p))
+        rows = np.empty(ue.shape[:-2] + (N_FIELDS, self.order), dtype=np.result_type(ue, a0, a1, p))
         for i in range(4):
-            rows[:, i, :] = ((u_xi[:, i] - s_xi * f[i]) * wg) @ v.T
+            rows[..., i, :] = ((u_xi[..., i, :] - s_xi * f[i]) * wg) @ v.T
         if region == "free":
             # tangential balance (r tau)' = tau_phi cos(theta) - r k Q, divided by r: regular where the
             # meridian is horizontal (theta = pi inside the rim layer), where the axial force
             # F = r (tau sin(theta) - Q cos(theta)) - p r^2 / 2 no longer determines tau
-            tangential = u_xi[:, TAU] + tau * u_xi[:, R] / r - s_xi * (tau_phi * c / r - k * q)
-            rows[:, 4, :] = (tangential * wg) @ v.T
+            tangential = u_xi[..., TAU, :] + tau * u_xi[..., R, :] / r - s_xi * (tau_phi * c / r - k * q)
+            rows[..., 4, :] = (tangential * wg) @ v.T
         else:
             # axial balance in conservation form (regular at the pole, where F = 0), F evaluated at the
             # element's ends from the end nodes: conserved exactly at the vertices
             axial = r * (tau * s - q * c) - 0.5 * p * r * r
-            fe = [ue[:, R, j] * (ue[:, TAU, j] * np.sin(ue[:, THETA, j]) - ue[:, Q, j] * np.cos(ue[:, THETA, j]))
-                  - 0.5 * p * ue[:, R, j] ** 2 for j in (0, -1)]
-            rows[:, 4, :] = (fe[1][:, None] * ends[:, 1] - fe[0][:, None] * ends[:, 0] - (axial * wg) @ dv.T) / self.h
-        volume = ((0.5 * r * s * a_xi) * wg).sum(axis=1) * self.h
+            fe = [ue[..., R, j] * (ue[..., TAU, j] * np.sin(ue[..., THETA, j]) - ue[..., Q, j] * np.cos(ue[..., THETA, j]))
+                  - 0.5 * p * ue[..., R, j] ** 2 for j in (0, -1)]
+            rows[..., 4, :] = (fe[1][..., None] * ends[:, 1] - fe[0][..., None] * ends[:, 0]
+                               - (axial * wg) @ dv.T) / self.h
+        volume = ((0.5 * r * s * a_xi) * wg).sum(axis=-1) * self.h
         return rows, volume
 
     # ---- global residual and Jacobian --------------------------------------------------------
@@ -240,12 +243,15 @@ class BendingSystem:
             a0, a1, p = self.region_scalars(region, a_cap, a_t, pc)
             roff, coff = ir * nrow_region, ir * N_FIELDS * n
             geometry = self.geometry(region, a0, a1)        # the same for every field perturbation
+            # every local unknown (field, node) perturbed in its own batch entry, all in one evaluation
+            pert = np.broadcast_to(ue, (N_FIELDS, kk + 1) + ue.shape).copy()
             for fld in range(N_FIELDS):
                 for j in range(kk + 1):
-                    pert = ue.copy()
-                    pert[:, fld, j] += 1j * COMPLEX_STEP
-                    drows, dvol = (x.imag / COMPLEX_STEP
-                                   for x in self.element_residual(region, pert, a0, a1, p, geometry))
+                    pert[fld, j, :, fld, j] += 1j * COMPLEX_STEP
+            all_rows, all_vol = (x.imag / COMPLEX_STEP for x in self.element_residual(region, pert, a0, a1, p, geometry))
+            for fld in range(N_FIELDS):
+                for j in range(kk + 1):
+                    drows, dvol = all_rows[fld, j], all_vol[fld, j]
                     col = coff + fld * n + kk * e + j                       # (N,)
                     rows_i.append((roff + row_of).ravel())
                     cols_i.append(np.broadcast_to(col[:, None, None], drows.shape).ravel())

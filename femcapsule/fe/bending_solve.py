@@ -13,6 +13,7 @@ solution; Newton starts from it at the target kappa_bar, or, if that fails, at k
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import replace
 
@@ -88,6 +89,13 @@ def layer_start(system: BendingSystem, eq0: Equilibrium) -> np.ndarray:
 START_ELEMENTS = 64
 
 
+@functools.lru_cache(maxsize=8)
+def _gauss(n: int):
+    """Gauss-Legendre points and weights on [-1, 1] (cached: numpy computes them by an eigensolve)."""
+    return np.polynomial.legendre.leggauss(n)
+
+
+
 def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, beta: float, *, tol: float,
                 history: list):
     """(system, u) at problem.kappa on ``elements`` elements by continuation from the start of
@@ -140,7 +148,7 @@ def transfer(system: BendingSystem, u, new: BendingSystem) -> np.ndarray:
 
 def arc_and_height(system: BendingSystem, region: str, fields, a0, a1):
     """s and z at the nodes of a region from its start (Gauss quadrature between consecutive nodes)."""
-    x, w = np.polynomial.legendre.leggauss(8)
+    x, w = _gauss(8)
     xn = system.xi_nodes
     left, width = xn[:-1], np.diff(xn)
     pts = (left[:, None] + 0.5 * width[:, None] * (x[None, :] + 1.0)).ravel()
@@ -168,7 +176,7 @@ def reach(system: BendingSystem, fields, a0, a1, z) -> float:
     if theta_minus_pi(lo) * theta_minus_pi(hi) > 0:
         return float(z[i])
     top = brentq(theta_minus_pi, lo, hi, xtol=1e-15)
-    x, w = np.polynomial.legendre.leggauss(8)
+    x, w = _gauss(8)
     base = int(np.searchsorted(xn, lo))
     pts = lo + 0.5 * (top - lo) * (x + 1.0)
     val, _ = system.evaluate_at(fields, pts)
@@ -204,7 +212,7 @@ def energies(system: BendingSystem, u):
     for region, f, a0, a1 in (("cap", cap, 0.0, a_cap), ("free", free, a_t, prob.rim_area)):
         w_shear += region_integral(system, region, f, a0, a1, shear)
         w_bend += region_integral(system, region, f, a0, a1, bend)
-    x, w = np.polynomial.legendre.leggauss(64)
+    x, w = _gauss(64)
     # cylinder: r = 1, k_m = 0, k_phi = 1
     a = a_cap + 0.5 * (a_t - a_cap) * (x + 1.0)
     w_shear += 0.5 * (a_t - a_cap) * float(np.sum(w * 0.5 * strain_energy_x(1.0 / ref.radius_squared(a), mu)))

@@ -8,7 +8,8 @@ the leading-order boundary layers of width lambda = sqrt(kappa_bar / tau) are ad
 rim theta -> pi + alpha (the tangent jump of the model without bending spread over lambda, with
 its k and Q = tau dtheta), at the two wall junctions k -> 0. This is the kappa -> 0 asymptotic
 solution; Newton starts from it at the target kappa_bar, or, if that fails, at kappa_bar / 4^j
-(j <= 4), and the solution is continued up to the target in steps of a factor 2 (halved on failure).
+(j <= 4), and the solution is continued up to the target in steps of a factor 2 (the factor
+square-rooted on a failed step, down to 1.01).
 """
 
 from __future__ import annotations
@@ -66,17 +67,18 @@ def layer_start(system: BendingSystem, eq0: Equilibrium) -> np.ndarray:
             k = np.where(r > 0, (p - tphi * kphi) / tau, p / (tau + tphi))      # normal balance without bending
         q = np.zeros_like(r)
         s = s - s[0]
+        # the layer widths from the tension there (its magnitude: a start, not a claim)
         if region == "cap":
-            lam = math.sqrt(kap / tau[-1])
+            lam = math.sqrt(kap / max(abs(tau[-1]), 1e-6))
             layer = np.exp(-(s[-1] - s) / lam)
             k0 = k[-1]
             k, q = k - k0 * layer, q - kap * k0 / lam * layer
         else:
-            lam = math.sqrt(kap / tau[0])
+            lam = math.sqrt(kap / max(abs(tau[0]), 1e-6))
             layer = np.exp(-s / lam)
             k0 = k[0]
             k, q = k - k0 * layer, q + kap * k0 / lam * layer
-            lam = math.sqrt(kap / tau[-1])
+            lam = math.sqrt(kap / max(abs(tau[-1]), 1e-6))
             layer = np.exp(-(s[-1] - s) / lam)
             jump = math.pi + system.alpha - th[-1]
             th, k, q = th + jump * layer, k + jump / lam * layer, q + tau * jump * layer
@@ -95,7 +97,6 @@ def _gauss(n: int):
     return np.polynomial.legendre.leggauss(n)
 
 
-
 def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, beta: float, *, tol: float,
                 history: list):
     """(system, u) at problem.kappa on ``elements`` elements by continuation from the start of
@@ -112,7 +113,11 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
     for _ in range(5):
         system = BendingSystem(problem, order, start_elements, beta, kap)
         try:
-            u, _, _ = newton(system, layer_start(system, eq0), tol=tol, history=history, max_iterations=25)
+            start = layer_start(system, eq0)
+        except ValueError as exc:           # a profile the splines cannot take (too few points)
+            raise NotConverged(f"bending FE: no start from the equilibrium without bending ({exc})") from None
+        try:
+            u, _, _ = newton(system, start, tol=tol, history=history, max_iterations=25)
             break
         except NotConverged as exc:
             failure, kap = exc, kap / 4.0

@@ -48,8 +48,10 @@ class Stability:
     Attributes
     ----------
     stable : bool or None
-        True: E has a strict local minimum under the constraints (index 0); False: index >= 1;
-        None: the smallest eigenvalue is too close to 0 to tell (a fold is near).
+        True: index 0 -- no direction in which E decreases at second order under the constraints
+        (without bending a strict minimum is not established by the second variation: the slide
+        through the mouth is neutral, docs/model.md section 13); False: index >= 1; None: the
+        smallest eigenvalue is too close to 0 to tell (a fold is near).
     index : int
         Number of negative eigenvalues of the reduced Hessian (directions in which E decreases).
     smallest : float
@@ -156,13 +158,13 @@ def annotate(eq: Equilibrium) -> Equilibrium:
     equilibrium's warnings: the equilibrium itself is not in question.
 
     With bending (``eq.bending`` set) the Ritz functional, which has no bending energy, does not
-    apply: E and G are the bending method's own (``info["potential_energy"]``, ``info["release_rate"]``:
-    quadrature of the solution and a central difference of E in the contact, checked against the
-    contact-curvature identity G = kappa_bar Dk^2 / 4 in tests/test_fe_bending.py), and the stability
-    is not established (said in the warnings)."""
+    apply: ``energy`` and ``release_rate`` are the method's own (femcapsule.bending_bvp: E by
+    quadrature, G by a central difference along the family) and the stability is not established
+    (said in the warnings)."""
     if eq.bending is not None:
-        eq.energy, eq.release_rate = eq.info.get("potential_energy"), eq.info.get("release_rate")
-        eq.info.warnings.append("stability not established: the Ritz check of the energy has no bending energy")
+        note = "stability not established with bending (the Ritz check has no bending energy)"
+        if note not in eq.info.warnings:
+            eq.info.warnings.append(note)
         return eq
     try:
         found = analyse(eq)

@@ -5,7 +5,7 @@ Dimensionless as the rest of :mod:`femcapsule.fe` (lengths / Rp, tensions / (Pp 
 kappa_bar = 2 kappa / (Pp Rp^3) = ``problem.kappa``). On each region (the cap in the pipette and
 the free region, each mapped to xi in [0, 1]) the fields r, theta, k (= dtheta/ds), Q (= kappa_bar
 d(k + k_phi)/ds, the transverse shear) and tau (= tau_m, the meridional stress resultant) are in
-the continuous Lagrange space V_k (k = 1, 2), tested with the discontinuous space one degree lower
+the continuous Lagrange space V_k (k = 1 to 4, equispaced nodes), tested with the discontinuous space one degree lower
 (Legendre polynomials per element): the cG(k) Petrov-Galerkin method of the package, now for five
 first-order equations in s (s_xi = a_xi / (2 pi r)):
 
@@ -121,8 +121,8 @@ class BendingSystem:
     then its 6 boundary rows; last the volume row."""
 
     def __init__(self, problem: Problem, order: int, elements: int, beta: float, kappa: float):
-        if order not in (1, 2):
-            raise ValueError(f"order must be 1 or 2, got {order!r}")
+        if order not in (1, 2, 3, 4):
+            raise ValueError(f"order must be 1, 2, 3 or 4, got {order!r}")
         if not kappa > 0:
             raise ValueError(f"kappa_bar must be > 0, got {kappa!r}")
         self.problem, self.order, self.elements, self.beta, self.kappa = problem, order, elements, beta, kappa

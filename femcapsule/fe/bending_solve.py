@@ -343,7 +343,9 @@ def build(system: BendingSystem, u, info: dict) -> Equilibrium:
         problem=prob, method="fe", internal_pressure_ratio=float(pc), cap_area=float(a_cap),
         cap_volume=float(vols["cap"]), cap_length=float(z_cap[-1]), free_area=float(prob.rim_area - a_t),
         free_volume=float(vols["free"]), free_length=float(z_free[-1]), free_reach=reach(system, free, a_t, prob.rim_area, z_free),
-        rim_angle=float(th_rim), rim_tension=float(outer), profile=profile, info=info, bending=bending)
+        rim_angle=float(th_rim), rim_tension=float(outer), profile=profile, info=info, bending=bending,
+        # E and G of the bending model are the method's own (energy.annotate leaves them with bending)
+        energy=float(energy), release_rate=info.get("release_rate"))
 
 
 def scalars(eq: Equilibrium) -> np.ndarray:

@@ -183,3 +183,18 @@ def test_cli_solve_with_bending_modulus(tmp_path):
     assert sol["dimensionless_bending"] == pytest.approx(2 * KAPPA_J / (10.0 * (2.5e-6) ** 3), rel=1e-12)
     assert sol["energy_release_rate_mJ_per_m2"] == pytest.approx(sol["fracture_energy_bending_mJ_per_m2"], rel=1e-6)
     assert sol["boundary_layer_width_um"] > 0
+
+
+@pytest.mark.parametrize("changes", [{}, {"shear_modulus": 0.0}], ids=["shear", "fluid"])
+def test_fe_agrees_with_the_independent_collocation_solver(changes):
+    """fe (this package's mixed FE) against bvp (femcapsule.bending_bvp: solve_bvp collocation, no code
+    shared) on the red cell with kappa = 2e-19 J, P3 so that the FE error is far below 1e-6."""
+    scene = Scene.default().replace(bending_modulus=KAPPA_J, solver={"order": 3}, **changes)
+    a = solve(scene, "fe", analyse=False).primary
+    b = solve(scene, "bvp", analyse=False).primary
+    for name, x, y in (("P_c", a.internal_pressure_ratio, b.internal_pressure_ratio), ("L", a.length, b.length),
+                       ("Dk", a.bending.curvature_jump, b.bending.curvature_jump),
+                       ("tau_hat_c", a.bending.outer_rim_tension, b.bending.outer_rim_tension),
+                       ("bending energy", a.bending.bending_energy, b.bending.bending_energy)):
+        # observed: P_c, Dk, tau_hat_c, bending energy <= 7e-9; L 6e-8 (shear), 4e-7 (fluid)
+        assert x == pytest.approx(y, rel=1e-6), name

@@ -163,7 +163,8 @@ def test_invalid_input_is_a_scene_error(changes, error, needle):
 
 
 def test_methods_without_bending_refuse_it_and_name_bvp():
-    for name in ("cmc", "shooting", "fe"):
+    # (fe has bending too since the merge of bend-fe: tests/test_fe_bending.py)
+    for name in ("cmc", "shooting"):
         with pytest.raises(SceneError, match="bvp"):
             solve(scene("fluid" if name == "cmc" else "shear", RED_CELL_KAPPA), name)
 
@@ -195,9 +196,10 @@ def test_cli_solve_prints_the_bending_keys(tmp_path):
 
 def test_cli_method_without_bending_is_one_line_exit_2(tmp_path):
     default = (Path(femcapsule.__file__).parent / "data" / "default.toml").read_text()
-    path = tmp_path / "bending_fe.toml"
+    path = tmp_path / "bending_shooting.toml"
     path.write_text(default.replace("[capsule]", '[capsule]\nbending_modulus = "2e-19 J"', 1))
-    proc = subprocess.run([sys.executable, "-m", "femcapsule.cli", "solve", str(path), "--method", "fe"],
+    # shooting has no bending (fe has, since the merge of bend-fe)
+    proc = subprocess.run([sys.executable, "-m", "femcapsule.cli", "solve", str(path), "--method", "shooting"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "bvp" in proc.stderr

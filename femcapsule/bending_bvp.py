@@ -400,19 +400,11 @@ def _tensions(y, pressure, axial, kappa):
     return k_m, n_m - 0.5 * kappa * (k_phi**2 - k_m**2)
 
 
-MATCH_LAYERS = 10.0   # the outer meridian is taken this many layer widths before the rim (e^-10 of the layer left)
-
-
 def apparent_angle(system: _System, sol, p_c: float, layer: float):
-    """(theta_app, alpha_app): the free meridian just outside the rim's boundary layer, continued
-    to the sphere by the tension-only meridian ODE (:func:`femcapsule.meridian.slopes`, kappa = 0,
-    same P_c and shear law) from MATCH_LAYERS layer widths before the rim; theta_app is its angle
-    where it meets the sphere, alpha_app the sphere's polar angle there (the apparent perimeter).
-    The contact angle a Young-Dupre analysis of the picture sees is pi - |theta_app - alpha_app|.
-    (NaN, NaN) if the continued meridian misses the sphere (a free region shorter than the layer)."""
-    from scipy.integrate import solve_ivp
-
-    from .meridian import slopes
+    """(theta_app, alpha_app) by :func:`femcapsule.meridian.apparent_angle` from the collocation
+    solution's free meridian MATCH_LAYERS layer widths before the rim; (NaN, NaN) if the free
+    region is shorter than that."""
+    from .meridian import MATCH_LAYERS, apparent_angle as continued
 
     pb = system.problem
     p_c, _, _, a_cap, a_t = sol.p
@@ -428,18 +420,7 @@ def apparent_angle(system: _System, sol, p_c: float, layer: float):
     _, tau_hat = _tensions(y[:, None], p_c, 1.0, system.kappa)
     start = [y[0], y[1], y[4], y[0] * float(tau_hat[0]), y[5], y[6]]
     z_centre = float(sol.y[ROWS + 4, -1]) + pb.sphere_radius * math.cos(pb.contact_half_angle)
-
-    def hit(_, yy):
-        return math.hypot(yy[0], yy[2] - z_centre) - pb.sphere_radius
-
-    hit.terminal, hit.direction = True, -1.0
-    run = solve_ivp(lambda aa, yy: slopes(aa, yy, p_c, pb.mu, system.ref.radius_squared, False),
-                    (a_m, a_m + 4.0 * (pb.rim_area - a_m) + 1.0), start, method="DOP853", rtol=1e-11, atol=1e-13,
-                    events=hit)
-    if not run.t_events[0].size:
-        return math.nan, math.nan
-    r_e, th_e, z_e = run.y_events[0][0][:3]
-    return float(th_e), float(math.atan2(r_e, z_centre - z_e))
+    return continued(pb, system.ref.radius_squared, p_c, a_m, start, z_centre)
 
 
 def equilibrium(system: _System, sol, info: dict, points: int) -> Equilibrium:

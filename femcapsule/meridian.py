@@ -203,6 +203,37 @@ def slopes(x, y, pressure_jump, mu, r0_squared, in_u, sin=math.sin, cos=math.cos
     return [g * cs, g * k_m, g * sn, g * tau_phi * cs, dv, g]
 
 
+MATCH_LAYERS = 10.0   # the outer meridian is taken this many layer widths before the rim (e^-10 of the layer left)
+
+
+def apparent_angle(problem: Problem, r0_squared, p_c: float, a_match: float, state, z_centre: float):
+    """(theta_app, alpha_app) of an equilibrium with bending: the one definition every method uses.
+
+    The free meridian just outside the rim's boundary layer (``state`` = (r, theta, z, r tau_hat, V,
+    s) at the material coordinate ``a_match``, MATCH_LAYERS layer widths before the rim, with
+    tau_hat = tau_m - (kappa/2)(k_phi^2 - k_m^2) the in-plane tension) is continued to the sphere by
+    the tension-only meridian ODE (:func:`slopes`, kappa = 0, the same P_c and shear law);
+    theta_app is its angle where it meets the sphere and alpha_app the sphere's polar angle there
+    (the apparent perimeter); ``z_centre`` is the sphere's centre in the frame of ``state``'s z.
+    The contact angle a Young-Dupre analysis of the picture sees is pi - |theta_app - alpha_app|.
+    (NaN, NaN) if the continued meridian misses the sphere."""
+    from scipy.integrate import solve_ivp
+
+    rs = problem.sphere_radius
+
+    def hit(_, yy):
+        return math.hypot(yy[0], yy[2] - z_centre) - rs
+
+    hit.terminal, hit.direction = True, -1.0
+    span = (a_match, a_match + 4.0 * (problem.rim_area - a_match) + 1.0)
+    run = solve_ivp(lambda aa, yy: slopes(aa, yy, p_c, problem.mu, r0_squared, False), span, list(map(float, state)),
+                    method="DOP853", rtol=1e-11, atol=1e-13, events=hit)
+    if not run.t_events[0].size:
+        return math.nan, math.nan
+    r_e, th_e, z_e = run.y_events[0][0][:3]
+    return float(th_e), float(math.atan2(r_e, z_centre - z_e))
+
+
 def volume_total(problem: Problem, cap_volume: float, a_cap: float, a_t: float, free_volume: float) -> float:
     """Capsule volume from its regions: cap + cylinder ``(a_t - a_cap) / 2`` + free - sphere segment."""
     return cap_volume + 0.5 * (a_t - a_cap) + free_volume - problem.indent_volume

@@ -427,8 +427,8 @@ class Equilibrium:
         profile's few cylinder points."""
         from .membrane import stretch, tau_phi_from_tau_m
 
-        if not self.cylinder_length > 0 or self.problem.mu == 0 or self.bending is not None:
-            return np.empty(0)  # (with bending the wall's tension is the method's: its profile has it)
+        if not self.cylinder_length > 0 or self.problem.mu == 0:
+            return np.empty(0)
         a = np.linspace(self.cap_area, self.wall_exit, samples)
         lam = stretch(np.ones_like(a), self.problem.reference.radius_squared(a))
         return tau_phi_from_tau_m(self.internal_pressure_ratio + 1.0, lam, self.problem.mu)
@@ -451,8 +451,10 @@ class Equilibrium:
                 f"negative wall reaction (min N = {reaction.min() * p.suction_Pa:.4g} Pa, N/Pp = "
                 f"{reaction.min():.6g}): the membrane would leave the pipette wall"
             )
+        # (with bending the profile's tensions exclude the bending stresses, and a membrane with
+        # bending stiffness carries some compression before it buckles: not checked there)
         tensions = np.concatenate([self.profile.tau_m, self.profile.tau_phi, self._wall_hoop_tension()])
-        if tensions.size and tensions.min() < -1e-9:
+        if self.bending is None and tensions.size and tensions.min() < -1e-9:
             # an ideal membrane cannot carry compression: it wrinkles (the family goes on in the
             # model, e.g. the red cell's hoop tension on the wall turns negative at mu = 1.206, long
             # before its end where the tension in the pipette vanishes at mu = 3.034)

@@ -195,6 +195,9 @@ def test_fe_agrees_with_the_independent_collocation_solver(changes):
     for name, x, y in (("P_c", a.internal_pressure_ratio, b.internal_pressure_ratio), ("L", a.length, b.length),
                        ("Dk", a.bending.curvature_jump, b.bending.curvature_jump),
                        ("tau_hat_c", a.bending.outer_rim_tension, b.bending.outer_rim_tension),
-                       ("bending energy", a.bending.bending_energy, b.bending.bending_energy)):
+                       ("bending energy", a.bending.bending_energy, b.bending.bending_energy),
+                       # one definition (femcapsule.meridian.apparent_angle), each method's own meridian
+                       ("apparent angle", a.bending.apparent_rim_angle, b.bending.apparent_rim_angle),
+                       ("Young-Dupre", a.fracture_energy, b.fracture_energy)):
         # observed: P_c, Dk, tau_hat_c, bending energy <= 7e-9; L 6e-8 (shear), 4e-7 (fluid)
         assert x == pytest.approx(y, rel=1e-6), name

@@ -283,6 +283,24 @@ def _neighbour_energy(system, u, prob, moved, lu, tol) -> float:
     return energies(other, un)[0]
 
 
+def apparent_rim_angle(prob: Problem, r0_squared, pc: float, kap: float, lam: float, a, s, z, free) -> float:
+    """theta_app - alpha_app + alpha (Bending.apparent_rim_angle) by the one definition of
+    :func:`femcapsule.meridian.apparent_angle`: the free meridian MATCH_LAYERS layer widths before
+    the rim (the nodal fields interpolated by cubic splines in s) continued to the sphere without
+    bending. NaN if the free region is shorter than twice that or the continuation misses."""
+    from ..meridian import MATCH_LAYERS, apparent_angle
+
+    s_m = s[-1] - MATCH_LAYERS * lam
+    if not (math.isfinite(lam) and s_m > 0.5 * s[-1]) or not np.all(np.diff(s) > 0):
+        return math.nan
+    at = lambda values: float(CubicSpline(s, values)(s_m))
+    r, th, k, tau = at(free[R]), at(free[THETA]), at(free[K]), at(free[TAU])
+    tau_hat = tau - 0.5 * kap * ((math.sin(th) / r) ** 2 - k * k)
+    z_centre = float(z[-1]) + prob.sphere_radius * math.cos(prob.contact_half_angle)
+    th_app, alpha_app = apparent_angle(prob, r0_squared, pc, at(a), (r, th, at(z), r * tau_hat, 0.0, s_m), z_centre)
+    return th_app - alpha_app + prob.contact_half_angle
+
+
 SCALARS = ("P_c", "L", "curvature_jump", "outer_rim_tension")
 
 
@@ -322,18 +340,12 @@ def build(system: BendingSystem, u, info: dict) -> Equilibrium:
     kphi_rim = math.sin(th_rim) / rc
     outer = tau_rim - 0.5 * kap * (kphi_rim ** 2 - k_rim ** 2)
     lam = math.sqrt(kap / outer) if outer > 0 else math.inf
-    # the branch of the free meridian just outside the boundary layer: theta 4 lambda before the rim
-    s_out = max(s_free[-1] - 4.0 * lam, 0.0)
-    th_out = float(np.interp(s_out, s_free, free[THETA]))
-    sine = (pc * rc * rc + 1.0) / (rc * outer) if outer > 0 else math.inf
     warnings = list(info.get("warnings", []))
-    if sine > 1.0:
-        # the tension-only balance has no angle at rc: the outer meridian turns (theta = pi/2) within
-        # about a layer width of the perimeter; the apparent angle is then taken as pi/2
-        warnings.append(f"apparent contact angle not defined: rc tau_hat_c sin(theta_app) = P_c rc^2 + 1 needs "
-                        f"sin = {sine:.4g} > 1 (outer meridian turns within the boundary layer); theta_app = 90 deg used")
-        sine = 1.0
-    apparent = math.pi - math.asin(sine) if th_out > HALF_PI else math.asin(sine)
+    a_free = material("free", system.xi_nodes, system.beta, a_t, prob.rim_area)[0]
+    apparent = apparent_rim_angle(prob, system.reference.radius_squared, pc, kap, lam, a_free, s_free, z_free, free)
+    if not math.isfinite(apparent):
+        warnings.append("apparent contact angle not defined: the free meridian outside the boundary layer, "
+                        "continued without bending, does not meet the sphere")
     energy, w_bend = energies(system, u)
     bending = Bending(curvature_jump=float(k_rim + 1.0 / prob.sphere_radius), rim_curvature=float(k_rim),
                       apparent_rim_angle=apparent, outer_rim_tension=float(outer), bending_energy=float(w_bend),

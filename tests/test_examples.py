@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-SCRIPTS = ["fig4_shapes", "fig5_length_vs_contact", "fig6_tension_vs_suction", "fig7_contact_angle"]
+SCRIPTS = ["fig4_shapes", "fig5_length_vs_contact", "fig6_tension_vs_suction", "fig7_contact_angle",
+           "bending_detachment"]
 
 
 def non_blank_png(path: Path) -> bool:

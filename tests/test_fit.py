@@ -466,18 +466,20 @@ def test_fit_shear_recovers_the_shear_modulus_of_fe_data(tmp_path, capsys):
 @pytest.mark.slow
 def test_posterior_with_fit_shear_samples_the_shear_modulus(tmp_path):
     """--fit-shear --posterior: the chain has the three parameters, the shear modulus's posterior
-    spread is the delta method's standard error within a factor 2 (a short chain on noisy FE
-    data, 0.02 um on L), and its 68 % interval holds the fitted value."""
+    spread is the delta method's standard error within a factor 2 (a short chain on FE data with
+    0.002 um noise on L: small enough that mu is well determined; at 0.02 um its se (0.0086) exceeds mu
+    and the posterior, bounded by mu > 0, is not the Gaussian of the delta method), and its 68 %
+    interval holds the fitted value."""
     scene = Scene.default()
     contacts, suctions = np.linspace(3.3, 2.0, 6), np.linspace(10.0, 60.0, 6)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         seq = sequence(scene, contacts, suctions=suctions, method="fe")
         length = np.array([s.equilibrium.length * RP for s in seq.steps])
-        length += 0.02 * np.random.default_rng(3).standard_normal(length.size)
+        length += 0.002 * np.random.default_rng(3).standard_normal(length.size)
         path = write(tmp_path, experiment_text(suctions, contacts, length))
         fit = fit_experiment(path, scene.replace(solver={"method": "fe"}), start=(135.0, 130.0), fit_shear=True,
-                             length_error=0.02, posterior={"seed": 2, "walkers": 6, "steps": 40, "draws": 10})
+                             length_error=0.002, posterior={"seed": 2, "walkers": 6, "steps": 40, "draws": 10})
     post = fit.posterior
     assert post.names == ("area", "volume", "shear_modulus") and post.samples.shape[-1] == 3
     stats = post.parameter_stats()["shear_modulus"]

@@ -24,7 +24,7 @@ Unknown parameters ``p = (P_c, tau_0, a_cap, a_t)`` (``P_c`` dropped for ``press
 interpolated on a uniform mesh; if the direct solve at the target ``mu`` fails (or finds an
 unsealed shape), ``mu`` is continued from 0 in up to ``MAX_CONTINUATION_STEPS`` halving steps, each
 started from the previous solution; where the cylinder length changes sign between two steps the
-lost seal is located by the secant method on mu (:func:`_locate_seal_loss`). The pressure-less
+lost seal is located by the secant method on mu (:func:`_locate_crossing`). The pressure-less
 variant is reached from the volume-constrained solution by lowering the fixed ``P_c`` to 0 the
 same way.
 
@@ -189,7 +189,7 @@ def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, hist
     the path there (the family has visibly reached the end of the model), or raise.
 
     ``seal_end(s)``: when given, a step across which the cylinder length changes sign (Lcyl >= 0
-    to < 0) is not interpolated: the zero is located by :func:`_locate_seal_loss` (secant /
+    to < 0) is not interpolated: the zero is located by :func:`_locate_crossing` (secant /
     Illinois on s, each iterate a solve_bvp) and the FamilyEnd ``seal_end(s*)`` is raised there.
     ``tension_end(s)``: likewise where P_c + 1 falls through families.TENSION_FLOOR (the end of the
     family where the tension in the pipette vanishes, located the same way).
@@ -215,7 +215,7 @@ def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, hist
             lcyl_after = _pressure_and_cylinder(system, trial.p)[1]
             if lcyl_before >= 0.0 > lcyl_after:
                 # both ends are on the family: the solves in between get the full mesh budget
-                located = _locate_seal_loss(system, setter, (s_done, sol, lcyl_before), (s_new, trial, lcyl_after), tol,
+                located = _locate_crossing(system, setter, (s_done, sol, lcyl_before), (s_new, trial, lcyl_after), tol,
                                             max_nodes, deadline, history)
                 raise seal_end(located).error()
         if ok and tension_end is not None:
@@ -223,7 +223,7 @@ def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, hist
             above = _pressure_and_cylinder(system, sol.p)[0] + 1.0 - floor
             below = _pressure_and_cylinder(system, trial.p)[0] + 1.0 - floor
             if above > 0.0 >= below:
-                located = _locate_seal_loss(system, setter, (s_done, sol, above), (s_new, trial, below), tol,
+                located = _locate_crossing(system, setter, (s_done, sol, above), (s_new, trial, below), tol,
                                             max_nodes, deadline, history,
                                             value=lambda p: _pressure_and_cylinder(system, p)[0] + 1.0 - floor)
                 raise tension_end(located).error()
@@ -245,10 +245,10 @@ def _continue(system: _System, setter, sol_start, tol, max_nodes, deadline, hist
     raise NotConverged(f"bvp: continuation stalled at {s_done:.4g} of the parameter path ({trial_message})", history)
 
 
-def _locate_seal_loss(system: _System, setter, sealed, unsealed, tol, max_nodes, deadline, history,
+def _locate_crossing(system: _System, setter, sealed, unsealed, tol, max_nodes, deadline, history,
                       max_solves: int = LOCATE_SOLVES, value=None) -> float:
-    """The path value s* in (s_a, s_b) where Lcyl = 0, from a sealed solution ``(s_a, sol_a, Lcyl_a >= 0)``
-    and an unsealed one ``(s_b, sol_b, Lcyl_b < 0)`` of consecutive steps.
+    """The path value s* in (s_a, s_b) where Lcyl (or ``value``) crosses zero, from a sealed solution
+    ``(s_a, sol_a, Lcyl_a >= 0)`` and an unsealed one ``(s_b, sol_b, Lcyl_b < 0)`` of consecutive steps.
 
     Illinois (a secant that keeps the bracket shrinking from both sides), each iterate a solve_bvp
     started from the bracket end nearer in s with the parameters interpolated linearly; an iterate
@@ -326,7 +326,7 @@ def _approach_tension_floor(system: _System, sol, path, target_mu: float, tol, m
     (P_c + 1 ~ c (mu* - mu)^2 near the end), no further than the target, each a solve_bvp started
     from the last solution resampled on a fresh uniform mesh (:func:`_fresh`); a failed step is
     halved; solutions are appended to ``trace``. Once a solution is at or below the floor, the
-    crossing is located by :func:`_locate_seal_loss` on P_c + 1 - TENSION_FLOOR (Illinois,
+    crossing is located by :func:`_locate_crossing` on P_c + 1 - TENSION_FLOOR (Illinois,
     solve_bvp solves) and raised as the ``pipette_tension_vanishes`` FamilyEnd (InfeasibleGeometry).
     Returns the solution at the target when the family reaches it above the floor; NotConverged
     when neither happens within TENSION_SOLVES solves."""
@@ -358,7 +358,7 @@ def _approach_tension_floor(system: _System, sol, path, target_mu: float, tol, m
         g_new = pressure(trial.p)
         trace.append((s_new, *_pressure_and_cylinder(system, trial.p)))
         if g_new <= 0.0:
-            located = _locate_seal_loss(system, set_mu, (s_done, sol, g_done), (s_new, trial, g_new), tol, max_nodes,
+            located = _locate_crossing(system, set_mu, (s_done, sol, g_done), (s_new, trial, g_new), tol, max_nodes,
                                         deadline, history, value=pressure)
             parameter = families.shear_modulus(system.problem)
             raise families.tension_vanishes(located * target_mu, parameter, target_mu).error()
@@ -412,7 +412,7 @@ def solve(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max_nodes: 
         time limit.
 
     Where a family loses its seal on the way (Lcyl = 0 between two continuation steps) the value of
-    mu is located by the secant method with solve_bvp solves (:func:`_locate_seal_loss`), so the
+    mu is located by the secant method with solve_bvp solves (:func:`_locate_crossing`), so the
     end agrees with the shooting and FE continuations' to about 1e-7 relative.
     """
     check_cap_model(cap)

@@ -124,6 +124,8 @@ class Problem:
     corrector_iterations = CORRECTOR_ITERATIONS
     easy_iterations = 2
 
+    # the two methods each family must supply (the FE, shooting and exact fluid families do, in
+    # fe/paths.py, shooter.py and fluid_paths.py): this base class holds only the interface
     def linearize(self, x, lam):
         raise NotImplementedError
 

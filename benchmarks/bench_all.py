@@ -518,13 +518,20 @@ def bench_sweep(table: Table, repeats: int):
         path.write_text(FLUID_SCENE + '[sweep]\noutput = "out.csv"\n'
                         'grid = {volume = {start = 120, stop = 134, num = 12}, '
                         '"contact.diameter" = {start = 2.0, stop = 3.5, num = 8}}\n')
+        # the same points without the energy/stability analysis ([solver] stability = false)
+        bare = Path(tmp) / "sweep_bare.toml"
+        bare.write_text(path.read_text().replace('[sweep]\noutput = "out.csv"', '[solver]\nstability = false\n'
+                                                 '[sweep]\noutput = "bare.csv"'))
         n = 96
-        t_serial, t_pool = median_times(
+        t_serial, t_pool, t_bare = median_times(
             [lambda: run_sweep(path, workers=1, resume=False, progress=False),
-             lambda: run_sweep(path, workers=2, resume=False, progress=False)], repeats=max(3, repeats // 3),
+             lambda: run_sweep(path, workers=2, resume=False, progress=False),
+             lambda: run_sweep(bare, workers=1, resume=False, progress=False)], repeats=max(3, repeats // 3),
             warmup=1)
     table.add("f", f"sweep of {n} fluid points, 1 process (in-process)", t_serial, None,
               note=f"{n / t_serial:.0f} points/s incl. fsync per batch")
+    table.add("f", f"the same sweep with `[solver] stability = false`, 1 process", t_bare, None, t_serial,
+              note="baseline: with the energy/stability analysis")
     table.add("f", f"sweep of {n} fluid points, 2 local processes (spawn)", t_pool, None, t_serial,
               note=f"{n / t_pool:.0f} points/s incl. process start-up (~1 s: spawn + scipy import)")
     # a heavier sweep: the red cell with shear (FE), 20 x 20 (V, Dc), a quarter of it infeasible

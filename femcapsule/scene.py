@@ -58,6 +58,7 @@ SOLVER_KEYS = {
     "cap": ("free", "hemisphere"),
     "tolerance": "number in (0, 1e-3]",
     "variant": ("full", "pressureless"),
+    "stability": "true/false: energy, energy release rate and stability of every equilibrium",
 }
 OUTPUT_KEYS = {
     "directory": "path",
@@ -195,6 +196,8 @@ class SolverSettings:
     cap: str = "free"
     tolerance: float | None = None  # None: each method's own default
     variant: str = "full"
+    # false skips the energy/stability analysis (~15-80 ms per equilibrium): for large sweeps
+    stability: bool = True
 
 
 @dataclass(frozen=True)

@@ -126,7 +126,7 @@ def solve_problem(problem, name: str, **options) -> list[Equilibrium]:
     return sorted(method(name).solver()(problem, **options), key=lambda e: e.free_area)
 
 
-def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None = None, analyse: bool = True,
+def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None = None, analyse: bool | None = None,
           **options) -> Result:
     """All equilibria of ``scene`` found by ``method``, the primary first (see below).
 
@@ -140,11 +140,12 @@ def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None 
     start : Equilibrium, optional
         Start the method at this equilibrium (of a neighbouring scene, same method) instead of
         its own starts, for methods that can (``REGISTRY[name].takes_start``); ignored otherwise.
-    analyse : bool
+    analyse : bool, optional
         Give every equilibrium its energy, energy release rate and stability
-        (:func:`femcapsule.energy.annotate`, ~10-50 ms each); then the primary is the stable
+        (:func:`femcapsule.energy.annotate`, ~10-80 ms each); then the primary is the stable
         equilibrium of lowest energy (``Result.primary_rule``), else the one with the smallest
         free area. False: no analysis, smallest free area first (for loops that only compare).
+        Default: the scene's ``[solver] stability`` (true unless the scene says false).
     **options
         Passed to the method (e.g. ``order``, ``elements`` for "fe"), overriding the scene's.
 
@@ -184,7 +185,7 @@ def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None 
             eq.info.path = PATHS.get(chosen)
     if "elements" in options:
         _warn_if_refined(solutions, options["elements"])
-    if analyse:
+    if scene.solver.stability if analyse is None else analyse:
         from .energy import annotate
 
         for eq in solutions:

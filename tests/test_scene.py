@@ -73,6 +73,7 @@ def test_problem_scaling():
     ("solver", "elements", 1, r"solver\.elements = 1: allowed range"),
     ("solver", "tolerance", 0.5, r"solver\.tolerance = 0.5: allowed range"),
     ("solver", "speed", 1, r"unknown key solver\.speed"),
+    ("solver", "stability", 0, r"solver\.stability = 0: must be true or false"),
     ("output", "profile", "yes", r"output\.profile = 'yes': must be true or false"),
     ("output", "mesh", "capsule.stl", r"output\.mesh = 'capsule.stl': the file name must end in \.vtu"),
     ("output", "png", "view.jpg", r"output\.png = 'view.jpg': the file name must end in \.png"),

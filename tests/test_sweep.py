@@ -98,6 +98,33 @@ def test_inline_scene_method_and_explicit_points(tmp_path):
         assert [float(r["internal_pressure_ratio"]) for r in mine] == [e.internal_pressure_ratio for e in direct]
 
 
+def test_points_without_stability_have_the_same_equilibria_and_default_ids_are_unchanged(tmp_path):
+    """``solver.stability = false`` skips the energy/stability analysis only: the same equilibria
+    (bit for bit, possibly in another order, as the primary is then the smallest free area), and a
+    point with the default (true) keeps the id it had before the key existed (hash without it)."""
+    import hashlib
+    import json
+
+    (tmp_path / "base.toml").write_text(BASE_SCENE)
+    path = tmp_path / "s.toml"
+    path.write_text('scene = "base.toml"\n[sweep]\ngrid = { "solver.stability" = [true, false], '
+                    '"contact.diameter" = [2.5, 3.5] }\n')
+    spec = load_sweep(path)
+    rows = read_table(run_sweep(spec, workers=1, progress=False))
+    by_point = {p.point_id: sorted(float(r["internal_pressure_ratio"]) for r in rows if r["point_id"] == p.point_id)
+                for p in spec.points}
+    for with_analysis, without in zip(spec.points[:2], spec.points[2:]):
+        assert with_analysis.scene.solver.stability and not without.scene.solver.stability
+        assert by_point[with_analysis.point_id] == by_point[without.point_id] and by_point[without.point_id]
+        direct = solve(without.scene).solutions
+        assert all(e.stability is None and e.energy is None for e in direct)
+        inputs = with_analysis.scene.canonical()
+        inputs.pop("dimensionless_suction")
+        del inputs["solver"]["stability"]
+        legacy = hashlib.sha256(json.dumps(inputs, sort_keys=True, separators=(",", ":"), default=repr).encode())
+        assert with_analysis.point_id == legacy.hexdigest()[:16] != without.point_id
+
+
 @pytest.mark.parametrize("sweep_text,key,needle", [
     ('[sweep]\ngrid = {volume = [120]}\nspeed = 3', "sweep.speed", "unknown key sweep.speed"),
     ('[sweep]\ngrid = {diameter = [3]}', "sweep.grid.diameter", "ambiguous"),

@@ -159,6 +159,8 @@ def point_id(scene: Scene) -> str:
     """Stable id of a scene: 16 hex digits of the SHA-256 of its canonical inputs."""
     inputs = scene.canonical()
     inputs.pop("dimensionless_suction", None)  # derived from the others
+    if inputs["solver"].get("stability", True):
+        del inputs["solver"]["stability"]  # the default: ids of tables written before the key existed hold
     text = json.dumps(inputs, sort_keys=True, separators=(",", ":"), default=repr)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 import femcapsule
-from femcapsule import Scene, SceneError, cli, solve
+from femcapsule import Scene, SceneError, cli, commands, solve
 from femcapsule.errors import MeshRefinementWarning, MissingDependency
 
 from .conftest import FLUID_RED_CELL, RED_CELL_TOML
@@ -195,14 +195,14 @@ def test_opengl_hint_only_when_pyvista_imports(monkeypatch, tmp_path, capsys):
 
 def test_export_and_run_without_meshio_before_solving(monkeypatch, tmp_path, capsys):
     monkeypatch.setitem(sys.modules, "meshio", None)
-    monkeypatch.setattr(cli, "_scene", lambda path: pytest.fail("must fail before reading and solving the scene"))
+    monkeypatch.setattr(commands, "_scene", lambda path: pytest.fail("must fail before reading and solving the scene"))
     status, _, err = run(["export", "--out", tmp_path / "c.vtu"], capsys)
     assert status == 2 and 'meshio, which is not installed: pip install "femcapsule[export]"' in one_error_line(err)
     monkeypatch.undo()
     monkeypatch.setitem(sys.modules, "meshio", None)
     path = tmp_path / "mesh.toml"
     path.write_text(RED_CELL_TOML + '[output]\nmesh = "cell.vtu"\n')
-    monkeypatch.setattr(cli, "solve", lambda *a: pytest.fail("must fail before solving"), raising=False)
+    monkeypatch.setattr(commands, "solve", lambda *a: pytest.fail("must fail before solving"), raising=False)
     status, _, err = run(["run", path, "--out", tmp_path / "res"], capsys)
     assert status == 2 and one_error_line(err).startswith("error: output.mesh (a VTK/XDMF mesh) needs the optional "
                                                           "package meshio, which is not installed: pip install")

@@ -151,8 +151,10 @@ def test_infeasible_fluid_volume():
 
 
 def test_infeasible_sheared_volume():
+    # the verdict needs the family followed in volume (about 6 s on a quiet machine): a time limit
+    # above the default 15 s keeps the test about the verdict on a loaded machine
     with pytest.raises(InfeasibleGeometry, match="cannot take the volume"):
-        shooting.solve(Problem(mu=RED_CELL_MU, **dict(RED_CELL, volume=10.0)))
+        shooting.solve(Problem(mu=RED_CELL_MU, **dict(RED_CELL, volume=10.0)), time_limit=120.0)
 
 
 def test_pressureless_needs_shear():

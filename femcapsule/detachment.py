@@ -1,4 +1,4 @@
-"""A detachment sequence with shear, followed by pseudo-arclength continuation in the contact.
+"""A detachment sequence with shear (and bending), followed by pseudo-arclength continuation in the contact.
 
 :func:`femcapsule.sequences.sequence` with the FE method and one suction for every step follows
 the family here instead of scene by scene: the family of the first step's primary equilibrium
@@ -11,6 +11,9 @@ family folds or ends before a requested contact, that is an event -- never "did 
   equilibrium on it, so the detachment jumps";
 * an end (the seal lost, the tension vanishing or diverging, the neck closing), named by
   :mod:`femcapsule.families`.
+
+With bending (``capsule.bending_modulus`` > 0) the family is that of the bending FE system
+(:mod:`femcapsule.fe.bending_paths`), from ``solve``'s bending equilibrium at the first step.
 
 With ``after_end="restart"`` the next requested contact that has an equilibrium (``solve`` there,
 with its wider search) starts the next family.
@@ -37,8 +40,12 @@ def _end_message(kind: str, value: float, shrinking: bool) -> str:
 def follow_sequence(scene, diameters, *, after_end: str = "stop", options=None, progress=None):
     """(steps, events) of the sequence over ``diameters`` (um, monotone) at the scene's suction,
     FE with shear: see the module docstring. ``options`` are FE options (elements, ...)."""
-    from .fe import paths
+    from .fe import bending_paths, paths
     from .solve import solve
+
+    if scene.bending_modulus > 0:
+        # with bending: the bending FE family (fe/bending_paths.py), its mesh re-graded along it
+        paths = bending_paths
 
     options = dict(options or {})
     param = parameter("contact.diameter")

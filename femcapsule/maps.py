@@ -195,6 +195,112 @@ def _follow_fe(scene, param, seed, seed_value, bounds, grid, index, progress=Non
     return fam
 
 
+def _follow_bending(scene, param, seed, seed_value, bounds, grid, index, progress=None) -> Family:
+    """A family with bending (:mod:`femcapsule.fe.bending_paths`): its grid equilibria and folds
+    refined to the FE accuracy (:func:`bending_paths.polish`), its events named as without bending."""
+    from .fe import bending_paths
+
+    fam_path = bending_paths.follow(scene_at(scene, param, seed_value), param, seed, bounds, targets=grid,
+                                    progress=progress)
+    fam = Family(index)
+    items = [(p.s, "grid", p) for p in fam_path.outputs] + [(e.point.s, e.kind, e.point) for e in fam_path.events]
+    items += [(e.point.s, e.kind, e.point) for e in fam_path.ends if not any(e is x for x in fam_path.events)]
+    for _, kind, point in sorted(items, key=lambda t: t[0]):
+        if kind in ("stalled", "max_steps"):
+            fam.events.append(event_record(kind, point.lam, param, "the continuation could not go on here"))
+            continue
+        if kind == "range_end" and param.key == "capsule.bending_modulus" and point.lam < max(bounds) * (1 - 1e-9):
+            fam.events.append(event_record(kind, point.lam, param, f"followed down to {bending_paths.KAPPA_FLOOR_FRACTION:g} "
+                                           f"of the range's top: the layers are not resolved below; kappa = 0 is "
+                                           f"the model without bending"))
+            continue
+        if kind != "grid":
+            note = "located on the continuation mesh (P2, 64 elements per region)" if kind == families.FOLD else ""
+            fam.events.append(event_record(kind, point.lam, param, note))
+        if kind in ("grid", families.FOLD):
+            try:
+                eq = bending_paths.polish(fam_path.path, point)
+            except (InfeasibleGeometry, NotConverged):
+                eq = fam_path.path.equilibrium(point)
+            fam.points.append(MapPoint(float(point.lam), kind, eq))
+    fam.curve = []
+    for p in fam_path.points:
+        e = fam_path.path.equilibrium(p)
+        fam.curve.append((p.lam, e.internal_pressure_ratio, e.length, e.contact_angle, e.rim_tension))
+    return fam
+
+
+def bending_seed(scene: Scene, param: Parameter, value: float, fluid: Equilibrium, elements: int = 64):
+    """The seed of a bending family at ``value``: the FE equilibrium without bending continued in
+    the shear modulus from the fluid one (:func:`search.shear_seed`), then in kappa to the scene's
+    (:func:`femcapsule.fe.bending_solve.reach_kappa`, P2, ``elements`` per region, not refined).
+    At kappa = 0 (a bending-modulus grid value of 0) the equilibrium without bending itself. None
+    where either continuation ends first."""
+    from .fe import bending_solve as bs
+    from .fe import solve as fe_solve
+    from .geometry import TWO_PI
+
+    at = scene_at(scene, param, value)
+    try:
+        plain = fe_solve(at.replace(bending_modulus=0.0).problem(), initial=fluid, accuracy=None, elements=32)[0]
+    except (InfeasibleGeometry, NotConverged, SceneError):
+        return None
+    if at.bending_modulus <= 0:
+        return plain
+    problem = at.problem()
+    beta = bs.grading_for(problem.kappa, min(plain.rim_tension, plain.internal_pressure_ratio + 1.0))
+    try:
+        system, u = bs.reach_kappa(problem, plain, 2, elements, beta, tol=1e-10, history=[])
+        families.check_sealed(problem, u[-1], (u[-2] - u[-3]) / TWO_PI)
+    except (InfeasibleGeometry, NotConverged):
+        return None
+    return bs.build(system, u, {"path": "fluid equilibrium continued in the shear modulus, then in kappa"})
+
+
+def _kappa_zero_point(scene: Scene, param: Parameter, fam: Family, seed_plain: Equilibrium | None):
+    """The point at kappa = 0 of a family in the bending modulus: the refined FE equilibrium without
+    bending that its seed was continued from (the kappa -> 0 limit of the family)."""
+    from .fe import solve as fe_solve
+
+    if seed_plain is None:
+        return
+    try:
+        found = fe_solve(scene_at(scene, param, 0.0).problem(), initial=seed_plain)
+    except (InfeasibleGeometry, NotConverged):
+        return
+    eq = min(found, key=lambda e: abs(e.internal_pressure_ratio - seed_plain.internal_pressure_ratio))
+    eq.info.warnings.append("kappa = 0: the model without bending (the limit of the family as kappa -> 0)")
+    fam.points.insert(0, MapPoint(0.0, "grid", eq))
+
+
+def _compute_bending(scene, param, values, lo, hi, bar, grid) -> tuple:
+    """The families with bending over the grid ``values`` (seeds: :func:`bending_seed`)."""
+    found: list[Family] = []
+    kappa_path = param.key == "capsule.bending_modulus"
+    for value in values:
+        if kappa_path and value <= 0:
+            bar.update(1)
+            continue
+        for fluid in fluid_seeds(scene, param, value):
+            seed = bending_seed(scene, param, value, fluid)
+            if seed is None or any(_on_family(seed, f, value) for f in found):
+                continue
+            try:
+                fam = _follow_bending(scene, param, seed, value, (lo, hi), values, len(found))
+            except (FemcapsuleError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                fam = Family(len(found), events=[event_record("stalled", value, param, f"could not be followed: {exc}")])
+            fam.seed = (f"fluid equilibrium at {param.show(value)} continued in the shear modulus and in the "
+                        f"bending modulus")
+            if kappa_path and lo <= 0:
+                _kappa_zero_point(scene, param, fam, bending_seed(scene, param, 0.0, fluid))
+            found.append(fam)
+        bar.update(1)
+    searched = (f"exact fluid equilibria at {grid} values of the {param.name} from {lo:g} to {hi:g} {param.unit}, "
+                f"each continued in the shear modulus and in the bending modulus to the scene's, each followed "
+                f"both ways through its folds to its ends (bending FE; no deflated search with bending)")
+    return found, searched
+
+
 def compute(scene: Scene, key: str, start: float, stop: float, *, method: str | None = None, grid: int = GRID,
             verify: bool = True, progress: bool = False) -> FamilyMap:
     """The solution map of ``scene`` over ``key`` from ``start`` to ``stop`` (canonical units).
@@ -218,6 +324,19 @@ def compute(scene: Scene, key: str, start: float, stop: float, *, method: str | 
     if chosen == "cmc":
         resolve(scene, "cmc")
     values = [float(v) for v in np.linspace(lo, hi, grid)]
+    if chosen == "fe" and (scene.bending_modulus > 0 or param.key == "capsule.bending_modulus"):
+        # with bending: the bending FE families (fe/bending_paths.py), checked by bending_bvp
+        bar = _progress(len(values), progress)
+        found, searched = _compute_bending(scene, param, values, lo, hi, bar, grid)
+        bar.close()
+        for fam in found:
+            for p in fam.points:
+                annotate(p.equilibrium)
+                if verify:
+                    p.check, p.check_method = independent_check(p.equilibrium)
+        return FamilyMap(scene, param, (lo, hi), chosen, found, values, searched)
+    if param.key == "capsule.bending_modulus":
+        raise SceneError("--vary capsule.bending_modulus: maps in the bending modulus are computed by 'fe'", "--vary")
     bar = _progress(len(values) * (2 if chosen == "fe" else 1), progress)
     found: list[Family] = []
     fluid_at = {}
@@ -307,6 +426,8 @@ def independent_check(eq: Equilibrium) -> tuple:
     from . import bvp
     from .shooting import verify
 
+    if eq.bending is not None:
+        return bending_check(eq)
     # solve_bvp at tol 1e-8 agrees with the FE to 1e-8 on the thin-neck point of the default map, as
     # it does at 1e-9, in a fifth of the time (2800 nodes instead of 5900): the check needs 1e-6
     for method, check in (("shooting", verify), ("bvp", lambda e: bvp.verify(e, tol=1e-8))):
@@ -318,6 +439,23 @@ def independent_check(eq: Equilibrium) -> tuple:
                  (eq.contact_angle, other.contact_angle), (eq.rim_tension, other.rim_tension)]
         return max(abs(a - b) / max(abs(b), 1e-12) for a, b in pairs), method
     return None, None
+
+
+def bending_check(eq: Equilibrium, tol: float = 1e-8) -> tuple:
+    """(largest relative difference of P_c, L, theta_c, tau_c between the bending equilibrium ``eq``
+    and the nearest (in P_c) equilibrium of the independent collocation solver with bending,
+    :func:`femcapsule.bending_bvp.solve_bending` at ``tol``, "bending_bvp"); (None, None) when it
+    finds none (it starts from its own kappa = 0 solutions: it shares no code with the FE)."""
+    from . import bending_bvp
+
+    try:
+        found = bending_bvp.solve_bending(eq.problem, tol=tol, release_rate=False)
+    except (FemcapsuleError, ValueError, ArithmeticError):
+        return None, None
+    other = min(found, key=lambda e: abs(e.internal_pressure_ratio - eq.internal_pressure_ratio))
+    pairs = [(eq.internal_pressure_ratio, other.internal_pressure_ratio), (eq.length, other.length),
+             (eq.contact_angle, other.contact_angle), (eq.rim_tension, other.rim_tension)]
+    return max(abs(a - b) / max(abs(b), 1e-12) for a, b in pairs), "bending_bvp"
 
 
 def _progress(total: int, enabled: bool):

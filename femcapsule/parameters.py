@@ -14,6 +14,7 @@ capsule.volume           um^3    V
 capsule.area             um^2    A and the reference shape r0(a) scaled to it
 capsule.shear_modulus    mN/m    mu = mu_dim / (Pp Rp / 2)
 pipette.suction          Pa      mu and the pressure scale (the shape depends on Pp only through mu)
+capsule.bending_modulus  J       kappa_bar = 2 kappa / (Pp Rp^3) (bending FE paths only)
 =======================  ======  =========================================================
 
 Values are in the canonical units of scenes. A value the scene rejects (a contact at or beyond
@@ -36,11 +37,13 @@ PARAMETERS = {
     "capsule.area": ("area", "um^2", "area"),
     "capsule.shear_modulus": ("shear_modulus", "mN/m", "shear modulus"),
     "pipette.suction": ("suction", "Pa", "suction"),
+    "capsule.bending_modulus": ("bending_modulus", "J", "bending modulus"),
 }
 # short names a user may write (as in sweeps)
 ALIASES = {"contact": "contact.diameter", "volume": "capsule.volume", "area": "capsule.area",
            "shear_modulus": "capsule.shear_modulus", "suction": "pipette.suction",
-           "sphere": "sphere.diameter"}
+           "sphere": "sphere.diameter", "bending_modulus": "capsule.bending_modulus",
+           "kappa": "capsule.bending_modulus"}
 
 
 @dataclass(frozen=True)
@@ -57,13 +60,16 @@ class Parameter:
         """The parameter's natural unit of change at ``scene`` (canonical units): the length of a
         unit step of the parameter in a continuation's metric. A quarter of the pipette radius
         for diameters, 2 % of the volume or area, a quarter of the shear modulus (or of the
-        tension scale Pp Rp / 2 for a fluid scene) and of the suction."""
+        tension scale Pp Rp / 2 for a fluid scene), of the suction and of the bending modulus (or
+        of 1e-19 J, about a red cell's, for a scene without bending)."""
         if self.field in ("contact_diameter", "sphere_diameter"):
             return 0.25 * scene.pipette_radius
         if self.field in ("volume", "area"):
             return 0.02 * getattr(scene, self.field)
         if self.field == "shear_modulus":
             return 0.25 * (scene.shear_modulus or 0.5e-3 * scene.suction * scene.pipette_radius)
+        if self.field == "bending_modulus":
+            return 0.25 * (scene.bending_modulus or 1e-19)
         return 0.25 * scene.suction
 
     def value(self, scene: Scene) -> float:

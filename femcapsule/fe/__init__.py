@@ -108,6 +108,8 @@ Package layout (one concept per module; imports point down this list)
                       tau_m), exact complex-step Jacobian, Newton (docs/model.md, "Bending")
 ``bending_solve``     its start from kappa = 0, continuation in kappa, estimate, energy E and G,
                       the Equilibrium with its Bending record
+``bending_paths``     bending families in any scene parameter (incl. kappa) by pseudo-arclength,
+                      the mesh re-graded as the boundary-layer width changes
 ``__init__``          :func:`solve`: starts, solve, feasibility, estimate, info, merging
 ====================  ===========================================================================
 

@@ -214,9 +214,15 @@ def _follow_bending(scene, param, seed, seed_value, bounds, grid, index, progres
                                            f"of the range's top: the layers are not resolved below; kappa = 0 is "
                                            f"the model without bending"))
             continue
-        if kind != "grid":
-            note = "located on the continuation mesh (P2, 64 elements per region)" if kind == families.FOLD else ""
-            fam.events.append(event_record(kind, point.lam, param, note))
+        if kind == families.FOLD:
+            fold = next(e for e in fam_path.events if e.point is point)
+            value, error = bending_paths.refine_fold(fam_path, fold)
+            note = (f"located on P2/{2 * bending_paths.ELEMENTS}, estimated error {error:.1e} {param.unit}"
+                    if error is not None else "located on the continuation mesh only")
+            fam.events.append(event_record(kind, value, param, note))
+            fam.events[-1]["coarse_value"] = float(point.lam)
+        elif kind != "grid":
+            fam.events.append(event_record(kind, point.lam, param))
         if kind in ("grid", families.FOLD):
             try:
                 eq = bending_paths.polish(fam_path.path, point)

@@ -113,6 +113,10 @@ def test_fig1_fold_with_bending_is_located_and_moves_like_sqrt_kappa():
         if kappa == 2e-21:
             fine = fig1_fold(kappa, elements=128)
             assert fine.events[0].kind == "fold" and relative(fold, fine.events[0].point.lam) <= 1e-6
+            # the map's refinement of the fold (bending_paths.refine_fold, 128 elements from the point
+            # before it) lands on the same fold, and its error estimate is below 1e-6 relative
+            value, error = bp.refine_fold(fam, fam.events[0])
+            assert abs(value - fine.events[0].point.lam) <= 1e-8 and error <= 1e-6 * value
     assert shifts[1] / shifts[0] == pytest.approx(math.sqrt(10.0), rel=0.15)
 
 
@@ -175,3 +179,17 @@ def test_map_command_with_bending_writes_csv_json_png(tmp_path, capsys):
     header = (out / "map.csv").read_text().splitlines()[0].split(",")
     assert header[:4] == ["family", "index", "bending_modulus_J", "kind"]
     assert (out / "map.png").stat().st_size > 10_000
+
+
+def test_follow_with_bending_goes_back_and_forth_on_one_family():
+    """A non-monotone contact path (follow.py's Follower, a solve per step predicted from the last):
+    with bending every step is a bending equilibrium, and coming back to Dc = 3.0 um gives the
+    start's equilibrium again (P_c to 1e-8); the middle step equals the bending family's point there
+    (bending_paths.follow from the start, polished) to 1e-6."""
+    result = sequence(RED, [3.0, 3.2, 3.0])
+    assert all(s.ok and s.equilibrium.bending is not None for s in result.steps)
+    first, middle, last = (s.equilibrium for s in result.steps)
+    assert relative(last.internal_pressure_ratio, first.internal_pressure_ratio) <= 1e-8
+    fam = bp.follow(RED, parameter("contact.diameter"), first, (3.0, 3.2), direction=1.0, targets=[3.2])
+    on_family = bp.polish(fam.path, fam.outputs[0], release=False)
+    assert relative(middle.internal_pressure_ratio, on_family.internal_pressure_ratio) <= 1e-6

@@ -340,10 +340,22 @@ def polish(path: BendingPath, point: arclength.Point, accuracy: float = 1e-6, ma
     """The bending Equilibrium at a family point refined to ``accuracy``: the mesh of the point
     doubled (same grading) until the Richardson estimate of :func:`bs.richardson` is below it (as
     :func:`femcapsule.fe.bending_solve.solve` refines), with E, G (``release``) and the warnings
-    of that solver. InfeasibleGeometry if the refined point has lost its seal."""
+    of that solver. Neighbouring points of a family need about the same mesh: the first mesh tried
+    is the one the previous polish on ``path`` ended on (its half mesh the one before). InfeasibleGeometry
+    if the refined point has lost its seal."""
     system, u = point.data
-    tol = 1e-10 if system.kappa * 1e3 >= 1.0 else max(1e-10, 1e-13 / system.kappa)
-    estimate, half = bs.richardson(system, u, tol=tol)
+    tol = path.tolerance
+    half, estimate = None, None
+    hint = getattr(path, "polished_elements", system.elements)
+    while system.elements * 2 <= min(hint, max_elements):
+        # straight to the previous point's mesh: the last doubling's coarse solution is its half mesh
+        finer = BendingSystem(system.problem, system.order, system.elements * 2, system.beta, system.kappa)
+        try:
+            uf, _, _ = newton(finer, bs.transfer(system, u, finer), tol=tol)
+        except NotConverged:
+            break
+        half, system, u = (system, u), finer, uf
+    estimate, half = bs.richardson(system, u, tol=tol, half=half)
     meshes, warnings = [system.elements], []
     while (estimate is None or estimate > accuracy) and system.elements * 2 <= max_elements:
         finer = BendingSystem(system.problem, system.order, system.elements * 2, system.beta, system.kappa)
@@ -354,6 +366,7 @@ def polish(path: BendingPath, point: arclength.Point, accuracy: float = 1e-6, ma
         estimate, _ = bs.richardson(finer, uf, tol=tol, half=(system, u))
         system, u = finer, uf
         meshes.append(system.elements)
+    path.polished_elements = system.elements
     families.check_sealed(system.problem, u[-1], (u[-2] - u[-3]) / TWO_PI)
     if estimate is None or estimate > accuracy:
         warnings.append(f"bending FE: discretisation error estimate {estimate} above the accuracy {accuracy:g} "
@@ -372,3 +385,35 @@ def polish(path: BendingPath, point: arclength.Point, accuracy: float = 1e-6, ma
 
 
 __all__ = ["BendingPath", "BendingFamily", "follow", "path_for", "polish", "regrade", "end_fraction", "state_from"]
+
+
+def refine_fold(fam: BendingFamily, fold: arclength.Event, elements: int = 2 * ELEMENTS) -> tuple:
+    """The fold ``fold`` of ``fam`` located again on ``elements`` P2 elements per region (twice the
+    continuation mesh, same grading): (value there, its estimated error = |difference to the
+    continuation mesh's fold| / 15, the fold converging like the scalars, O(h^4)); (the coarse
+    value, None) when the finer continuation does not reach a fold. It starts from the family's
+    point before the fold (where the Jacobian is regular), carried to the finer mesh."""
+    before = [p for p in fam.points if p.data is not None and 1e-9 < abs(p.s - fold.point.s)
+              and (p.s - fold.point.s) * (fam.points[0].s - fold.point.s) > 0]
+    if not before:
+        return float(fold.point.lam), None
+    start = min(before, key=lambda p: abs(p.s - fold.point.s))
+    system, u = start.data
+    coarse = fam.path
+    fine = BendingPath(coarse.scene, coarse.param, elements, system.beta, 0.0)
+    fine.tolerance, fine.lam_scale = coarse.tolerance, coarse.lam_scale
+    span = abs(fold.point.lam - start.lam)
+    bounds = (start.lam - 4 * span - fine.lam_scale, start.lam + 4 * span + fine.lam_scale)
+    try:
+        target = fine.system(start.lam)
+        u0, _, _ = newton(target, bs.transfer(system, u, target), tol=fine.tolerance)
+        branch = arclength.continue_family(fine, u0, start.lam, direction=1.0 if fold.point.lam > start.lam else -1.0,
+                                           bounds=bounds, first_step=0.01, max_step=0.05, min_step=1e-8,
+                                           max_steps=200)
+    except (NotConverged, ValueError, ArithmeticError, np.linalg.LinAlgError):
+        return float(fold.point.lam), None
+    folds = [e for e in branch.events if e.kind == families.FOLD]
+    if not folds:
+        return float(fold.point.lam), None
+    value = float(folds[0].point.lam)
+    return value, abs(value - float(fold.point.lam)) / 15.0

@@ -269,13 +269,15 @@ def _neighbour_energy(system, u, prob, moved, lu, tol) -> float:
     start = u.copy()
     start[-2] += moved.rim_area - prob.rim_area        # keep the free region's area
     un, previous, converged = start, math.inf, False
-    for _ in range(10):
+    for iteration in range(12):
         res = other.residual(un)[0]
         norm = float(np.max(np.abs(res))) if np.all(np.isfinite(res)) else math.inf
         if norm <= tol:
             converged = True
             break
-        if not norm < previous:                        # the chord diverges: stop it
+        # the first chord step raises the max-norm (red cell, 128 P2: 3e-4 -> 6e-3, in the rim layer)
+        # before it falls by ~100 per step: judged from the second step on (else full Newton, 25 steps)
+        if not norm < (previous if iteration >= 2 else math.inf):       # the chord diverges: stop it
             break
         previous, un = norm, un - lu.solve(res)
     if not converged:

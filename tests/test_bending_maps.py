@@ -109,6 +109,7 @@ def test_fig1_fold_with_bending_is_located_and_moves_like_sqrt_kappa():
         assert kinds[0] == "fold" and fam.ends[-1].kind == "cannot_seal", kinds
         fold = fam.events[0].point.lam
         assert fold > FIG1_FOLD_DC_UM
+        assert round(fold, 4) == {2e-21: 4.2262, 2e-20: 4.2449}[kappa]         # the README's values
         shifts.append(fold - FIG1_FOLD_DC_UM)
         if kappa == 2e-21:
             fine = fig1_fold(kappa, elements=128)
@@ -143,6 +144,11 @@ def test_detachment_sequence_with_bending_is_the_direct_solves():
         assert relative(step.equilibrium.internal_pressure_ratio, direct.internal_pressure_ratio) <= 1e-6
         assert relative(step.equilibrium.rim_tension, direct.rim_tension) <= 1e-6
         assert "pseudo-arclength" in step.equilibrium.info.path
+    # the rim layer thickens as the contact shrinks (the tension falls): the family's mesh was re-graded
+    # on the way, and the steps after it are those checked above
+    fam = bp.follow(RED.replace(contact_diameter=3.5), parameter("contact.diameter"), result.steps[0].equilibrium,
+                    (1.5, 3.5), direction=-1.0)
+    assert fam.regrades >= 1 and fam.ends[-1].kind == "range_end"
 
 
 def test_regrade_carries_a_solution_to_another_grading():
@@ -193,3 +199,21 @@ def test_follow_with_bending_goes_back_and_forth_on_one_family():
     fam = bp.follow(RED, parameter("contact.diameter"), first, (3.0, 3.2), direction=1.0, targets=[3.2])
     on_family = bp.polish(fam.path, fam.outputs[0], release=False)
     assert relative(middle.internal_pressure_ratio, on_family.internal_pressure_ratio) <= 1e-6
+
+
+@pytest.mark.parametrize("key, start, target", [("pipette.suction", 10.0, 6.0), ("capsule.shear_modulus", 6e-3, 3e-3),
+                                                ("capsule.volume", 130.0, 128.0)])
+def test_family_in_other_parameters_reaches_the_direct_solve(key, start, target):
+    """The bending family of the default cell (Dc 3 um) followed in the suction, the shear modulus or
+    the volume (dF/dlam by differences of the residual) to a target value: its point there, refined,
+    equals the direct bending FE solve of that scene to 1e-6 (P_c, tau_c, curvature jump)."""
+    param = parameter(key)
+    eq = solve(RED, method="fe", analyse=False).primary
+    fam = bp.follow(RED, param, eq, sorted((start, target)), direction=math.copysign(1.0, target - start),
+                    targets=[target])
+    assert fam.outputs and fam.outputs[0].lam == target
+    got = bp.polish(fam.path, fam.outputs[0], release=False)
+    direct = solve(RED.replace(**{param.field: target}), method="fe", analyse=False).primary
+    for a, b in ((got.internal_pressure_ratio, direct.internal_pressure_ratio), (got.rim_tension, direct.rim_tension),
+                 (got.bending.curvature_jump, direct.bending.curvature_jump)):
+        assert relative(a, b) <= 1e-6

@@ -210,9 +210,9 @@ def _follow_bending(scene, param, seed, seed_value, bounds, grid, index, progres
             fam.events.append(event_record(kind, point.lam, param, "the continuation could not go on here"))
             continue
         if kind == "range_end" and param.key == "capsule.bending_modulus" and point.lam < max(bounds) * (1 - 1e-9):
-            fam.events.append(event_record(kind, point.lam, param, f"followed down to {bending_paths.KAPPA_FLOOR_FRACTION:g} "
-                                           f"of the range's top: the layers are not resolved below; kappa = 0 is "
-                                           f"the model without bending"))
+            floor = bending_paths.KAPPA_FLOOR_FRACTION
+            fam.events.append(event_record(kind, point.lam, param, f"followed down to {floor:g} of the range's top: "
+                                           f"the layers are not resolved below; kappa = 0 is the model without bending"))
             continue
         if kind == families.FOLD:
             fold = next(e for e in fam_path.events if e.point is point)

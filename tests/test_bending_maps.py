@@ -55,7 +55,8 @@ def test_kappa_map_is_checked_by_bending_bvp(kappa_map):
 def test_kappa_map_end_is_the_direct_bending_solve(kappa_map):
     """The family's equilibrium at the scene's kappa, reached by arclength in kappa from kappa/2,
     equals the FE bending solve of the scene (continued in kappa from 0 by fe.bending_solve) to 1e-6."""
-    top = next(p.equilibrium for p in kappa_map.families[0].points if p.value == pytest.approx(KAPPA_J, rel=1e-9, abs=0))
+    top = next(p.equilibrium for p in kappa_map.families[0].points
+               if p.value == pytest.approx(KAPPA_J, rel=1e-9, abs=0))
     direct = solve(RED, method="fe", analyse=False).primary
     for a, b in ((top.internal_pressure_ratio, direct.internal_pressure_ratio), (top.length, direct.length),
                  (top.bending.curvature_jump, direct.bending.curvature_jump), (top.rim_tension, direct.rim_tension)):

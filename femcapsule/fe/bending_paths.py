@@ -55,6 +55,13 @@ DIFFERENCE_STEP = 1e-6        # relative step of dF/dlam
 MAX_SEGMENTS = 40
 
 
+def tolerance_for(kappa_bar: float) -> float:
+    """Newton's tolerance (max-norm of the residual) at kappa_bar: 1e-10, as fe.bending_solve, but
+    not below 1e-13 / kappa_bar -- the curvature rows carry Q / kappa_bar, so their round-off grows
+    like 1 / kappa_bar (a bending-modulus path goes down to 1e-3 of its top)."""
+    return max(1e-10, 1e-13 / max(kappa_bar, 1e-12))
+
+
 class _Regrade(arclength.Interrupted):
     """Raised after an accepted point whose layer width asks for another mesh grading."""
 
@@ -104,8 +111,7 @@ class BendingPath(arclength.Problem):
         self.base = scene.problem()
         self.elements, self.beta = int(elements), float(beta)
         self.lam_scale = float(param.scale(scene))
-        # the curvature rows carry Q / kappa_bar: their round-off grows like 1 / kappa_bar
-        self.tolerance = max(1e-10, 1e-13 / max(kappa_floor, 1e-12))
+        self.tolerance = tolerance_for(kappa_floor)
         self._systems: dict = {}
 
     def system(self, lam: float) -> BendingSystem:
@@ -126,6 +132,8 @@ class BendingPath(arclength.Problem):
 
     def linearize(self, x, lam):
         system = self.system(lam)
+        # the corrector compares the residual of this point with the tolerance of its own kappa
+        self.tolerance = tolerance_for(system.kappa)
         with np.errstate(all="ignore"):
             res, jac, _ = system.residual(x, jacobian=True)
         if not np.all(np.isfinite(res)):
@@ -242,7 +250,7 @@ def path_for(scene, param: Parameter, start, bounds, *, elements: int = ELEMENTS
     tension = min(start.bending.outer_rim_tension, start.internal_pressure_ratio + 1.0)
     path = BendingPath(scene, param, elements, bs.grading_for(problem.kappa, tension), kappa_floor)
     system = path.system(param.value(scene))
-    u, _, _ = newton(system, state_from(start, system), tol=path.tolerance)
+    u, _, _ = newton(system, state_from(start, system), tol=tolerance_for(system.kappa))
     return path, u
 
 
@@ -279,7 +287,7 @@ def _one_way(scene, param, path, u0, lam0, way, bounds, targets, progress, max_s
         new.tolerance, new.lam_scale = path.tolerance, path.lam_scale
         try:
             target_system = new.system(last.lam)
-            u0, _, _ = newton(target_system, regrade(system, u, target_system), tol=new.tolerance)
+            u0, _, _ = newton(target_system, regrade(system, u, target_system), tol=tolerance_for(target_system.kappa))
         except (NotConverged, ValueError):
             branch.end = arclength.Event("stalled", last, True, "re-graded mesh did not converge")
             break
@@ -344,7 +352,7 @@ def polish(path: BendingPath, point: arclength.Point, accuracy: float = 1e-6, ma
     is the one the previous polish on ``path`` ended on (its half mesh the one before). InfeasibleGeometry
     if the refined point has lost its seal."""
     system, u = point.data
-    tol = path.tolerance
+    tol = tolerance_for(system.kappa)
     half, estimate = None, None
     hint = getattr(path, "polished_elements", system.elements)
     while system.elements * 2 <= min(hint, max_elements):
@@ -406,7 +414,7 @@ def refine_fold(fam: BendingFamily, fold: arclength.Event, elements: int = 2 * E
     bounds = (start.lam - 4 * span - fine.lam_scale, start.lam + 4 * span + fine.lam_scale)
     try:
         target = fine.system(start.lam)
-        u0, _, _ = newton(target, bs.transfer(system, u, target), tol=fine.tolerance)
+        u0, _, _ = newton(target, bs.transfer(system, u, target), tol=tolerance_for(target.kappa))
         branch = arclength.continue_family(fine, u0, start.lam, direction=1.0 if fold.point.lam > start.lam else -1.0,
                                            bounds=bounds, first_step=0.01, max_step=0.05, min_step=1e-8,
                                            max_steps=200)

@@ -28,13 +28,20 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from . import ritz
+from . import bending_ritz, ritz
 from .result import FREE, Equilibrium
 
 # relative size of an eigenvalue of the reduced Hessian below which its sign is not established
 # (the Hessian is a central difference of the analytic gradient: ~1e-10 of the largest is noise)
 MARGINAL = 1e-7
 DEGREES = (24, 48)             # Ritz polynomial degrees tried per region (more for thin necks)
+# with bending: the boundary layers of width sqrt(kappa_bar / tau) need more (on the red cell's fluid
+# fold pair at 2e-20 J the reduced eigenvalues in the metric agree to 1e-5 from degree 64 to 96)
+BENDING_DEGREES = (64, 96)
+# with bending, a polished Ritz equilibrium whose P_c is further than this (relative to 1 + |P_c|) from
+# the method's is not the same equilibrium resolved (Newton on the Ritz problem can jump to the other
+# branch near a fold, or not resolve a layer): the next degree is tried, and none is an error
+BENDING_PRESSURE_LIMIT = 1e-5
 CONTACT_STEP = 1e-6            # relative step in rc of the envelope derivative
 # a polished Ritz equilibrium with a larger KKT residual than this is no answer: its energy and
 # inertia are not reported (the equilibrium is, with a warning)
@@ -87,7 +94,19 @@ class Analysis:
 
 def _ritz(eq: Equilibrium, degree: int) -> ritz.RitzProblem:
     free = eq.profile.select(FREE)
-    return ritz.RitzProblem(eq, degree, ritz.FreeMap(free.s - free.s[0], free.r))
+    kind = bending_ritz.BendingRitzProblem if eq.problem.kappa > 0 else ritz.RitzProblem
+    return kind(eq, degree, ritz.FreeMap(free.s - free.s[0], free.r))
+
+
+def _accepted(eq: Equilibrium, problem: ritz.RitzProblem, lam, residual: float) -> bool:
+    """Whether the polished Ritz equilibrium answers for ``eq``: its KKT conditions hold and, with
+    bending, its P_c is the method's (BENDING_PRESSURE_LIMIT)."""
+    if not residual <= problem.stationarity_tol:
+        return False
+    if eq.problem.kappa > 0 and problem.volume_constrained:
+        pc = eq.internal_pressure_ratio
+        return abs(-lam[-1] - pc) <= BENDING_PRESSURE_LIMIT * (1.0 + abs(pc))
+    return True
 
 
 def _lagrangian(problem: ritz.RitzProblem, u, multipliers) -> float:
@@ -111,18 +130,24 @@ def analyse(eq: Equilibrium) -> Analysis:
 
 
 def _analyse(eq: Equilibrium) -> Analysis:
-    best = None
-    for degree in DEGREES:
+    best, bending = None, eq.problem.kappa > 0
+    for degree in BENDING_DEGREES if bending else DEGREES:
         problem = _ritz(eq, degree)
         try:
             u, lam, eigenvalues, residual = ritz.polish(problem, ritz.initial_state(eq, problem))
         except (ValueError, np.linalg.LinAlgError):
             continue          # not finite at this degree: a finer one may resolve the shape
-        if best is None or residual < best[-1]:
+        if _accepted(eq, problem, lam, residual):
             best = (problem, u, lam, eigenvalues, residual)
-        if residual <= ritz.STATIONARITY_TOL:
             break
+        if not bending and (best is None or residual < best[-1]):
+            best = (problem, u, lam, eigenvalues, residual)
     if best is None:
+        if bending:
+            raise ValueError("the Ritz problem with bending has no equilibrium with the method's P_c (to "
+                             f"{BENDING_PRESSURE_LIMIT:g}) and a KKT residual below "
+                             f"{bending_ritz.BendingRitzProblem.stationarity_tol:g} at "
+                             f"degrees {BENDING_DEGREES}")
         raise ValueError("the Ritz problem is not finite at this equilibrium at any degree tried")
     problem, u, lam, eigenvalues, residual = best
     if not (math.isfinite(residual) and np.all(np.isfinite(eigenvalues))):
@@ -136,7 +161,7 @@ def _analyse(eq: Equilibrium) -> Analysis:
     values, areas = [], []
     for sign in (1.0, -1.0):
         moved = replace(p, contact_radius=rc + sign * step)
-        values.append(_lagrangian(ritz.RitzProblem(eq, problem.basis.m, problem.free_map, moved), u, lam))
+        values.append(_lagrangian(type(problem)(eq, problem.basis.m, problem.free_map, moved), u, lam))
         areas.append(moved.contact_area)
     scale = max(float(np.max(np.abs(eigenvalues))), 1e-300)
     smallest = float(eigenvalues[0] / scale)
@@ -157,19 +182,20 @@ def annotate(eq: Equilibrium) -> Equilibrium:
     returns ``eq``). A Ritz problem that cannot be solved leaves them None and says so in the
     equilibrium's warnings: the equilibrium itself is not in question.
 
-    With bending (``eq.bending`` set) the Ritz functional, which has no bending energy, does not
-    apply: ``energy`` and ``release_rate`` are the method's own (femcapsule.bending_bvp: E by
-    quadrature, G by a central difference along the family) and the stability is not established
-    (said in the warnings)."""
-    if eq.bending is not None:
-        note = "stability not established with bending (the Ritz check has no bending energy)"
-        if note not in eq.info.warnings:
-            eq.info.warnings.append(note)
-        return eq
+    With bending (``eq.bending`` set) the Ritz problem has the bending energy
+    (:mod:`femcapsule.bending_ritz`); ``energy`` and ``release_rate`` stay the method's own when it
+    set them (E by quadrature of the method's solution, G a difference along the family: the Ritz
+    values are the independent check of them, tests/test_bending_stability.py)."""
     try:
         found = analyse(eq)
     except (ValueError, ArithmeticError, np.linalg.LinAlgError, FloatingPointError) as exc:
-        eq.info.warnings.append(f"energy and stability not established (Ritz check failed: {exc})")
+        what = "stability" if eq.bending is not None and eq.energy is not None else "energy and stability"
+        eq.info.warnings.append(f"{what} not established (Ritz check failed: {exc})")
+        return eq
+    if eq.bending is not None:
+        eq.stability = found.stability
+        eq.energy = found.energy if eq.energy is None else eq.energy
+        eq.release_rate = found.release_rate if eq.release_rate is None else eq.release_rate
         return eq
     eq.energy, eq.release_rate, eq.stability = found.energy, found.release_rate, found.stability
     return eq

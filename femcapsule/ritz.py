@@ -117,6 +117,8 @@ class RitzProblem:
     """The Ritz problem of one equilibrium: unknowns u = (theta_cap, theta_free, a_cap, a_t)
     (theta_cap and a_cap absent for the hemisphere cap model), energy, constraints, gradients."""
 
+    stationarity_tol = STATIONARITY_TOL     # KKT residual at which :func:`polish` stops
+
     def __init__(self, eq: Equilibrium, m: int, free_map: FreeMap, problem=None):
         p = eq.problem if problem is None else problem
         self.problem, self.mu = p, float(p.mu)
@@ -151,6 +153,11 @@ class RitzProblem:
             block = slice(r * self.n_theta, (r + 1) * self.n_theta)
             metric[block, block] = gram
         return metric
+
+    def second_variation_rows(self, jac):
+        """The rows of the constraint Jacobian whose null space the second variation is taken on
+        (:func:`polish`): all of them (the bending problem adds two, femcapsule.bending_ritz)."""
+        return jac
 
     @property
     def size(self) -> int:
@@ -368,7 +375,7 @@ def polish(problem: RitzProblem, u, iterations: int = 8):
         hess = problem.lagrangian_hessian(u, lam)
         if best is None or residual < best[-1]:
             best = (u, lam, jac, hess, residual)
-        if residual <= STATIONARITY_TOL:
+        if residual <= problem.stationarity_tol:
             break
         kkt = np.block([[hess, jac.T], [jac, np.zeros((k, k))]])
         try:
@@ -379,7 +386,7 @@ def polish(problem: RitzProblem, u, iterations: int = 8):
     if best is None:
         raise ValueError("the Ritz problem is not finite at this equilibrium")
     u, lam, jac, hess, residual = best      # Newton can stall at the round-off floor: keep the best
-    return u, lam, reduced_spectrum(hess, jac)[0], residual
+    return u, lam, reduced_spectrum(hess, problem.second_variation_rows(jac))[0], residual
 
 
 def reduced_spectrum(hess, jac, metric=None):

@@ -39,9 +39,11 @@ DEGREES = (24, 48)             # Ritz polynomial degrees tried per region (more 
 # fold pair at 2e-20 J the reduced eigenvalues in the metric agree to 1e-5 from degree 64 to 96)
 BENDING_DEGREES = (64, 96)
 # with bending, a polished Ritz equilibrium whose P_c is further than this (relative to 1 + |P_c|) from
-# the method's is not the same equilibrium resolved (Newton on the Ritz problem can jump to the other
-# branch near a fold, or not resolve a layer): the next degree is tried, and none is an error
-BENDING_PRESSURE_LIMIT = 1e-5
+# the method's is not the same equilibrium (Newton on the Ritz problem can jump to the other branch
+# near a fold: seen with dP_c = -1.3 at 2e-21 J on the red cell's fluid fold pair), and the next
+# degree is tried; none is an error. Looser than the Ritz's own accuracy (~1e-7): the method's P_c
+# carries its discretisation error (1e-5 on 128 graded P2 elements of that pair at 2e-20 J)
+BENDING_PRESSURE_LIMIT = 1e-3
 CONTACT_STEP = 1e-6            # relative step in rc of the envelope derivative
 # a polished Ritz equilibrium with a larger KKT residual than this is no answer: its energy and
 # inertia are not reported (the equilibrium is, with a warning)

@@ -19,6 +19,12 @@ energy release rate G = dE/dA_c (units Pp Rp)
     shear (tests/test_energy.py checks the identity and a finite difference of E along a family).
 stability
     the inertia of the second variation of E under the constraints (:func:`stability`).
+
+With bending (kappa > 0) the Ritz problem is :class:`femcapsule.bending_ritz.BendingRitzProblem`
+(the Helfrich energy added, the pole regular and the rim tangent to the sphere), polished at
+BENDING_DEGREES and accepted only at the method's P_c; the second variation is taken at fixed wall
+positions, a complement of the two slides that are its null directions with bending (docs/model.md,
+section 13, "With bending").
 """
 
 from __future__ import annotations
@@ -59,12 +65,14 @@ class Stability:
     stable : bool or None
         True: index 0 -- no direction in which E decreases at second order under the constraints
         (without bending a strict minimum is not established by the second variation: the slide
-        through the mouth is neutral, docs/model.md section 13); False: index >= 1; None: the
-        smallest eigenvalue is too close to 0 to tell (a fold is near).
+        through the mouth is neutral, docs/model.md section 13; with bending the two slides are
+        null directions and the index is that on a complement of them, fixed wall positions);
+        False: index >= 1; None: the smallest eigenvalue is too close to 0 to tell (a fold is near).
     index : int
         Number of negative eigenvalues of the reduced Hessian (directions in which E decreases).
     smallest : float
-        Smallest eigenvalue of the reduced Hessian divided by its largest (dimensionless).
+        Smallest eigenvalue of the reduced Hessian divided by its largest (dimensionless; the
+        Euclidean norm of the Ritz unknowns).
     pressure : float
         P_c of the polished Ritz equilibrium (minus its volume multiplier): an energy identity,
         it must equal the method's P_c.

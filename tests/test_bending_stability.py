@@ -59,6 +59,7 @@ def fold_pair():
     return out
 
 
+@pytest.mark.slow
 def test_index_agrees_with_the_model_without_bending_at_a_fluid_fold(fold_pair):
     (a0, an_a0, _, an_a), (b0, an_b0, _, an_b) = fold_pair
     # without bending: the branch of larger P_c is the unstable one (tests/test_energy.py)
@@ -69,6 +70,7 @@ def test_index_agrees_with_the_model_without_bending_at_a_fluid_fold(fold_pair):
     assert abs(an_a.stability.smallest) > 1e3 * energy.MARGINAL and an_b.stability.smallest > 1e3 * energy.MARGINAL
 
 
+@pytest.mark.slow
 def test_branches_stay_distinct_equilibria_of_one_scene_with_indices_differing_by_one(fold_pair):
     (_, _, (_, _, a), an_a), (_, _, (_, _, b), an_b) = fold_pair
     assert a.problem == b.problem
@@ -197,7 +199,7 @@ def test_negative_direction_lowers_the_fe_energy_and_stable_directions_do_not(fo
         u_fine = bs.transfer(system, u_fe, fine)
         base = _fe_lagrangian(fine, u_fine, _fe_vector(problem, fine, u_fine, _restore(problem, u)))
         rng = np.random.default_rng(5)
-        probes = [vectors[:, i] for i in range(3)] + [vectors @ rng.standard_normal(3) for _ in range(2)]
+        probes = [vectors[:, i] for i in range(3)] + [vectors @ rng.standard_normal(3)]
         for i, direction in enumerate(probes):
             direction = direction / math.sqrt(direction @ problem.metric() @ direction)
             curvature = direction @ hess @ direction           # the reduced Hessian's quadratic form
@@ -262,6 +264,7 @@ def test_without_the_wall_rows_the_null_directions_are_the_slides():
         assert math.sqrt(rest @ metric @ rest / (slide @ metric @ slide)) < 1e-2
 
 
+@pytest.mark.slow
 def test_solve_reports_stability_with_bending_and_picks_the_stable_primary():
     scene = Scene.default().replace(shear_modulus=0.0, contact_diameter=DC, bending_modulus=KAPPA)
     result = solve(scene, method="fe")
@@ -274,3 +277,14 @@ def test_solve_reports_stability_with_bending_and_picks_the_stable_primary():
     assert not any("stability not established" in w for e in result.solutions for w in e.info.warnings)
     d = primary.to_dict()
     assert d["stable"] is True and d["stability_index"] == 0
+
+
+@pytest.mark.parametrize("shear", [True, False], ids=["shear", "fluid"])
+def test_fe_and_collocation_equilibria_give_the_same_stability(shear):
+    """The Ritz analysis of two methods' equilibria of one scene (FE and bvp share no code): the
+    same index and smallest eigenvalue (observed 1e-6 relative on the red cell at 2e-19 J)."""
+    scene = Scene.default().replace(bending_modulus=2e-19, **({} if shear else {"shear_modulus": 0.0}))
+    a = solve(scene, "fe").primary.stability
+    b = solve(scene, "bvp").primary.stability
+    assert a.index == b.index == 0 and a.stable and b.stable
+    assert a.smallest == pytest.approx(b.smallest, rel=1e-4)

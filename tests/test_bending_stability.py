@@ -25,7 +25,6 @@ import pytest
 from numpy.polynomial import chebyshev as cheb
 
 from femcapsule import Scene, energy, fe, ritz, solve
-from femcapsule.bending_ritz import derivative_matrix
 from femcapsule.fe import bending_solve as bs
 from femcapsule.fe.bending import K, R, THETA, BendingSystem, material
 from femcapsule.geometry import TWO_PI

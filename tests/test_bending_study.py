@@ -58,7 +58,11 @@ def test_rows_agree_with_the_independent_collocation_solver(suction, contact):
     r = next(r for r in solved() if float(r["suction_Pa"]) == suction and float(r["contact_diameter_um"]) == contact)
     scene = Scene.default().replace(bending_modulus=KAPPA_J, suction=float(r["suction_Pa"]),
                                     contact_diameter=float(r["contact_diameter_um"]))
-    d = solve(scene, "bvp", analyse=False).primary.to_dict()
+    # the row's equilibrium among bvp's (the scene can have two: at (40 Pa, 1.5 um) the second has
+    # w = 0.314 mJ/m^2 in both methods, and which comes first depends on the ordering rule; a generous
+    # time limit: under load the default 60 s once dropped the first family)
+    found = [e.to_dict() for e in solve(scene, "bvp", analyse=False, time_limit=600.0).solutions]
+    d = min(found, key=lambda e: abs(e["tension_rim_mN_per_m"] / float(r["tension_rim_mN_per_m"]) - 1.0))
     for key in ("fracture_energy_bending_mJ_per_m2", "fracture_energy_young_dupre_mJ_per_m2", "tension_rim_mN_per_m"):
         assert d[key] == pytest.approx(float(r[key]), rel=1e-5), key
 

@@ -365,6 +365,23 @@ def scalars(eq: Equilibrium) -> np.ndarray:
     return np.array([eq.internal_pressure_ratio, eq.length, eq.bending.curvature_jump, eq.bending.outer_rim_tension])
 
 
+def solution_scalars(system: BendingSystem, u) -> np.ndarray:
+    """:func:`scalars` of ``build(system, u, ...)`` without building it (no profile, energy or apparent
+    angle: those cost 5 to 10 ms, and the estimate needs two of these per mesh). The same formulas as
+    :func:`build` and Equilibrium.length (tests/test_fe_bending.py checks the two agree)."""
+    prob, kap = system.problem, system.kappa
+    cap, free, a_cap, a_t, pc = system.split(u)
+    _, z_cap = arc_and_height(system, "cap", cap, 0.0, a_cap)
+    _, z_free = arc_and_height(system, "free", free, a_t, prob.rim_area)
+    lcyl = (a_t - a_cap) / TWO_PI
+    lcyl = 0.0 if -1e-12 * prob.area < lcyl < 0.0 else lcyl          # as Equilibrium.cylinder_length
+    length = z_cap[-1] + lcyl + max(reach(system, free, a_t, prob.rim_area, z_free), z_free[-1])
+    k_rim, th_rim, tau_rim = free[K, -1], free[THETA, -1], free[TAU, -1]
+    kphi_rim = math.sin(th_rim) / prob.contact_radius
+    outer = tau_rim - 0.5 * kap * (kphi_rim ** 2 - k_rim ** 2)
+    return np.array([pc, length, k_rim + 1.0 / prob.sphere_radius, outer])
+
+
 def richardson(system: BendingSystem, u, *, tol: float, half=None):
     """(relative estimate, the half-mesh solution) of the discretisation error: the larger of the
     Richardson estimate of :data:`SCALARS`, max |Q_N - Q_{N/2}| / ((2^(2k) - 1) (1 + |Q_N|)), and the
@@ -377,7 +394,7 @@ def richardson(system: BendingSystem, u, *, tol: float, half=None):
         except NotConverged:
             return None, None
         half = (coarse, uc)
-    fine_q, coarse_q = scalars(build(system, u, {})), scalars(build(*half, {}))
+    fine_q, coarse_q = solution_scalars(system, u), solution_scalars(*half)
     rate = 2.0 ** (2 * system.order) - 1.0          # the nodal rate O(h^2k), observed for all four
     richardson_estimate = float(np.max(np.abs(fine_q - coarse_q) / (rate * (1.0 + np.abs(fine_q)))))
     return max(richardson_estimate, axial_defect(system, u)), half

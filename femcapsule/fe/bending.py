@@ -65,6 +65,11 @@ COMPLEX_STEP = 1e-30
 ROUND_OFF = 100.0
 
 
+def axial_force(r, theta, q, tau, p):
+    """F = r (tau sin(theta) - Q cos(theta)) - p r^2 / 2, the cap's conserved axial force (complex-safe)."""
+    return r * (tau * np.sin(theta) - q * np.cos(theta)) - 0.5 * p * r * r
+
+
 @functools.lru_cache(maxsize=8)
 def element_plan(order: int):
     """Local nodes eta_j = j / order, Gauss points (order + 2) and weights on [0, 1], the Lagrange
@@ -167,41 +172,90 @@ class BendingSystem:
         a, a_xi = material(region, self.xi_q, self.beta, a0, a1)
         return a_xi, self.r0sq(a)
 
-    def element_residual(self, region, ue, a0, a1, p, geometry=None):
-        """Weak rows (..., N, 5, order) and volume contributions (..., N) of every element of a region
-        from nodal values ``ue`` (..., N, 5, order + 1): leading axes are a batch (the Jacobian
-        evaluates all its perturbations at once). ``geometry``: :meth:`geometry` of the same scalars,
-        when already known."""
-        _, _, wg, basis, dbasis, v, dv, ends = self.plan
+    def pointwise(self, region, u, u_xi, a_xi, r0sq, p):
+        """The integrands at the quadrature points: (..., 5, G) weak-row integrands from field values
+        ``u`` and xi-derivatives ``u_xi`` (..., 5, G) there (row i is int I_i v dxi; the cap's fifth
+        is the axial force F, integrated against v' by parts in :meth:`element_residual`) and the
+        volume density (..., G). Rows 0 to 3 (and the free region's tau row) are u_xi_i minus a
+        function of u; the free region's tau row also has tau u_xi[R] / r: :meth:`jacobian` relies on
+        that (the u_xi dependence it does not complex-step)."""
         kap, mu = self.kappa, self.problem.mu
-        u = ue @ basis                                  # (..., N, 5, G)
-        u_xi = (ue @ dbasis) / self.h
         r, th, k, q, tau = (u[..., i, :] for i in range(N_FIELDS))
-        a_xi, r0sq = self.geometry(region, a0, a1) if geometry is None else geometry
         s_xi = a_xi / (TWO_PI * r)
         c, s = np.cos(th), np.sin(th)
         kphi = s / r
         tau_phi = tau - shear_difference_x(r * r / r0sq, mu) - kap * (kphi * kphi - k * k)
         f = (c, k, q / kap - c * (k - kphi) / r, tau * k + tau_phi * kphi - p - q * c / r)
-        rows = np.empty(ue.shape[:-2] + (N_FIELDS, self.order), dtype=np.result_type(ue, a0, a1, p))
+        out = np.empty(np.broadcast_shapes(u.shape, u_xi.shape),
+                       dtype=np.result_type(u, u_xi, a_xi, r0sq, p))
         for i in range(4):
-            rows[..., i, :] = ((u_xi[..., i, :] - s_xi * f[i]) * wg) @ v.T
+            out[..., i, :] = u_xi[..., i, :] - s_xi * f[i]
         if region == "free":
             # tangential balance (r tau)' = tau_phi cos(theta) - r k Q, divided by r: regular where the
             # meridian is horizontal (theta = pi inside the rim layer), where the axial force
             # F = r (tau sin(theta) - Q cos(theta)) - p r^2 / 2 no longer determines tau
-            tangential = u_xi[..., TAU, :] + tau * u_xi[..., R, :] / r - s_xi * (tau_phi * c / r - k * q)
-            rows[..., 4, :] = (tangential * wg) @ v.T
+            out[..., 4, :] = u_xi[..., TAU, :] + tau * u_xi[..., R, :] / r - s_xi * (tau_phi * c / r - k * q)
         else:
+            out[..., 4, :] = axial_force(r, th, q, tau, p)
+        return out, 0.5 * r * s * a_xi
+
+    def element_residual(self, region, ue, a0, a1, p, geometry=None):
+        """Weak rows (..., N, 5, order) and volume contributions (..., N) of every element of a region
+        from nodal values ``ue`` (..., N, 5, order + 1): leading axes are a batch. ``geometry``:
+        :meth:`geometry` of the same scalars, when already known."""
+        _, _, wg, basis, dbasis, v, dv, ends = self.plan
+        u = ue @ basis                                  # (..., N, 5, G)
+        u_xi = (ue @ dbasis) / self.h
+        a_xi, r0sq = self.geometry(region, a0, a1) if geometry is None else geometry
+        integrands, density = self.pointwise(region, u, u_xi, a_xi, r0sq, p)
+        rows = (integrands * wg) @ v.T
+        if region == "cap":
             # axial balance in conservation form (regular at the pole, where F = 0), F evaluated at the
             # element's ends from the end nodes: conserved exactly at the vertices
-            axial = r * (tau * s - q * c) - 0.5 * p * r * r
-            fe = [ue[..., R, j] * (ue[..., TAU, j] * np.sin(ue[..., THETA, j]) - ue[..., Q, j] * np.cos(ue[..., THETA, j]))
-                  - 0.5 * p * ue[..., R, j] ** 2 for j in (0, -1)]
+            fe = [axial_force(ue[..., R, j], ue[..., THETA, j], ue[..., Q, j], ue[..., TAU, j], p) for j in (0, -1)]
             rows[..., 4, :] = (fe[1][..., None] * ends[:, 1] - fe[0][..., None] * ends[:, 0]
-                               - (axial * wg) @ dv.T) / self.h
-        volume = ((0.5 * r * s * a_xi) * wg).sum(axis=-1) * self.h
+                               - (integrands[..., 4, :] * wg) @ dv.T) / self.h
+        volume = (density * wg).sum(axis=-1) * self.h
         return rows, volume
+
+    def field_derivatives(self, region, ue, geometry, p):
+        """d(weak rows)/d(nodal values) (5, order + 1, N, 5, order) and d(volume)/d(nodal values)
+        (5, order + 1, N) of every element (field, local node, element, equation, test function),
+        exact: the integrands' derivatives with respect to the field values at the quadrature points
+        by one complex step per field (5 evaluations at once, not one per local unknown), their
+        derivatives with respect to u_xi analytically (:meth:`pointwise`), then mapped to the nodes
+        through the basis."""
+        _, _, wg, basis, dbasis, v, dv, ends = self.plan
+        h, nf = self.h, N_FIELDS
+        u = ue @ basis                                  # (N, 5, G), real
+        u_xi = (ue @ dbasis) / h
+        a_xi, r0sq = geometry
+        pert = np.broadcast_to(u, (nf,) + u.shape).astype(complex)
+        for fld in range(nf):
+            pert[fld, :, fld, :] += 1j * COMPLEX_STEP
+        integrands, density = self.pointwise(region, pert, u_xi, a_xi, r0sq, p)
+        d_u = integrands.imag * (wg / COMPLEX_STEP)                      # (field, N, equation, G)
+        # int (dI/du_f) phi_j v_t: (field, j, N, equation, test)
+        drows = np.einsum("feig,jg->fjeig", d_u, basis) @ v.T
+        m = (wg * dbasis / h) @ v.T                                      # int phi_j' v_t, (k + 1, k)
+        for i in range(4):
+            drows[i, :, :, i, :] += m[:, None, :]
+        if region == "free":
+            drows[TAU, :, :, 4, :] += m[:, None, :]
+            coef = u[:, TAU, :] / u[:, R, :] * wg                        # d I_4 / d u_xi[R] = tau / r
+            drows[R, :, :, 4, :] += np.einsum("eg,jg,tg->jet", coef, dbasis / h, v)
+        else:
+            # the axial row: (F(end 1) e_1 - F(end 0) e_0 - int F v') / h, F a function of u only
+            drows[:, :, :, 4, :] = -np.einsum("feg,jg,tg->fjet", d_u[:, :, 4, :], basis, dv) / h
+            for j, end in ((0, 0), (self.order, 1)):
+                node = np.broadcast_to(ue[:, :, j], (nf,) + ue.shape[:2]).astype(complex)
+                for fld in range(nf):
+                    node[fld, :, fld] += 1j * COMPLEX_STEP
+                d_end = axial_force(node[..., R], node[..., THETA], node[..., Q], node[..., TAU], p).imag / COMPLEX_STEP
+                sign = 1.0 if end == 1 else -1.0
+                drows[:, j, :, 4, :] += sign * d_end[:, :, None] * ends[None, None, :, end] / h
+        dvol = np.einsum("feg,jg->fje", density.imag * (wg / COMPLEX_STEP), basis) * h
+        return drows, dvol
 
     # ---- global residual and Jacobian --------------------------------------------------------
     def boundary_rows(self, cap, free, pc):
@@ -227,69 +281,75 @@ class BendingSystem:
         return res, (self.jacobian(u) if jacobian else None), volumes
 
     def jacobian(self, u):
-        """The exact Jacobian (complex step per local unknown on all elements at once), CSC."""
+        """The exact Jacobian (:meth:`field_derivatives`; the scalars by a complex step each), CSC.
+
+        The entries come in an order fixed by (order, elements): their CSC pattern (and the sum of the
+        volume row's duplicates at shared nodes) is computed on the first call and reused."""
         cap, free, a_cap, a_t, pc = self.split(u)
+        vals = []
+        for region, fields in zip(REGIONS, (cap, free)):
+            ue = self.element_values(fields)
+            a0, a1, p = self.region_scalars(region, a_cap, a_t, pc)
+            geometry = self.geometry(region, a0, a1)
+            all_rows, all_vol = self.field_derivatives(region, ue, geometry, p)
+            vals += [all_rows.ravel(), all_vol.ravel()]
+            # the region's scalars: its free boundary (a_cap or a_t) and P_c (through p)
+            step = 1j * COMPLEX_STEP
+            moved = (a0, a1 + step, p) if region == "cap" else (a0 + step, a1, p)
+            for (b0, b1, bp), geo in ((moved, None), ((a0, a1, p + 2.0 * step), geometry)):
+                drows, dvol = self.element_residual(region, ue, b0, b1, bp, geo)
+                vals += [drows.imag.ravel() / COMPLEX_STEP, [dvol.imag.sum() / COMPLEX_STEP]]
+        values = np.concatenate(vals)
+        inverse, indices, indptr, constants = self._pattern()
+        data = np.bincount(inverse, weights=np.concatenate([values, constants]), minlength=len(indices))
+        return sp.csc_matrix((data, indices, indptr), shape=(self.size, self.size))
+
+    def _pattern(self):
+        """(position in the CSC data of every entry of :meth:`jacobian` in its order, CSC indices,
+        indptr, the values of the constant entries: boundary rows and the cylinder's volume)."""
+        if getattr(self, "_csc_pattern", None) is not None:
+            return self._csc_pattern
         n, N, kk = self.nodes_per_region, self.elements, self.order
         nrow_region = N_FIELDS * kk * N + 6
         vol_row = 2 * nrow_region
-        col_scalar = {"a_cap": self.size - 3, "a_t": self.size - 2, "pc": self.size - 1}
-        rows_i, cols_i, vals = [], [], []
+        col_a_cap, col_a_t, col_pc = self.size - 3, self.size - 2, self.size - 1
         e = np.arange(N)
         # row index of (element, equation, test) in the region block
         row_of = (np.arange(N_FIELDS)[None, :, None] * (kk * N) + kk * e[:, None, None]
                   + np.arange(kk)[None, None, :])
-        for ir, (region, fields) in enumerate(zip(REGIONS, (cap, free))):
-            ue = self.element_values(fields).astype(complex)
-            a0, a1, p = self.region_scalars(region, a_cap, a_t, pc)
+        rows_i, cols_i = [], []
+        for ir, region in enumerate(REGIONS):
             roff, coff = ir * nrow_region, ir * N_FIELDS * n
-            geometry = self.geometry(region, a0, a1)        # the same for every field perturbation
-            # every local unknown (field, node) perturbed in its own batch entry, all in one evaluation
-            pert = np.broadcast_to(ue, (N_FIELDS, kk + 1) + ue.shape).copy()
-            for fld in range(N_FIELDS):
-                for j in range(kk + 1):
-                    pert[fld, j, :, fld, j] += 1j * COMPLEX_STEP
-            all_rows, all_vol = (x.imag / COMPLEX_STEP for x in self.element_residual(region, pert, a0, a1, p, geometry))
-            for fld in range(N_FIELDS):
-                for j in range(kk + 1):
-                    drows, dvol = all_rows[fld, j], all_vol[fld, j]
-                    col = coff + fld * n + kk * e + j                       # (N,)
-                    rows_i.append((roff + row_of).ravel())
-                    cols_i.append(np.broadcast_to(col[:, None, None], drows.shape).ravel())
-                    vals.append(drows.ravel())
-                    rows_i.append(np.full(N, vol_row))
-                    cols_i.append(col)
-                    vals.append(dvol)
-            # the region's scalars: its free boundaries and P_c (through p)
-            scal = [("a_cap", (a0, a1 + 1j * COMPLEX_STEP, p))] if region == "cap" else \
-                [("a_t", (a0 + 1j * COMPLEX_STEP, a1, p))]
-            dp = 2.0 * 1j * COMPLEX_STEP
-            scal.append(("pc", (a0, a1, p + dp)))
-            for name, (b0, b1, bp) in scal:
-                geo = geometry if name == "pc" else None
-                drows, dvol = (x.imag / COMPLEX_STEP for x in self.element_residual(region, ue, b0, b1, bp, geo))
-                rows_i.append((roff + row_of).ravel())
-                cols_i.append(np.full(drows.size, col_scalar[name]))
-                vals.append(drows.ravel())
-                rows_i.append(np.array([vol_row]))
-                cols_i.append(np.array([col_scalar[name]]))
-                vals.append(np.array([dvol.sum()]))
+            # (field, node j, element): the column of the perturbed unknown
+            col = (coff + np.arange(N_FIELDS)[:, None, None] * n + kk * e[None, None, :]
+                   + np.arange(kk + 1)[None, :, None])
+            shape = (N_FIELDS, kk + 1) + row_of.shape
+            rows_i += [np.broadcast_to(roff + row_of, shape).ravel(), np.full(col.size, vol_row)]
+            cols_i += [np.broadcast_to(col[..., None, None], shape).ravel(), col.ravel()]
+            for c in ((col_a_cap if region == "cap" else col_a_t), col_pc):
+                rows_i += [(roff + row_of).ravel(), [vol_row]]
+                cols_i += [np.full(row_of.size, c), [c]]
         # boundary rows (linear)
         bc_cols = [(0, R, 0), (0, THETA, 0), (0, Q, 0), (0, R, -1), (0, THETA, -1), (0, K, -1),
                    (1, R, 0), (1, THETA, 0), (1, K, 0), (1, TAU, 0), (1, R, -1), (1, THETA, -1)]
-        for i, (ir, fld, node) in enumerate(bc_cols):
-            row = ir * nrow_region + N_FIELDS * kk * N + i % 6
-            rows_i.append(np.array([row]))
-            cols_i.append(np.array([ir * N_FIELDS * n + fld * n + (node % n)]))
-            vals.append(np.array([1.0]))
-        rows_i.append(np.array([nrow_region + N_FIELDS * kk * N + 3]))       # tau(0) - P_c - 1
-        cols_i.append(np.array([col_scalar["pc"]]))
-        vals.append(np.array([-1.0]))
-        rows_i.append(np.array([vol_row, vol_row]))                           # the cylinder's (a_t - a_cap) / 2
-        cols_i.append(np.array([col_scalar["a_t"], col_scalar["a_cap"]]))
-        vals.append(np.array([0.5, -0.5]))
-        jac = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows_i), np.concatenate(cols_i))),
-                            shape=(self.size, self.size))
-        return jac.tocsc()
+        c_rows = [ir * nrow_region + N_FIELDS * kk * N + i % 6 for i, (ir, _, _) in enumerate(bc_cols)]
+        c_cols = [ir * N_FIELDS * n + fld * n + (node % n) for ir, fld, node in bc_cols]
+        c_vals = [1.0] * len(bc_cols)
+        c_rows.append(nrow_region + N_FIELDS * kk * N + 3)                   # tau(0) - P_c - 1
+        c_cols.append(col_pc)
+        c_vals.append(-1.0)
+        c_rows += [vol_row, vol_row]                                          # the cylinder's (a_t - a_cap) / 2
+        c_cols += [col_a_t, col_a_cap]
+        c_vals += [0.5, -0.5]
+        rows = np.concatenate([np.asarray(x, dtype=np.int64) for x in rows_i + [c_rows]])
+        cols = np.concatenate([np.asarray(x, dtype=np.int64) for x in cols_i + [c_cols]])
+        # CSC order is column-major: sort by (column, row); duplicates (the volume row at nodes shared
+        # by two elements) get one position and are summed by bincount
+        keys, inverse = np.unique(cols * self.size + rows, return_inverse=True)
+        indices = (keys % self.size).astype(np.int32)
+        indptr = np.searchsorted(keys // self.size, np.arange(self.size + 1)).astype(np.int32)
+        self._csc_pattern = (inverse.ravel(), indices, indptr, np.array(c_vals))
+        return self._csc_pattern
 
     # ---- values anywhere ---------------------------------------------------------------------
     def evaluate_at(self, fields, xi):

@@ -280,6 +280,18 @@ class BendingSystem:
         res = np.concatenate([np.asarray(x, dtype=float) for x in parts])
         return res, (self.jacobian(u) if jacobian else None), volumes
 
+    def volumes(self, u) -> dict:
+        """The region volumes of :meth:`residual` (units of Rp^3) without the rest of the residual."""
+        cap, free, a_cap, a_t, pc = self.split(u)
+        _, _, wg, basis, *_ = self.plan
+        out = {}
+        for region, fields in zip(REGIONS, (cap, free)):
+            a0, a1, _ = self.region_scalars(region, a_cap, a_t, pc)
+            a_xi, _ = self.geometry(region, a0, a1)
+            r, th = (self.element_values(fields)[:, i] @ basis for i in (R, THETA))
+            out[region] = float(((0.5 * r * np.sin(th) * a_xi) * wg).sum() * self.h)
+        return out
+
     def jacobian(self, u):
         """The exact Jacobian (:meth:`field_derivatives`; the scalars by a complex step each), CSC.
 

@@ -229,11 +229,9 @@ def energies(system: BendingSystem, u):
     r2 = rs * rs * (1.0 - cos_phi * cos_phi)
     w_shear += 0.5 * prob.contact_area * float(np.sum(w * 0.5 * strain_energy_x(r2 / ref.radius_squared(a), mu)))
     w_bend += 0.25 * kap * (2.0 / rs) ** 2 * prob.contact_area
-    _, z_cap = arc_and_height(system, "cap", cap, 0.0, a_cap)
     _, z_free = arc_and_height(system, "free", free, a_t, prob.rim_area)
-    _, _, vols = system.residual(u)
     lcyl = (a_t - a_cap) / TWO_PI
-    work = vols["cap"] + math.pi * (lcyl + z_free[-1] - prob.contact_height)
+    work = system.volumes(u)["cap"] + math.pi * (lcyl + z_free[-1] - prob.contact_height)
     return w_shear + w_bend - work, w_bend
 
 
@@ -242,45 +240,38 @@ UNUSABLE_FACTOR = 10.0     # a result whose estimate exceeds this times the accu
 
 
 def release_rate(system: BendingSystem, u, *, tol: float, step: float = CONTACT_STEP) -> float:
-    """G = dE/dA_c along the family at fixed Pp, A, V (units of Pp Rp): dE/drc by the five-point
-    central difference of E (:func:`energies`) at rc (1 + j step), j = -2..2 (error O(step^4): the
-    three-point one was 3e-5 off at Dc = 3.5 um on the red cell, where E(rc) bends strongly), the
-    neighbours solved on the same mesh from ``u``, divided by dA_c/drc = 2 pi Rs tan(alpha). At
-    equilibrium it equals the contact-curvature value kappa_bar Dk^2 / 4 (tests/test_fe_bending.py).
-    NotConverged if a neighbour does not converge."""
+    """G = dE/dA_c along the family at fixed Pp, A, V (units of Pp Rp): dE/drc divided by dA_c/drc =
+    2 pi Rs tan(alpha). At equilibrium it equals the contact-curvature value kappa_bar Dk^2 / 4
+    (tests/test_fe_bending.py).
+
+    dE/drc is the derivative of the discrete family's energy E(u(rc), rc) (:func:`energies`), by the
+    chain rule along its tangent: u' = -J^-1 dR/drc (J the Jacobian at ``u``, dR/drc of the residual
+    at fixed u, both on the same mesh), and dE/drc = d/dt E(u + t u', rc + t) at t = 0, by the
+    five-point central difference at t = j h, h = step rc, j = -2..2 (error O(h^4); dR/drc by the
+    same stencil). No neighbouring equilibrium is solved: the points on the tangent are not
+    equilibria, but E along the tangent line and along the family have the same derivative at rc.
+    (The earlier version solved the four neighbours by chord iterations: the same G to 1e-11 on the
+    red cell, at twice the cost.) ``tol`` is unused (kept for callers). NotConverged if the Jacobian
+    is singular or the result is not finite."""
     prob = system.problem
     h = prob.contact_radius * step
-    values = {}
-    lu = spla.splu(system.jacobian(u))       # chord iterations: the neighbours are 1e-4 away
+    others, res = {}, {}
     for j in (-2, -1, 1, 2):
-        with np.errstate(all="ignore"):      # a diverging chord is non-finite, and told below
-            values[j] = _neighbour_energy(system, u, prob, replace(prob, contact_radius=prob.contact_radius + j * h),
-                                          lu, tol)
+        others[j] = BendingSystem(replace(prob, contact_radius=prob.contact_radius + j * h), system.order,
+                                  system.elements, system.beta, system.kappa)
+        res[j] = others[j].residual(u)[0]
+    dres = (8.0 * (res[1] - res[-1]) - (res[2] - res[-2])) / (12.0 * h)
+    try:
+        tangent = -spla.splu(system.jacobian(u)).solve(dres)
+    except RuntimeError as exc:                                  # singular Jacobian
+        raise NotConverged(f"bending FE: singular Jacobian in the energy release rate ({exc})") from None
+    with np.errstate(all="ignore"):                              # a broken state is non-finite, told below
+        values = {j: energies(others[j], u + (j * h) * tangent)[0] for j in others}
     de_drc = (8.0 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12.0 * h)
     rate = de_drc / (TWO_PI * prob.sphere_radius * math.tan(prob.contact_half_angle))
     if not math.isfinite(rate):
-        raise NotConverged("bending FE: the energy of a neighbouring contact is not finite")
+        raise NotConverged("bending FE: the energy along the family's tangent is not finite")
     return rate
-
-
-def _neighbour_energy(system, u, prob, moved, lu, tol) -> float:
-    """E of the equilibrium at the contact of ``moved``, from ``u`` by chord iterations (else Newton)."""
-    other = BendingSystem(moved, system.order, system.elements, system.beta, system.kappa)
-    start = u.copy()
-    start[-2] += moved.rim_area - prob.rim_area        # keep the free region's area
-    un, previous, converged = start, math.inf, False
-    for _ in range(10):
-        res = other.residual(un)[0]
-        norm = float(np.max(np.abs(res))) if np.all(np.isfinite(res)) else math.inf
-        if norm <= tol:
-            converged = True
-            break
-        if not norm < previous:                        # the chord diverges: stop it
-            break
-        previous, un = norm, un - lu.solve(res)
-    if not converged:
-        un, _, _ = newton(other, start, tol=tol)       # too far for the chord: full Newton
-    return energies(other, un)[0]
 
 
 def apparent_rim_angle(prob: Problem, r0_squared, pc: float, kap: float, lam: float, a, s, z, free) -> float:

@@ -314,54 +314,13 @@ class BendingSystem:
         values = np.concatenate(vals)
         inverse, indices, indptr, constants = self._pattern()
         data = np.bincount(inverse, weights=np.concatenate([values, constants]), minlength=len(indices))
-        return sp.csc_matrix((data, indices, indptr), shape=(self.size, self.size))
+        # copies: the matrix must not share (and scipy must not sort in place) the cached pattern
+        return sp.csc_matrix((data, indices.copy(), indptr.copy()), shape=(self.size, self.size))
 
     def _pattern(self):
         """(position in the CSC data of every entry of :meth:`jacobian` in its order, CSC indices,
         indptr, the values of the constant entries: boundary rows and the cylinder's volume)."""
-        if getattr(self, "_csc_pattern", None) is not None:
-            return self._csc_pattern
-        n, N, kk = self.nodes_per_region, self.elements, self.order
-        nrow_region = N_FIELDS * kk * N + 6
-        vol_row = 2 * nrow_region
-        col_a_cap, col_a_t, col_pc = self.size - 3, self.size - 2, self.size - 1
-        e = np.arange(N)
-        # row index of (element, equation, test) in the region block
-        row_of = (np.arange(N_FIELDS)[None, :, None] * (kk * N) + kk * e[:, None, None]
-                  + np.arange(kk)[None, None, :])
-        rows_i, cols_i = [], []
-        for ir, region in enumerate(REGIONS):
-            roff, coff = ir * nrow_region, ir * N_FIELDS * n
-            # (field, node j, element): the column of the perturbed unknown
-            col = (coff + np.arange(N_FIELDS)[:, None, None] * n + kk * e[None, None, :]
-                   + np.arange(kk + 1)[None, :, None])
-            shape = (N_FIELDS, kk + 1) + row_of.shape
-            rows_i += [np.broadcast_to(roff + row_of, shape).ravel(), np.full(col.size, vol_row)]
-            cols_i += [np.broadcast_to(col[..., None, None], shape).ravel(), col.ravel()]
-            for c in ((col_a_cap if region == "cap" else col_a_t), col_pc):
-                rows_i += [(roff + row_of).ravel(), [vol_row]]
-                cols_i += [np.full(row_of.size, c), [c]]
-        # boundary rows (linear)
-        bc_cols = [(0, R, 0), (0, THETA, 0), (0, Q, 0), (0, R, -1), (0, THETA, -1), (0, K, -1),
-                   (1, R, 0), (1, THETA, 0), (1, K, 0), (1, TAU, 0), (1, R, -1), (1, THETA, -1)]
-        c_rows = [ir * nrow_region + N_FIELDS * kk * N + i % 6 for i, (ir, _, _) in enumerate(bc_cols)]
-        c_cols = [ir * N_FIELDS * n + fld * n + (node % n) for ir, fld, node in bc_cols]
-        c_vals = [1.0] * len(bc_cols)
-        c_rows.append(nrow_region + N_FIELDS * kk * N + 3)                   # tau(0) - P_c - 1
-        c_cols.append(col_pc)
-        c_vals.append(-1.0)
-        c_rows += [vol_row, vol_row]                                          # the cylinder's (a_t - a_cap) / 2
-        c_cols += [col_a_t, col_a_cap]
-        c_vals += [0.5, -0.5]
-        rows = np.concatenate([np.asarray(x, dtype=np.int64) for x in rows_i + [c_rows]])
-        cols = np.concatenate([np.asarray(x, dtype=np.int64) for x in cols_i + [c_cols]])
-        # CSC order is column-major: sort by (column, row); duplicates (the volume row at nodes shared
-        # by two elements) get one position and are summed by bincount
-        keys, inverse = np.unique(cols * self.size + rows, return_inverse=True)
-        indices = (keys % self.size).astype(np.int32)
-        indptr = np.searchsorted(keys // self.size, np.arange(self.size + 1)).astype(np.int32)
-        self._csc_pattern = (inverse.ravel(), indices, indptr, np.array(c_vals))
-        return self._csc_pattern
+        return _jacobian_pattern(self.order, self.elements)
 
     # ---- values anywhere ---------------------------------------------------------------------
     def evaluate_at(self, fields, xi):
@@ -374,6 +333,52 @@ class BendingSystem:
         val = np.einsum("mfj,jm->fm", ue, b)
         der = np.einsum("mfj,jm->fm", ue, db) / self.h
         return val, der
+
+
+@functools.lru_cache(maxsize=16)
+def _jacobian_pattern(order: int, elements: int):
+    """:meth:`BendingSystem._pattern` (it depends on the order and the element count only)."""
+    n, N, kk = order * elements + 1, elements, order
+    size = 2 * N_FIELDS * n + 3
+    nrow_region = N_FIELDS * kk * N + 6
+    vol_row = 2 * nrow_region
+    col_a_cap, col_a_t, col_pc = size - 3, size - 2, size - 1
+    e = np.arange(N)
+    # row index of (element, equation, test) in the region block
+    row_of = (np.arange(N_FIELDS)[None, :, None] * (kk * N) + kk * e[:, None, None]
+              + np.arange(kk)[None, None, :])
+    rows_i, cols_i = [], []
+    for ir, region in enumerate(REGIONS):
+        roff, coff = ir * nrow_region, ir * N_FIELDS * n
+        # (field, node j, element): the column of the perturbed unknown
+        col = (coff + np.arange(N_FIELDS)[:, None, None] * n + kk * e[None, None, :]
+               + np.arange(kk + 1)[None, :, None])
+        shape = (N_FIELDS, kk + 1) + row_of.shape
+        rows_i += [np.broadcast_to(roff + row_of, shape).ravel(), np.full(col.size, vol_row)]
+        cols_i += [np.broadcast_to(col[..., None, None], shape).ravel(), col.ravel()]
+        for c in ((col_a_cap if region == "cap" else col_a_t), col_pc):
+            rows_i += [(roff + row_of).ravel(), [vol_row]]
+            cols_i += [np.full(row_of.size, c), [c]]
+    # boundary rows (linear)
+    bc_cols = [(0, R, 0), (0, THETA, 0), (0, Q, 0), (0, R, -1), (0, THETA, -1), (0, K, -1),
+               (1, R, 0), (1, THETA, 0), (1, K, 0), (1, TAU, 0), (1, R, -1), (1, THETA, -1)]
+    c_rows = [ir * nrow_region + N_FIELDS * kk * N + i % 6 for i, (ir, _, _) in enumerate(bc_cols)]
+    c_cols = [ir * N_FIELDS * n + fld * n + (node % n) for ir, fld, node in bc_cols]
+    c_vals = [1.0] * len(bc_cols)
+    c_rows.append(nrow_region + N_FIELDS * kk * N + 3)                   # tau(0) - P_c - 1
+    c_cols.append(col_pc)
+    c_vals.append(-1.0)
+    c_rows += [vol_row, vol_row]                                          # the cylinder's (a_t - a_cap) / 2
+    c_cols += [col_a_t, col_a_cap]
+    c_vals += [0.5, -0.5]
+    rows = np.concatenate([np.asarray(x, dtype=np.int64) for x in rows_i + [c_rows]])
+    cols = np.concatenate([np.asarray(x, dtype=np.int64) for x in cols_i + [c_cols]])
+    # CSC order is column-major: sort by (column, row); duplicates (the volume row at nodes shared
+    # by two elements) get one position and are summed by bincount
+    keys, inverse = np.unique(cols * size + rows, return_inverse=True)
+    indices = (keys % size).astype(np.int32)
+    indptr = np.searchsorted(keys // size, np.arange(size + 1)).astype(np.int32)
+    return inverse.ravel(), indices, indptr, np.array(c_vals)
 
 
 @functools.lru_cache(maxsize=8)

@@ -173,11 +173,17 @@ def reach(system: BendingSystem, fields, a0, a1, z) -> float:
     if i in (0, len(z) - 1):
         return float(z[i])
     xn = system.xi_nodes
+    # the bracket lies between two consecutive nodes, inside one element: theta there is the element's
+    # polynomial in its local coordinate, evaluated directly (brentq calls it some 10 to 40 times)
+    lo, hi = (i - 1, i) if fields[THETA, i] - math.pi > 0 else (i, i + 1)
+    el = min(lo // system.order, system.elements - 1)
+    nodes = slice(system.order * el, system.order * el + system.order + 1)
+    coef = np.polynomial.polynomial.polyfit(system.plan[0], fields[THETA, nodes] - math.pi, system.order)
 
     def theta_minus_pi(x):
-        return float(system.evaluate_at(fields, [x])[0][THETA, 0] - math.pi)
+        return float(np.polynomial.polynomial.polyval(x * system.elements - el, coef))
 
-    lo, hi = (xn[i - 1], xn[i]) if theta_minus_pi(xn[i]) > 0 else (xn[i], xn[i + 1])
+    lo, hi = xn[lo], xn[hi]
     if theta_minus_pi(lo) * theta_minus_pi(hi) > 0:
         return float(z[i])
     top = brentq(theta_minus_pi, lo, hi, xtol=1e-15)
@@ -284,11 +290,12 @@ def apparent_rim_angle(prob: Problem, r0_squared, pc: float, kap: float, lam: fl
     s_m = s[-1] - MATCH_LAYERS * lam
     if not (math.isfinite(lam) and s_m > 0.5 * s[-1]) or not np.all(np.diff(s) > 0):
         return math.nan
-    at = lambda values: float(CubicSpline(s, values)(s_m))
-    r, th, k, tau = at(free[R]), at(free[THETA]), at(free[K]), at(free[TAU])
+    # one spline through all six (the same per column as six separate splines)
+    r, th, k, tau, z_m, a_m = CubicSpline(s, np.stack([free[R], free[THETA], free[K], free[TAU], z, a]), axis=1)(s_m)
     tau_hat = tau - 0.5 * kap * ((math.sin(th) / r) ** 2 - k * k)
     z_centre = float(z[-1]) + prob.sphere_radius * math.cos(prob.contact_half_angle)
-    th_app, alpha_app = apparent_angle(prob, r0_squared, pc, at(a), (r, th, at(z), r * tau_hat, 0.0, s_m), z_centre)
+    th_app, alpha_app = apparent_angle(prob, r0_squared, pc, float(a_m), (float(r), float(th), float(z_m),
+                                                                         float(r * tau_hat), 0.0, s_m), z_centre)
     return th_app - alpha_app + prob.contact_half_angle
 
 

@@ -140,6 +140,8 @@ class BendingSystem:
         self.xi_nodes = np.linspace(0.0, 1.0, self.nodes_per_region)
         self.alpha = problem.contact_half_angle
         self.reference = _fast_reference(problem.reference)
+        # (SuperLU of the Jacobian, the iterate it was taken at) of the last Newton step, or None
+        self.factorization = None
 
     # ---- layout ------------------------------------------------------------------------------
     def split(self, u):
@@ -266,19 +268,29 @@ class BendingSystem:
 
     def residual(self, u, jacobian: bool = False):
         """(residual vector, sparse Jacobian or None, region volumes dict)."""
+        res, volumes = self._residual(u)
+        return res, (self.jacobian(u) if jacobian else None), {k: float(v) for k, v in volumes.items()}
+
+    def jacobian_vector(self, u, v):
+        """J(u) v, exact to round-off: the residual at u + i h v by a complex step (no cancellation, unlike
+        a difference of residuals, whose Q / kappa_bar rows lose ~1e-4 relative)."""
+        return self._residual(u + (1j * COMPLEX_STEP) * np.asarray(v))[0].imag / COMPLEX_STEP
+
+    def _residual(self, u):
+        """(residual vector, {region: volume}), complex-safe (real in, real out)."""
         cap, free, a_cap, a_t, pc = self.split(u)
         bc = self.boundary_rows(cap, free, pc)
         parts, volumes = [], {}
         for ir, (region, fields) in enumerate(zip(REGIONS, (cap, free))):
             a0, a1, p = self.region_scalars(region, a_cap, a_t, pc)
             rows, vol = self.element_residual(region, self.element_values(fields), a0, a1, p)
-            volumes[region] = float(vol.sum())
+            volumes[region] = vol.sum()
             parts.append(rows.transpose(1, 0, 2).reshape(-1))
             parts.append(bc[6 * ir: 6 * ir + 6])
         prob = self.problem
-        parts.append([volumes["cap"] + 0.5 * (a_t - a_cap) + volumes["free"] - prob.indent_volume - prob.volume])
-        res = np.concatenate([np.asarray(x, dtype=float) for x in parts])
-        return res, (self.jacobian(u) if jacobian else None), volumes
+        parts.append(np.array([volumes["cap"] + 0.5 * (a_t - a_cap) + volumes["free"] - prob.indent_volume
+                               - prob.volume]))
+        return np.concatenate(parts), volumes
 
     def volumes(self, u) -> dict:
         """The region volumes of :meth:`residual` (units of Rp^3) without the rest of the residual."""
@@ -409,9 +421,12 @@ def _newton(system: BendingSystem, u0, *, tol: float, max_iterations: int, histo
             break
         jac = system.jacobian(u)
         try:
-            du = spla.spsolve(jac, -res)
+            lu = spla.splu(jac)
+            du = lu.solve(-res)
         except RuntimeError as exc:              # singular Jacobian
             raise NotConverged(f"bending FE: singular Jacobian ({exc})", history=norms) from None
+        # the last factorisation and where it was taken: release_rate's tangent reuses it (refined)
+        system.factorization = (lu, u)
         if not np.all(np.isfinite(du)):
             raise NotConverged("bending FE: singular Jacobian", history=norms)
         t = 1.0

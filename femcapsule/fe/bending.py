@@ -220,44 +220,60 @@ class BendingSystem:
         volume = (density * wg).sum(axis=-1) * self.h
         return rows, volume
 
-    def field_derivatives(self, region, ue, geometry, p):
-        """d(weak rows)/d(nodal values) (5, order + 1, N, 5, order) and d(volume)/d(nodal values)
-        (5, order + 1, N) of every element (field, local node, element, equation, test function),
-        exact: the integrands' derivatives with respect to the field values at the quadrature points
-        by one complex step per field (5 evaluations at once, not one per local unknown), their
-        derivatives with respect to u_xi analytically (:meth:`pointwise`), then mapped to the nodes
-        through the basis."""
+    def region_derivatives(self, region, ue, a0, a1, p):
+        """The exact derivatives of a region's weak rows and volume, in four arrays: with respect to
+        the nodal values, (5, order + 1, N, 5, order) (field, local node, element, equation, test
+        function) and (5, order + 1, N); with respect to the region's two scalars (its free boundary,
+        a1 for the cap and a0 for the free region, then P_c), (2, N, 5, order) and (2,).
+
+        The integrands' derivatives at the quadrature points with respect to the five field values and
+        the two scalars come from one batch of seven complex steps (not one per local unknown: 5
+        (order + 1) + 2), their derivatives with respect to u_xi analytically (:meth:`pointwise`);
+        the field derivatives are then mapped to the nodes through the basis."""
         _, _, wg, basis, dbasis, v, dv, ends = self.plan
-        h, nf = self.h, N_FIELDS
+        h, nf, step = self.h, N_FIELDS, 1j * COMPLEX_STEP
         u = ue @ basis                                  # (N, 5, G), real
         u_xi = (ue @ dbasis) / h
-        a_xi, r0sq = geometry
-        pert = np.broadcast_to(u, (nf,) + u.shape).astype(complex)
+        a_xi, r0sq = self.geometry(region, a0, a1)
+        moved = self.geometry(region, a0, a1 + step) if region == "cap" else self.geometry(region, a0 + step, a1)
+        batch = nf + 2
+        pert = np.broadcast_to(u, (batch,) + u.shape).astype(complex)
         for fld in range(nf):
-            pert[fld, :, fld, :] += 1j * COMPLEX_STEP
-        integrands, density = self.pointwise(region, pert, u_xi, a_xi, r0sq, p)
-        d_u = integrands.imag * (wg / COMPLEX_STEP)                      # (field, N, equation, G)
+            pert[fld, :, fld, :] += step
+        a_xi_b = np.broadcast_to(a_xi, (batch,) + a_xi.shape).astype(complex)
+        r0sq_b = np.broadcast_to(r0sq, (batch,) + r0sq.shape).astype(complex)
+        a_xi_b[nf], r0sq_b[nf] = moved
+        p_b = np.full((batch, 1, 1), p, dtype=complex)
+        p_b[nf + 1] += 2.0 * step                       # p = 2 (P_c + 1) or 2 P_c: dp / dP_c = 2
+        integrands, density = self.pointwise(region, pert, u_xi, a_xi_b, r0sq_b, p_b)
+        d_all = integrands.imag * (wg / COMPLEX_STEP)                    # (entry, N, equation, G)
+        d_u = d_all[:nf]
         # int (dI/du_f) phi_j v_t: (field, j, N, equation, test)
         drows = np.einsum("feig,jg->fjeig", d_u, basis) @ v.T
         m = (wg * dbasis / h) @ v.T                                      # int phi_j' v_t, (k + 1, k)
         for i in range(4):
             drows[i, :, :, i, :] += m[:, None, :]
+        dscal = d_all[nf:] @ v.T                                         # (2, N, equation, test)
         if region == "free":
             drows[TAU, :, :, 4, :] += m[:, None, :]
             coef = u[:, TAU, :] / u[:, R, :] * wg                        # d I_4 / d u_xi[R] = tau / r
             drows[R, :, :, 4, :] += np.einsum("eg,jg,tg->jet", coef, dbasis / h, v)
         else:
-            # the axial row: (F(end 1) e_1 - F(end 0) e_0 - int F v') / h, F a function of u only
+            # the axial row: (F(end 1) e_1 - F(end 0) e_0 - int F v') / h, F a function of u and p only
             drows[:, :, :, 4, :] = -np.einsum("feg,jg,tg->fjet", d_u[:, :, 4, :], basis, dv) / h
+            dscal[:, :, 4, :] = -(d_all[nf:, :, 4, :] @ dv.T) / h
             for j, end in ((0, 0), (self.order, 1)):
-                node = np.broadcast_to(ue[:, :, j], (nf,) + ue.shape[:2]).astype(complex)
+                node = np.broadcast_to(ue[:, :, j], (batch,) + ue.shape[:2]).astype(complex)
                 for fld in range(nf):
-                    node[fld, :, fld] += 1j * COMPLEX_STEP
-                d_end = axial_force(node[..., R], node[..., THETA], node[..., Q], node[..., TAU], p).imag / COMPLEX_STEP
+                    node[fld, :, fld] += step
+                d_end = axial_force(node[..., R], node[..., THETA], node[..., Q], node[..., TAU],
+                                    p_b[:, :, 0]).imag / COMPLEX_STEP     # (entry, N)
                 sign = 1.0 if end == 1 else -1.0
-                drows[:, j, :, 4, :] += sign * d_end[:, :, None] * ends[None, None, :, end] / h
-        dvol = np.einsum("feg,jg->fje", density.imag * (wg / COMPLEX_STEP), basis) * h
-        return drows, dvol
+                drows[:, j, :, 4, :] += sign * d_end[:nf, :, None] * ends[None, None, :, end] / h
+                dscal[:, :, 4, :] += sign * d_end[nf:, :, None] * ends[None, None, :, end] / h
+        dens = density.imag * (wg / COMPLEX_STEP)
+        dvol = np.einsum("feg,jg->fje", dens[:nf], basis) * h
+        return drows, dvol, dscal, dens[nf:].sum(axis=(-1, -2)) * h
 
     # ---- global residual and Jacobian --------------------------------------------------------
     def boundary_rows(self, cap, free, pc):
@@ -305,24 +321,19 @@ class BendingSystem:
         return out
 
     def jacobian(self, u):
-        """The exact Jacobian (:meth:`field_derivatives`; the scalars by a complex step each), CSC.
+        """The exact Jacobian (:meth:`region_derivatives`), CSC.
 
         The entries come in an order fixed by (order, elements): their CSC pattern (and the sum of the
         volume row's duplicates at shared nodes) is computed on the first call and reused."""
         cap, free, a_cap, a_t, pc = self.split(u)
         vals = []
         for region, fields in zip(REGIONS, (cap, free)):
-            ue = self.element_values(fields)
             a0, a1, p = self.region_scalars(region, a_cap, a_t, pc)
-            geometry = self.geometry(region, a0, a1)
-            all_rows, all_vol = self.field_derivatives(region, ue, geometry, p)
-            vals += [all_rows.ravel(), all_vol.ravel()]
-            # the region's scalars: its free boundary (a_cap or a_t) and P_c (through p)
-            step = 1j * COMPLEX_STEP
-            moved = (a0, a1 + step, p) if region == "cap" else (a0 + step, a1, p)
-            for (b0, b1, bp), geo in ((moved, None), ((a0, a1, p + 2.0 * step), geometry)):
-                drows, dvol = self.element_residual(region, ue, b0, b1, bp, geo)
-                vals += [drows.imag.ravel() / COMPLEX_STEP, [dvol.imag.sum() / COMPLEX_STEP]]
+            drows, dvol, dscal, dvol_scal = self.region_derivatives(region, self.element_values(fields), a0, a1, p)
+            vals += [drows.ravel(), dvol.ravel()]
+            # the region's scalars: its free boundary (a_cap or a_t), then P_c
+            for i in range(2):
+                vals += [dscal[i].ravel(), dvol_scal[i:i + 1]]
         values = np.concatenate(vals)
         inverse, indices, indptr, constants = self._pattern()
         data = np.bincount(inverse, weights=np.concatenate([values, constants]), minlength=len(indices))

@@ -28,7 +28,7 @@ from ..errors import InfeasibleGeometry, NotConverged
 from ..geometry import HALF_PI, TWO_PI, Problem
 from ..membrane import shear_difference_x, strain_energy_x
 from ..result import CAP, CYLINDER, FREE, Bending, Equilibrium, Profile
-from .bending import K, N_FIELDS, Q, R, REGIONS, TAU, THETA, BendingSystem, material, newton
+from .bending import K, N_FIELDS, Q, R, REGIONS, TAU, THETA, BendingSystem, lagrange, material, newton
 
 # 1 - beta = 3 lambda (clipped): on the red cell the rim curvature's error is then ~17 times smaller
 # than with 8 lambda at the same number of elements (both converge at O(h^4) with P2)
@@ -56,10 +56,12 @@ def layer_start(system: BendingSystem, eq0: Equilibrium) -> np.ndarray:
         a_p = a_p[keep]
         # the cap in sqrt(a) (r, theta ~ sqrt(a) at the pole), the free region in a
         var = np.sqrt(a_p) if region == "cap" else a_p
-        spl = {name: CubicSpline(var, getattr(prof, name)[sel][keep]) for name in ("r", "theta", "tau_m", "tau_phi", "s")}
+        # one spline through the five (the same per column as five splines)
+        spl = CubicSpline(var, np.stack([getattr(prof, n)[sel][keep] for n in ("r", "theta", "tau_m", "tau_phi", "s")]),
+                          axis=1)
         a_n = material(region, system.xi_nodes, system.beta, a0, a1)[0]
         x = np.sqrt(a_n) if region == "cap" else a_n
-        r, th, tau, tphi, s = (spl[n](x) for n in ("r", "theta", "tau_m", "tau_phi", "s"))
+        r, th, tau, tphi, s = spl(x)
         if region == "cap":
             r[0], th[0] = 0.0, 0.0
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -151,17 +153,30 @@ def transfer(system: BendingSystem, u, new: BendingSystem) -> np.ndarray:
     return np.concatenate(parts + [[a_cap, a_t, pc]])
 
 
+@functools.lru_cache(maxsize=16)
+def _interval_plan(order: int, elements: int):
+    """Gauss points (8 per interval between consecutive nodes), their element, and the element basis
+    there ((k + 1, M)): the same for every system of (order, elements), so evaluated once."""
+    x, _ = _gauss(8)
+    xn = np.linspace(0.0, 1.0, order * elements + 1)
+    left, width = xn[:-1], np.diff(xn)
+    pts = (left[:, None] + 0.5 * width[:, None] * (x[None, :] + 1.0)).ravel()
+    # interval i lies in element i // order (its points are interior: no boundary ambiguity)
+    el = np.repeat(np.arange(order * elements) // order, len(x))
+    basis, _ = lagrange(np.linspace(0.0, 1.0, order + 1), pts * elements - el)
+    return pts, el, basis
+
+
 def arc_and_height(system: BendingSystem, region: str, fields, a0, a1):
     """s and z at the nodes of a region from its start (Gauss quadrature between consecutive nodes)."""
     x, w = _gauss(8)
-    xn = system.xi_nodes
-    left, width = xn[:-1], np.diff(xn)
-    pts = (left[:, None] + 0.5 * width[:, None] * (x[None, :] + 1.0)).ravel()
-    val, _ = system.evaluate_at(fields, pts)
+    width = np.diff(system.xi_nodes)
+    pts, el, basis = _interval_plan(system.order, system.elements)
+    val = np.einsum("mfj,jm->fm", system.element_values(fields)[el], basis)
     _, a_xi = material(region, pts, system.beta, a0, a1)
     s_xi = a_xi / (TWO_PI * val[R])
-    ds = (s_xi.reshape(len(left), -1) * w).sum(axis=1) * 0.5 * width
-    dz = ((s_xi * np.sin(val[THETA])).reshape(len(left), -1) * w).sum(axis=1) * 0.5 * width
+    ds = (s_xi.reshape(len(width), -1) * w).sum(axis=1) * 0.5 * width
+    dz = ((s_xi * np.sin(val[THETA])).reshape(len(width), -1) * w).sum(axis=1) * 0.5 * width
     return np.concatenate([[0.0], np.cumsum(ds)]), np.concatenate([[0.0], np.cumsum(dz)])
 
 

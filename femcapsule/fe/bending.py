@@ -410,26 +410,50 @@ def _fast_reference(reference):
     return fast_reference(reference)
 
 
-def newton(system: BendingSystem, u0, *, tol: float = 1e-10, max_iterations: int = 40, history=None):
+def newton(system: BendingSystem, u0, *, tol: float = 1e-10, max_iterations: int = 40, history=None,
+           reuse: bool = False):
     """Newton's method (:func:`_newton`), with floating-point warnings silenced: a failed trial step is
     non-finite, and the line search tells it."""
     with np.errstate(all="ignore"):
-        return _newton(system, u0, tol=tol, max_iterations=max_iterations, history=history)
+        return _newton(system, u0, tol=tol, max_iterations=max_iterations, history=history, reuse=reuse)
 
 
-def _newton(system: BendingSystem, u0, *, tol: float, max_iterations: int, history):
+# chord steps (reuse=True): tried once a full step has cut the residual by this factor (the quadratic
+# regime), kept while each cuts it by CHORD_CONTRACTION
+CHORD_START = 1e-2
+CHORD_CONTRACTION = 0.1
+
+
+def _newton(system: BendingSystem, u0, *, tol: float, max_iterations: int, history, reuse: bool = False):
     """Newton's method with the exact Jacobian and backtracking on the max-norm of the residual.
 
     Returns (u, residual norms, volumes). NotConverged (with the residual history) if the norm does not
     fall below ``tol`` (or below ``ROUND_OFF * tol`` where Newton stagnates at round-off); a step that
-    does not decrease the residual is halved (up to 2^-10)."""
+    does not decrease the residual is halved (up to 2^-10). ``reuse``: once a full step has cut the
+    residual by CHORD_START, the next steps reuse its factorisation (chord steps, a residual
+    evaluation and a triangular solve each, against a Jacobian and a factorisation) while each cuts
+    the residual by CHORD_CONTRACTION, else a Newton step follows: the same tolerance, a linear
+    instead of a quadratic tail, about three times cheaper per step (history marks them "chord")."""
     u = np.array(u0, dtype=float)
     res, _, vols = system.residual(u)
     norm = float(np.max(np.abs(res))) if np.all(np.isfinite(res)) else math.inf
     norms = [norm]
+    lu, chord = None, False
     for _ in range(max_iterations):
         if norm < tol:
             break
+        if chord:
+            trial = u - lu.solve(res)
+            res_t, _, vols_t = system.residual(trial)
+            norm_t = float(np.max(np.abs(res_t))) if np.all(np.isfinite(res_t)) else math.inf
+            if norm_t < CHORD_CONTRACTION * norm:
+                u, res, vols, norm = trial, res_t, vols_t, norm_t
+                norms.append(norm)
+                if history is not None:
+                    history.append({"stage": f"kappa {system.kappa:.6g}", "iteration": len(norms) - 1,
+                                    "residual": norm, "damping": 1.0, "chord": True})
+                continue
+            chord = False                        # too slow: a Newton step from the same iterate
         jac = system.jacobian(u)
         try:
             lu = spla.splu(jac)
@@ -458,6 +482,7 @@ def _newton(system: BendingSystem, u0, *, tol: float, max_iterations: int, histo
                 u, res, vols, norm = trial, res_t, vols_t, norm_t
             norms.append(norm)
             break
+        chord = reuse and t == 1.0 and norm_t < CHORD_START * norm
         u, res, vols, norm = trial, res_t, vols_t, norm_t
         norms.append(norm)
         if history is not None:

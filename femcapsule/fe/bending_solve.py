@@ -119,7 +119,7 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
         except ValueError as exc:           # a profile the splines cannot take (too few points)
             raise NotConverged(f"bending FE: no start from the equilibrium without bending ({exc})") from None
         try:
-            u, _, _ = newton(system, start, tol=tol, history=history, max_iterations=25)
+            u, _, _ = newton(system, start, tol=tol, history=history, max_iterations=25, reuse=True)
             break
         except NotConverged as exc:
             failure, kap = exc, kap / 4.0
@@ -131,7 +131,7 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
         system.kappa = trial
         try:
             # a step from a neighbouring kappa converges in a few iterations or not at all
-            u, _, _ = newton(system, u, tol=tol, history=history, max_iterations=12)
+            u, _, _ = newton(system, u, tol=tol, history=history, max_iterations=12, reuse=True)
             kap = trial
         except NotConverged as exc:
             step = math.sqrt(step)
@@ -141,7 +141,7 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
     system.kappa = target
     while system.elements < elements:
         finer = BendingSystem(problem, order, min(elements, 2 * system.elements), beta, target)
-        u, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history)
+        u, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history, reuse=True)
         system = finer
     return system, u
 
@@ -432,7 +432,7 @@ def richardson(system: BendingSystem, u, *, tol: float, half=None):
     if half is None:
         coarse = BendingSystem(system.problem, system.order, system.elements // 2, system.beta, system.kappa)
         try:
-            uc, _, _ = newton(coarse, transfer(system, u, coarse), tol=tol)
+            uc, _, _ = newton(coarse, transfer(system, u, coarse), tol=tol, reuse=True)
         except NotConverged:
             return None, None
         half = (coarse, uc)
@@ -494,7 +494,7 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         while accuracy is not None and (estimate is None or estimate > accuracy) and system.elements * 2 <= max_elements:
             finer = BendingSystem(problem, order, system.elements * 2, beta, system.kappa)
             try:
-                uf, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history)
+                uf, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history, reuse=True)
             except NotConverged as exc:
                 failures.append(exc)
                 break

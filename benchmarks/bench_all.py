@@ -29,6 +29,10 @@ f  sweep throughput: 96 fluid points serially and on 2 local processes; 400 FE p
 g  the numba policy (femcapsule.fe.numba_policy) end to end: whole CLI processes, interleaved, of a
    one-off FE solve, a 40-step FE sequence and a 400-point FE sweep, each as it runs ("auto")
    against ``FEMCAPSULE_NUMBA=1`` (compiled from the start) and ``=0`` (numpy only).
+h  bending: ``femcapsule.solve`` of the default red cell with ``bending_modulus = 2e-19 J`` (start
+   without bending, continuation in kappa, Richardson refinement to 1e-6, release rate, result;
+   target < 50 ms) against the FE solve of the same scene without bending, interleaved, as a ratio;
+   its error against the independent collocation solver (femcapsule.bending_bvp, tolerance 1e-8).
 """
 
 from __future__ import annotations
@@ -108,8 +112,10 @@ class Timing(float):
         return obj
 
 
-def median_times(functions, repeats: int, warmup: int = 1):
-    """Median wall time (a Timing) of each function, measured interleaved (a, b, a, b, ...).
+def median_times(functions, repeats: int, warmup: int = 1, clock=time.perf_counter):
+    """Median wall time (a Timing) of each function, measured interleaved (a, b, a, b, ...); ``clock``:
+    another clock, e.g. time.process_time (the CPU time of this process: what a loaded machine
+    changes least).
 
     Each round starts at the next function (a b c, b c a, c a b, ...): a function timed right after
     a heavier one runs with colder caches (observed: +0.5 ms on a 1.5 ms FE solve after solve_bvp),
@@ -121,9 +127,9 @@ def median_times(functions, repeats: int, warmup: int = 1):
     n = len(functions)
     for k in range(repeats):
         for i in ((k + j) % n for j in range(n)):
-            t = time.perf_counter()
+            t = clock()
             functions[i]()
-            samples[i].append(time.perf_counter() - t)
+            samples[i].append(clock() - t)
     return [Timing(s) for s in samples]
 
 
@@ -408,6 +414,37 @@ def bench_fe_cost(table: Table, repeats: int, plot: Path):
     table.add("d", f"plot written: {plot.name}", None)
 
 
+# ---- (h) bending --------------------------------------------------------------------------------
+RED_CELL_BENDING_J = 2e-19
+
+
+def bench_bending(table: Table, repeats: int):
+    """(h) the bending solve of the red cell against the FE solve without bending (same scene)."""
+    import femcapsule
+
+    plain = red_cell_scene()
+    bending = plain.replace(bending_modulus=RED_CELL_BENDING_J)
+    eq = femcapsule.solve(bending).primary
+    b = eq.bending
+    # the independent method (collocation, no code shared with the FE; its default tolerance 1e-8)
+    ref = femcapsule.solve(bending, "bvp", analyse=False).primary
+    pairs = (("P_c", eq.internal_pressure_ratio, ref.internal_pressure_ratio), ("L", eq.length, ref.length),
+             ("Dk", b.curvature_jump, ref.bending.curvature_jump),
+             ("tau_hat_c", b.outer_rim_tension, ref.bending.outer_rim_tension))
+    err = max(abs(x - y) / abs(y) for _, x, y in pairs)
+    fns = [lambda: femcapsule.solve(bending), lambda: femcapsule.solve(plain)]
+    t_bend, t_plain = median_times(fns, repeats=repeats)
+    cpu_bend, cpu_plain = median_times(fns, repeats=repeats, clock=time.process_time)
+    note = (f"P2, {eq.info['elements']} elements per region (meshes {eq.info['refinements']}), error estimate "
+            f"{eq.info['error_estimate']:.1e}; max relative difference of P_c, L, Dk, tau_hat_c from bending_bvp "
+            f"(tol 1e-8) {err:.1e}; G = dE/dA_c, 2G / w - 1 = {2 * eq.release_rate / eq.fracture_energy_bending - 1:.1e}")
+    table.add("h", "bending, red cell (kappa = 2e-19 J): femcapsule.solve(scene), <= 1e-6", t_bend, "< 50 ms",
+              t_plain, note + "; baseline: the same scene without bending (FE, shear, with its energy and "
+              "stability), ratio < 1: bending costs more")
+    table.add("h", "the same, CPU time of the process (time.process_time)", cpu_bend, "< 50 ms", cpu_plain,
+              "less sensitive than the wall time to the load of a shared machine")
+
+
 # ---- (e) sequences and fits -------------------------------------------------------------------
 def bench_analysis(table: Table, repeats: int):
     if not available("femcapsule.sequences", "sequence"):
@@ -587,7 +624,7 @@ def main(argv=None):
                                      epilog="Writes results.md and fe_cost.png into --out; the tracked files in "
                                      "benchmarks/ only with --update-tracked.")
     parser.add_argument("--repeats", type=int, default=15, help="runs per measurement (default: %(default)s)")
-    parser.add_argument("--only", default="a,b,c,d,e,f,g", help="comma-separated sections (default: all)")
+    parser.add_argument("--only", default="a,b,c,d,e,f,g,h", help="comma-separated sections (default: all)")
     parser.add_argument("--out", default="bench-out", help="directory for results.md and fe_cost.png "
                         "(default: ./bench-out)")
     parser.add_argument("--update-tracked", action="store_true",
@@ -606,7 +643,8 @@ def main(argv=None):
             ("d", lambda: bench_fe_cost(table, args.repeats, out_dir / "fe_cost.png")),
             ("e", lambda: bench_analysis(table, args.repeats)),
             ("f", lambda: bench_sweep(table, args.repeats)),
-            ("g", lambda: bench_numba_policy(table, args.repeats)))
+            ("g", lambda: bench_numba_policy(table, args.repeats)),
+            ("h", lambda: bench_bending(table, args.repeats)))
     for key, run in runs:
         if key not in sections:
             continue
@@ -617,7 +655,7 @@ def main(argv=None):
             table.add(key, "section failed", None, note=f"{type(exc).__name__}: {exc}")
     text = (f"# femcapsule benchmarks\n\n"
             f"Run {started:%Y-%m-%d %H:%M %Z} by `python benchmarks/bench_all.py --repeats {args.repeats}"
-            f"{'' if sections == set('abcdefg') else ' --only ' + args.only}`.\n\n"
+            f"{'' if sections == set('abcdefgh') else ' --only ' + args.only}`.\n\n"
             f"Machine: {machine()}.\n\n"
             f"Medians over repeats, femcapsule and its baseline measured interleaved; ratio = baseline time / "
             f"femcapsule time (> 1: femcapsule faster).\n\n" + table.markdown() + "\n")

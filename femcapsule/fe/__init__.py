@@ -105,7 +105,7 @@ Package layout (one concept per module; imports point down this list)
 ``postprocess``       arc length, height, Profile and Equilibrium of a solution
 ``estimate``          Richardson error estimate and refinement
 ``bending``           shear + Helfrich bending: the mixed cG(k) system (fields r, theta, k_m, Q,
-                      tau_m), exact complex-step Jacobian, Newton (docs/model.md, "Bending")
+                      tau_m), exact Jacobian (complex steps at the quadrature points), Newton (docs/model.md, "Bending")
 ``bending_solve``     its start from kappa = 0, continuation in kappa, estimate, energy E and G,
                       the Equilibrium with its Bending record
 ``__init__``          :func:`solve`: starts, solve, feasibility, estimate, info, merging

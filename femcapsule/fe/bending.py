@@ -140,8 +140,6 @@ class BendingSystem:
         self.xi_nodes = np.linspace(0.0, 1.0, self.nodes_per_region)
         self.alpha = problem.contact_half_angle
         self.reference = _fast_reference(problem.reference)
-        # (SuperLU of the Jacobian, the iterate it was taken at) of the last Newton step, or None
-        self.factorization = None
 
     # ---- layout ------------------------------------------------------------------------------
     def split(self, u):
@@ -287,13 +285,9 @@ class BendingSystem:
         res, volumes = self._residual(u)
         return res, (self.jacobian(u) if jacobian else None), {k: float(v) for k, v in volumes.items()}
 
-    def jacobian_vector(self, u, v):
-        """J(u) v, exact to round-off: the residual at u + i h v by a complex step (no cancellation, unlike
-        a difference of residuals, whose Q / kappa_bar rows lose ~1e-4 relative)."""
-        return self._residual(u + (1j * COMPLEX_STEP) * np.asarray(v))[0].imag / COMPLEX_STEP
-
     def _residual(self, u):
-        """(residual vector, {region: volume}), complex-safe (real in, real out)."""
+        """(residual vector, {region: volume}), complex-safe (real in, real out; tests take complex steps
+        of it)."""
         cap, free, a_cap, a_t, pc = self.split(u)
         bc = self.boundary_rows(cap, free, pc)
         parts, volumes = [], {}
@@ -460,8 +454,6 @@ def _newton(system: BendingSystem, u0, *, tol: float, max_iterations: int, histo
             du = lu.solve(-res)
         except RuntimeError as exc:              # singular Jacobian
             raise NotConverged(f"bending FE: singular Jacobian ({exc})", history=norms) from None
-        # the last factorisation and where it was taken: release_rate's tangent reuses it (refined)
-        system.factorization = (lu, u)
         if not np.all(np.isfinite(du)):
             raise NotConverged("bending FE: singular Jacobian", history=norms)
         t = 1.0

@@ -282,12 +282,10 @@ def release_rate(system: BendingSystem, u, *, tol: float, step: float = CONTACT_
                                   system.elements, system.beta, system.kappa)
         res[j] = others[j].residual(u)[0]
     dres = (8.0 * (res[1] - res[-1]) - (res[2] - res[-2])) / (12.0 * h)
-    tangent = _reused_tangent(system, u, dres)
-    if tangent is None:
-        try:
-            tangent = -spla.splu(system.jacobian(u)).solve(dres)
-        except RuntimeError as exc:                              # singular Jacobian
-            raise NotConverged(f"bending FE: singular Jacobian in the energy release rate ({exc})") from None
+    try:
+        tangent = -spla.splu(system.jacobian(u)).solve(dres)
+    except RuntimeError as exc:                                  # singular Jacobian
+        raise NotConverged(f"bending FE: singular Jacobian in the energy release rate ({exc})") from None
     with np.errstate(all="ignore"):                              # a broken state is non-finite, told below
         values = {j: energies(others[j], u + (j * h) * tangent)[0] for j in others}
     de_drc = (8.0 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12.0 * h)
@@ -295,33 +293,6 @@ def release_rate(system: BendingSystem, u, *, tol: float, step: float = CONTACT_
     if not math.isfinite(rate):
         raise NotConverged("bending FE: the energy along the family's tangent is not finite")
     return rate
-
-
-TANGENT_TOLERANCE = 1e-10  # relative residual |J t + dR/drc| / |dR/drc| of a tangent from a reused LU
-TANGENT_DISTANCE = 1e-3    # reuse the last Newton LU only if taken this close (max-norm) to u
-
-
-def _reused_tangent(system: BendingSystem, u, dres):
-    """-J(u)^-1 dres from the LU of the last Newton step (taken at an iterate next to u, not at u) by
-    iterative refinement with the exact product J(u) t (BendingSystem.jacobian_vector), at most
-    three corrections (one is typical: the LU's own error is ~1e-7). None (the caller factorises
-    J(u)) when there is no such LU or the refinement does not reach TANGENT_TOLERANCE."""
-    if system.factorization is None:
-        return None
-    lu, at = system.factorization
-    if at.shape != u.shape or not np.max(np.abs(at - u)) < TANGENT_DISTANCE:
-        return None
-    scale = float(np.max(np.abs(dres)))
-    tangent = -lu.solve(dres)
-    for _ in range(4):
-        with np.errstate(all="ignore"):
-            defect = system.jacobian_vector(u, tangent) + dres
-        if not np.all(np.isfinite(defect)):
-            return None
-        if float(np.max(np.abs(defect))) <= TANGENT_TOLERANCE * scale:
-            return tangent
-        tangent = tangent - lu.solve(defect)
-    return None
 
 
 def apparent_rim_angle(prob: Problem, r0_squared, pc: float, kap: float, lam: float, a, s, z, free) -> float:

@@ -108,9 +108,10 @@ def grading(xi, beta: float, kind: str):
     return xi - beta * np.sin(TWO_PI * xi) / TWO_PI, 1.0 - beta * np.cos(TWO_PI * xi)
 
 
-def material(kind: str, xi, beta: float, a0, a1):
-    """a(xi), a_xi for a region (cap: a = a1 g^2 with a0 = 0; free: a = a0 + g (a1 - a0))."""
-    g, gx = grading(xi, beta, kind)
+def material(kind: str, xi, beta: float, a0, a1, graded=None):
+    """a(xi), a_xi for a region (cap: a = a1 g^2 with a0 = 0; free: a = a0 + g (a1 - a0)). ``graded``:
+    grading(xi, beta, kind) when already known (it depends on the mesh only, not on a0, a1)."""
+    g, gx = grading(xi, beta, kind) if graded is None else graded
     if kind == "cap":
         return a1 * g * g, 2.0 * a1 * g * gx
     return a0 + g * (a1 - a0), gx * (a1 - a0)
@@ -138,6 +139,9 @@ class BendingSystem:
         g = self.plan[1]
         self.xi_q = (np.arange(elements)[:, None] + g[None, :]) * self.h        # (N, G)
         self.xi_nodes = np.linspace(0.0, 1.0, self.nodes_per_region)
+        # the grading at the quadrature points, per region: every residual, Jacobian and integral needs it
+        self.graded_q = {region: grading(self.xi_q, beta, region) for region in REGIONS}
+        self.graded_intervals: dict = {}    # the same at bending_solve's arc-length points, filled there
         self.alpha = problem.contact_half_angle
         self.reference = _fast_reference(problem.reference)
 
@@ -169,7 +173,7 @@ class BendingSystem:
     # ---- the element residual ----------------------------------------------------------------
     def geometry(self, region, a0, a1):
         """(a_xi, r0(a)^2) at the quadrature points of a region (they depend on its scalars only)."""
-        a, a_xi = material(region, self.xi_q, self.beta, a0, a1)
+        a, a_xi = material(region, self.xi_q, self.beta, a0, a1, self.graded_q[region])
         return a_xi, self.r0sq(a)
 
     def pointwise(self, region, u, u_xi, a_xi, r0sq, p):

@@ -28,7 +28,7 @@ from ..errors import InfeasibleGeometry, NotConverged
 from ..geometry import HALF_PI, TWO_PI, Problem
 from ..membrane import shear_difference_x, strain_energy_x
 from ..result import CAP, CYLINDER, FREE, Bending, Equilibrium, Profile
-from .bending import K, N_FIELDS, Q, R, REGIONS, TAU, THETA, BendingSystem, lagrange, material, newton
+from .bending import K, N_FIELDS, Q, R, REGIONS, TAU, THETA, BendingSystem, grading, lagrange, material, newton
 
 # 1 - beta = 3 lambda (clipped): on the red cell the rim curvature's error is then ~17 times smaller
 # than with 8 lambda at the same number of elements (both converge at O(h^4) with P2)
@@ -167,13 +167,20 @@ def _interval_plan(order: int, elements: int):
     return pts, el, basis
 
 
+def _interval_grading(system: BendingSystem, region: str, pts):
+    """grading(pts, beta, region) at the points of :func:`_interval_plan`, once per system."""
+    if region not in system.graded_intervals:
+        system.graded_intervals[region] = grading(pts, system.beta, region)
+    return system.graded_intervals[region]
+
+
 def arc_and_height(system: BendingSystem, region: str, fields, a0, a1):
     """s and z at the nodes of a region from its start (Gauss quadrature between consecutive nodes)."""
     x, w = _gauss(8)
     width = np.diff(system.xi_nodes)
     pts, el, basis = _interval_plan(system.order, system.elements)
     val = np.einsum("mfj,jm->fm", system.element_values(fields)[el], basis)
-    _, a_xi = material(region, pts, system.beta, a0, a1)
+    _, a_xi = material(region, pts, system.beta, a0, a1, _interval_grading(system, region, pts))
     s_xi = a_xi / (TWO_PI * val[R])
     ds = (s_xi.reshape(len(width), -1) * w).sum(axis=1) * 0.5 * width
     dz = ((s_xi * np.sin(val[THETA])).reshape(len(width), -1) * w).sum(axis=1) * 0.5 * width
@@ -215,7 +222,7 @@ def region_integral(system: BendingSystem, region: str, fields, a0, a1, integran
     _, g, wg, basis, *_ = system.plan
     ue = system.element_values(fields)
     u = ue @ basis
-    a, a_xi = material(region, system.xi_q, system.beta, a0, a1)
+    a, a_xi = material(region, system.xi_q, system.beta, a0, a1, system.graded_q[region])
     vals = [u[:, i] for i in range(N_FIELDS)]
     return float(((integrand(a, vals) * a_xi) * wg).sum() * system.h)
 

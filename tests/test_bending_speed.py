@@ -88,3 +88,42 @@ def test_chord_steps_reach_the_same_solution_with_fewer_jacobians(cell):
     # both within the algebraic error of tol = 1e-10 of each other (Q is kappa_bar-scaled: 1e-7 abs)
     assert np.max(np.abs(solutions[True] - solutions[False])) < 1e-7
     assert solutions[True][-1] == pytest.approx(solutions[False][-1], rel=1e-10)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
+def test_band_factorisation_solves_as_superlu(cell, order):
+    import scipy.sparse.linalg as spla
+
+    problem, eq0, _, _ = cell
+    system = BendingSystem(problem, order, 24, bs.grading_for(problem.kappa, 2.3), problem.kappa)
+    jac = system.jacobian(bs.layer_start(system, eq0))
+    rhs = np.random.default_rng(order).standard_normal(system.size)
+    lu = system.factorize(jac)
+    assert lu.splu is None                                    # the band path, not the fallback
+    x = lu.solve(rhs)
+    reference = spla.splu(jac).solve(rhs)
+    assert np.max(np.abs(x - reference)) <= 1e-10 * np.max(np.abs(reference))   # observed ~1e-14
+    assert np.max(np.abs(jac @ x - rhs)) <= 1e-11 * np.max(np.abs(rhs))
+
+
+def test_band_factorisation_falls_back_to_superlu(cell, monkeypatch):
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from femcapsule.fe import bending_linear
+
+    problem, eq0, _, _ = cell
+    system = BendingSystem(problem, 2, 16, bs.grading_for(problem.kappa, 2.3), problem.kappa)
+    jac = system.jacobian(bs.layer_start(system, eq0))
+    rhs = np.random.default_rng(7).standard_normal(system.size)
+    reference = spla.splu(jac).solve(rhs)
+    # another sparsity pattern (the structural zeros dropped): not the cached layout's
+    other = system.factorize(sp.csc_matrix(jac.toarray()))
+    assert other.splu is not None
+    assert np.max(np.abs(other.solve(rhs) - reference)) <= 1e-10 * np.max(np.abs(reference))
+    # a band solve failing its residual check
+    monkeypatch.setattr(bending_linear, "CHECK", -1.0)
+    lu = system.factorize(jac)
+    assert lu.splu is None
+    assert np.max(np.abs(lu.solve(rhs) - reference)) <= 1e-12 * np.max(np.abs(reference))
+    assert lu.splu is not None

@@ -104,8 +104,10 @@ Package layout (one concept per module; imports point down this list)
 ``pressureless``      the paths to the pressure-less variant (P_c = 0)
 ``postprocess``       arc length, height, Profile and Equilibrium of a solution
 ``estimate``          Richardson error estimate and refinement
+``bending_linear``    the band LU with a border of the bending Jacobian (SuperLU where it fails)
 ``bending``           shear + Helfrich bending: the mixed cG(k) system (fields r, theta, k_m, Q,
-                      tau_m), exact Jacobian (complex steps at the quadrature points), Newton (docs/model.md, "Bending")
+                      tau_m), exact Jacobian (complex steps at the quadrature points), Newton
+                      (docs/model.md, "Bending")
 ``bending_solve``     its start from kappa = 0, continuation in kappa, estimate, energy E and G,
                       the Equilibrium with its Bending record
 ``__init__``          :func:`solve`: starts, solve, feasibility, estimate, info, merging

@@ -50,11 +50,11 @@ import math
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from ..errors import NotConverged
 from ..geometry import HALF_PI, TWO_PI, Problem, fast_reference
 from ..membrane import shear_difference_x
+from .bending_linear import factorize
 
 N_FIELDS = 5
 R, THETA, K, Q, TAU = range(N_FIELDS)
@@ -338,6 +338,12 @@ class BendingSystem:
         # copies: the matrix must not share (and scipy must not sort in place) the cached pattern
         return sp.csc_matrix((data, indices.copy(), indptr.copy()), shape=(self.size, self.size))
 
+    def factorize(self, jac):
+        """An LU of a Jacobian of this system (:mod:`femcapsule.fe.bending_linear`) with ``solve(b)``.
+        RuntimeError if singular."""
+        _, indices, indptr, _ = self._pattern()
+        return factorize(jac, self.order, self.elements, (indices, indptr))
+
     def _pattern(self):
         """(position in the CSC data of every entry of :meth:`jacobian` in its order, CSC indices,
         indptr, the values of the constant entries: boundary rows and the cylinder's volume)."""
@@ -454,7 +460,7 @@ def _newton(system: BendingSystem, u0, *, tol: float, max_iterations: int, histo
             chord = False                        # too slow: a Newton step from the same iterate
         jac = system.jacobian(u)
         try:
-            lu = spla.splu(jac)
+            lu = system.factorize(jac)
             du = lu.solve(-res)
         except RuntimeError as exc:              # singular Jacobian
             raise NotConverged(f"bending FE: singular Jacobian ({exc})", history=norms) from None

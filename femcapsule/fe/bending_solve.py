@@ -19,7 +19,6 @@ import math
 from dataclasses import replace
 
 import numpy as np
-import scipy.sparse.linalg as spla
 from scipy.interpolate import CubicSpline
 from scipy.optimize import brentq
 
@@ -290,7 +289,7 @@ def release_rate(system: BendingSystem, u, *, tol: float, step: float = CONTACT_
         res[j] = others[j].residual(u)[0]
     dres = (8.0 * (res[1] - res[-1]) - (res[2] - res[-2])) / (12.0 * h)
     try:
-        tangent = -spla.splu(system.jacobian(u)).solve(dres)
+        tangent = -system.factorize(system.jacobian(u)).solve(dres)
     except RuntimeError as exc:                                  # singular Jacobian
         raise NotConverged(f"bending FE: singular Jacobian in the energy release rate ({exc})") from None
     with np.errstate(all="ignore"):                              # a broken state is non-finite, told below

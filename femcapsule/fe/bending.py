@@ -140,8 +140,7 @@ class BendingSystem:
         self.xi_q = (np.arange(elements)[:, None] + g[None, :]) * self.h        # (N, G)
         self.xi_nodes = np.linspace(0.0, 1.0, self.nodes_per_region)
         # the grading at the quadrature points, per region: every residual, Jacobian and integral needs it
-        self.graded_q = {region: grading(self.xi_q, beta, region) for region in REGIONS}
-        self.graded_intervals: dict = {}    # the same at bending_solve's arc-length points, filled there
+        self.graded_q = _graded_q(order, elements, beta)
         self.alpha = problem.contact_half_angle
         self.reference = _fast_reference(problem.reference)
 
@@ -360,6 +359,14 @@ class BendingSystem:
         val = np.einsum("mfj,jm->fm", ue, b)
         der = np.einsum("mfj,jm->fm", ue, db) / self.h
         return val, der
+
+
+@functools.lru_cache(maxsize=32)
+def _graded_q(order: int, elements: int, beta: float) -> dict:
+    """{region: grading at the quadrature points} of a mesh (shared by the systems of one mesh, e.g.
+    the release rate's neighbours)."""
+    xi_q = (np.arange(elements)[:, None] + element_plan(order)[1][None, :]) * (1.0 / elements)   # as self.xi_q
+    return {region: grading(xi_q, beta, region) for region in REGIONS}
 
 
 @functools.lru_cache(maxsize=16)

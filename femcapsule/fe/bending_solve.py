@@ -166,11 +166,10 @@ def _interval_plan(order: int, elements: int):
     return pts, el, basis
 
 
-def _interval_grading(system: BendingSystem, region: str, pts):
-    """grading(pts, beta, region) at the points of :func:`_interval_plan`, once per system."""
-    if region not in system.graded_intervals:
-        system.graded_intervals[region] = grading(pts, system.beta, region)
-    return system.graded_intervals[region]
+@functools.lru_cache(maxsize=32)
+def _interval_grading(order: int, elements: int, beta: float, region: str):
+    """grading(pts, beta, region) at the points of :func:`_interval_plan`, once per mesh."""
+    return grading(_interval_plan(order, elements)[0], beta, region)
 
 
 def arc_and_height(system: BendingSystem, region: str, fields, a0, a1):
@@ -179,7 +178,8 @@ def arc_and_height(system: BendingSystem, region: str, fields, a0, a1):
     width = np.diff(system.xi_nodes)
     pts, el, basis = _interval_plan(system.order, system.elements)
     val = np.einsum("mfj,jm->fm", system.element_values(fields)[el], basis)
-    _, a_xi = material(region, pts, system.beta, a0, a1, _interval_grading(system, region, pts))
+    _, a_xi = material(region, pts, system.beta, a0, a1, _interval_grading(system.order, system.elements,
+                                                                           system.beta, region))
     s_xi = a_xi / (TWO_PI * val[R])
     ds = (s_xi.reshape(len(width), -1) * w).sum(axis=1) * 0.5 * width
     dz = ((s_xi * np.sin(val[THETA])).reshape(len(width), -1) * w).sum(axis=1) * 0.5 * width

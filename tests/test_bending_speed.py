@@ -127,3 +127,20 @@ def test_band_factorisation_falls_back_to_superlu(cell, monkeypatch):
     assert lu.splu is None
     assert np.max(np.abs(lu.solve(rhs) - reference)) <= 1e-12 * np.max(np.abs(reference))
     assert lu.splu is not None
+
+
+def test_performance_page_quotes_the_bending_benchmark():
+    """docs/performance.md's bending paragraph quotes benchmarks/bending.md (bench_all.py section h)."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    results = (root / "benchmarks" / "bending.md").read_text(encoding="utf-8")
+    page = (root / "docs" / "performance.md").read_text(encoding="utf-8")
+    paragraph = page[page.index("Bending ([benchmarks/bending.md]"):].split("\n\n")[0]
+    numbers = re.findall(r"\d+\.\d+ ms|\d\.\de-\d\d", paragraph)
+    assert len(numbers) >= 8
+    for number in numbers:
+        assert number in results, number
+    load = re.search(r"load average\s+(\d+\.\d)", paragraph).group(1)
+    assert f"load average {load}" in results

@@ -32,8 +32,11 @@ radial so the axial force, here tau_m, is continuous; Q may jump), r(1) = rc, th
 with the volume constraint. Count per region: 5 k N weak rows + 6 boundary rows = 5 (k N + 1) + 1.
 
 The Jacobian is exact: each element's rows depend only on its own nodal values and the region's
-scalars, so a complex-step derivative per local unknown, taken on all elements at once (5 (k + 1)
-+ 3 evaluations of the vectorised element residual), gives every element Jacobian to round-off.
+scalars, through the integrands at the quadrature points (:meth:`BendingSystem.pointwise`), so the
+integrands' derivatives with respect to the five field values and the two scalars there (one batch
+of seven complex steps on all elements at once; the u_xi terms analytically), mapped to the nodes
+through the basis, give every element Jacobian to round-off (:meth:`BendingSystem.region_derivatives`).
+Its LU: :mod:`femcapsule.fe.bending_linear` (band LU with a border).
 Everything here is plain arithmetic (complex-safe); r0(a)^2 of the reference is extended to complex
 a by its exact derivative. Failure modes: r <= 0 at a quadrature point gives a non-finite
 residual (Newton backtracks); kappa_bar <= 0 is refused (ValueError).

@@ -443,6 +443,14 @@ def bench_bending(table: Table, repeats: int):
               "stability), ratio < 1: bending costs more")
     table.add("h", "the same, CPU time of the process (time.process_time)", cpu_bend, "< 50 ms", cpu_plain,
               "less sensitive than the wall time to the load of a shared machine")
+    # the solver alone: without the energy / stability annotation (analyse=False), both sides
+    fns = [lambda: femcapsule.solve(bending, analyse=False), lambda: femcapsule.solve(plain, analyse=False)]
+    t_bend, t_plain = median_times(fns, repeats=repeats)
+    cpu_bend, cpu_plain = median_times(fns, repeats=repeats, clock=time.process_time)
+    table.add("h", "the same without the stability analysis (analyse=False): wall time", t_bend, "< 50 ms", t_plain,
+              "baseline: the scene without bending, analyse=False")
+    table.add("h", "the same without the stability analysis (analyse=False): CPU time", cpu_bend, "< 50 ms", cpu_plain,
+              "")
 
 
 # ---- (e) sequences and fits -------------------------------------------------------------------

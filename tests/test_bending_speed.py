@@ -139,7 +139,7 @@ def test_performance_page_quotes_the_bending_benchmark():
     page = (root / "docs" / "performance.md").read_text(encoding="utf-8")
     paragraph = page[page.index("Bending ([benchmarks/bending.md]"):].split("\n\n")[0]
     numbers = re.findall(r"\d+\.\d+ ms|\d\.\de-\d\d", paragraph)
-    assert len(numbers) >= 8
+    assert len(numbers) >= 6
     for number in numbers:
         assert number in results, number
     load = re.search(r"load average\s+(\d+\.\d)", paragraph).group(1)

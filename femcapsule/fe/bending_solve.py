@@ -19,7 +19,6 @@ import math
 from dataclasses import replace
 
 import numpy as np
-import scipy.sparse.linalg as spla
 from scipy.interpolate import CubicSpline
 from scipy.optimize import brentq
 
@@ -28,7 +27,7 @@ from ..errors import InfeasibleGeometry, NotConverged
 from ..geometry import HALF_PI, TWO_PI, Problem
 from ..membrane import shear_difference_x, strain_energy_x
 from ..result import CAP, CYLINDER, FREE, Bending, Equilibrium, Profile
-from .bending import K, N_FIELDS, Q, R, REGIONS, TAU, THETA, BendingSystem, material, newton
+from .bending import K, N_FIELDS, Q, R, REGIONS, TAU, THETA, BendingSystem, grading, lagrange, material, newton
 
 # 1 - beta = 3 lambda (clipped): on the red cell the rim curvature's error is then ~17 times smaller
 # than with 8 lambda at the same number of elements (both converge at O(h^4) with P2)
@@ -56,10 +55,12 @@ def layer_start(system: BendingSystem, eq0: Equilibrium) -> np.ndarray:
         a_p = a_p[keep]
         # the cap in sqrt(a) (r, theta ~ sqrt(a) at the pole), the free region in a
         var = np.sqrt(a_p) if region == "cap" else a_p
-        spl = {name: CubicSpline(var, getattr(prof, name)[sel][keep]) for name in ("r", "theta", "tau_m", "tau_phi", "s")}
+        # one spline through the five (the same per column as five splines)
+        spl = CubicSpline(var, np.stack([getattr(prof, n)[sel][keep] for n in ("r", "theta", "tau_m", "tau_phi", "s")]),
+                          axis=1)
         a_n = material(region, system.xi_nodes, system.beta, a0, a1)[0]
         x = np.sqrt(a_n) if region == "cap" else a_n
-        r, th, tau, tphi, s = (spl[n](x) for n in ("r", "theta", "tau_m", "tau_phi", "s"))
+        r, th, tau, tphi, s = spl(x)
         if region == "cap":
             r[0], th[0] = 0.0, 0.0
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -117,7 +118,7 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
         except ValueError as exc:           # a profile the splines cannot take (too few points)
             raise NotConverged(f"bending FE: no start from the equilibrium without bending ({exc})") from None
         try:
-            u, _, _ = newton(system, start, tol=tol, history=history, max_iterations=25)
+            u, _, _ = newton(system, start, tol=tol, history=history, max_iterations=25, reuse=True)
             break
         except NotConverged as exc:
             failure, kap = exc, kap / 4.0
@@ -129,7 +130,7 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
         system.kappa = trial
         try:
             # a step from a neighbouring kappa converges in a few iterations or not at all
-            u, _, _ = newton(system, u, tol=tol, history=history, max_iterations=12)
+            u, _, _ = newton(system, u, tol=tol, history=history, max_iterations=12, reuse=True)
             kap = trial
         except NotConverged as exc:
             step = math.sqrt(step)
@@ -139,7 +140,7 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
     system.kappa = target
     while system.elements < elements:
         finer = BendingSystem(problem, order, min(elements, 2 * system.elements), beta, target)
-        u, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history)
+        u, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history, reuse=True)
         system = finer
     return system, u
 
@@ -151,17 +152,37 @@ def transfer(system: BendingSystem, u, new: BendingSystem) -> np.ndarray:
     return np.concatenate(parts + [[a_cap, a_t, pc]])
 
 
+@functools.lru_cache(maxsize=16)
+def _interval_plan(order: int, elements: int):
+    """Gauss points (8 per interval between consecutive nodes), their element, and the element basis
+    there ((k + 1, M)): the same for every system of (order, elements), so evaluated once."""
+    x, _ = _gauss(8)
+    xn = np.linspace(0.0, 1.0, order * elements + 1)
+    left, width = xn[:-1], np.diff(xn)
+    pts = (left[:, None] + 0.5 * width[:, None] * (x[None, :] + 1.0)).ravel()
+    # interval i lies in element i // order (its points are interior: no boundary ambiguity)
+    el = np.repeat(np.arange(order * elements) // order, len(x))
+    basis, _ = lagrange(np.linspace(0.0, 1.0, order + 1), pts * elements - el)
+    return pts, el, basis
+
+
+@functools.lru_cache(maxsize=32)
+def _interval_grading(order: int, elements: int, beta: float, region: str):
+    """grading(pts, beta, region) at the points of :func:`_interval_plan`, once per mesh."""
+    return grading(_interval_plan(order, elements)[0], beta, region)
+
+
 def arc_and_height(system: BendingSystem, region: str, fields, a0, a1):
     """s and z at the nodes of a region from its start (Gauss quadrature between consecutive nodes)."""
     x, w = _gauss(8)
-    xn = system.xi_nodes
-    left, width = xn[:-1], np.diff(xn)
-    pts = (left[:, None] + 0.5 * width[:, None] * (x[None, :] + 1.0)).ravel()
-    val, _ = system.evaluate_at(fields, pts)
-    _, a_xi = material(region, pts, system.beta, a0, a1)
+    width = np.diff(system.xi_nodes)
+    pts, el, basis = _interval_plan(system.order, system.elements)
+    val = np.einsum("mfj,jm->fm", system.element_values(fields)[el], basis)
+    _, a_xi = material(region, pts, system.beta, a0, a1, _interval_grading(system.order, system.elements,
+                                                                           system.beta, region))
     s_xi = a_xi / (TWO_PI * val[R])
-    ds = (s_xi.reshape(len(left), -1) * w).sum(axis=1) * 0.5 * width
-    dz = ((s_xi * np.sin(val[THETA])).reshape(len(left), -1) * w).sum(axis=1) * 0.5 * width
+    ds = (s_xi.reshape(len(width), -1) * w).sum(axis=1) * 0.5 * width
+    dz = ((s_xi * np.sin(val[THETA])).reshape(len(width), -1) * w).sum(axis=1) * 0.5 * width
     return np.concatenate([[0.0], np.cumsum(ds)]), np.concatenate([[0.0], np.cumsum(dz)])
 
 
@@ -173,11 +194,17 @@ def reach(system: BendingSystem, fields, a0, a1, z) -> float:
     if i in (0, len(z) - 1):
         return float(z[i])
     xn = system.xi_nodes
+    # the bracket lies between two consecutive nodes, inside one element: theta there is the element's
+    # polynomial in its local coordinate, evaluated directly (brentq calls it some 10 to 40 times)
+    lo, hi = (i - 1, i) if fields[THETA, i] - math.pi > 0 else (i, i + 1)
+    el = min(lo // system.order, system.elements - 1)
+    nodes = slice(system.order * el, system.order * el + system.order + 1)
+    coef = np.polynomial.polynomial.polyfit(system.plan[0], fields[THETA, nodes] - math.pi, system.order)
 
     def theta_minus_pi(x):
-        return float(system.evaluate_at(fields, [x])[0][THETA, 0] - math.pi)
+        return float(np.polynomial.polynomial.polyval(x * system.elements - el, coef))
 
-    lo, hi = (xn[i - 1], xn[i]) if theta_minus_pi(xn[i]) > 0 else (xn[i], xn[i + 1])
+    lo, hi = xn[lo], xn[hi]
     if theta_minus_pi(lo) * theta_minus_pi(hi) > 0:
         return float(z[i])
     top = brentq(theta_minus_pi, lo, hi, xtol=1e-15)
@@ -194,7 +221,7 @@ def region_integral(system: BendingSystem, region: str, fields, a0, a1, integran
     _, g, wg, basis, *_ = system.plan
     ue = system.element_values(fields)
     u = ue @ basis
-    a, a_xi = material(region, system.xi_q, system.beta, a0, a1)
+    a, a_xi = material(region, system.xi_q, system.beta, a0, a1, system.graded_q[region])
     vals = [u[:, i] for i in range(N_FIELDS)]
     return float(((integrand(a, vals) * a_xi) * wg).sum() * system.h)
 
@@ -229,11 +256,9 @@ def energies(system: BendingSystem, u):
     r2 = rs * rs * (1.0 - cos_phi * cos_phi)
     w_shear += 0.5 * prob.contact_area * float(np.sum(w * 0.5 * strain_energy_x(r2 / ref.radius_squared(a), mu)))
     w_bend += 0.25 * kap * (2.0 / rs) ** 2 * prob.contact_area
-    _, z_cap = arc_and_height(system, "cap", cap, 0.0, a_cap)
     _, z_free = arc_and_height(system, "free", free, a_t, prob.rim_area)
-    _, _, vols = system.residual(u)
     lcyl = (a_t - a_cap) / TWO_PI
-    work = vols["cap"] + math.pi * (lcyl + z_free[-1] - prob.contact_height)
+    work = system.volumes(u)["cap"] + math.pi * (lcyl + z_free[-1] - prob.contact_height)
     return w_shear + w_bend - work, w_bend
 
 
@@ -242,47 +267,38 @@ UNUSABLE_FACTOR = 10.0     # a result whose estimate exceeds this times the accu
 
 
 def release_rate(system: BendingSystem, u, *, tol: float, step: float = CONTACT_STEP) -> float:
-    """G = dE/dA_c along the family at fixed Pp, A, V (units of Pp Rp): dE/drc by the five-point
-    central difference of E (:func:`energies`) at rc (1 + j step), j = -2..2 (error O(step^4): the
-    three-point one was 3e-5 off at Dc = 3.5 um on the red cell, where E(rc) bends strongly), the
-    neighbours solved on the same mesh from ``u``, divided by dA_c/drc = 2 pi Rs tan(alpha). At
-    equilibrium it equals the contact-curvature value kappa_bar Dk^2 / 4 (tests/test_fe_bending.py).
-    NotConverged if a neighbour does not converge."""
+    """G = dE/dA_c along the family at fixed Pp, A, V (units of Pp Rp): dE/drc divided by dA_c/drc =
+    2 pi Rs tan(alpha). At equilibrium it equals the contact-curvature value kappa_bar Dk^2 / 4
+    (tests/test_fe_bending.py).
+
+    dE/drc is the derivative of the discrete family's energy E(u(rc), rc) (:func:`energies`), by the
+    chain rule along its tangent: u' = -J^-1 dR/drc (J the Jacobian at ``u``, dR/drc of the residual
+    at fixed u, both on the same mesh), and dE/drc = d/dt E(u + t u', rc + t) at t = 0, by the
+    five-point central difference at t = j h, h = step rc, j = -2..2 (error O(h^4); dR/drc by the
+    same stencil). No neighbouring equilibrium is solved: the points on the tangent are not
+    equilibria, but E along the tangent line and along the family have the same derivative at rc.
+    (The earlier version solved the four neighbours by chord iterations: the same G to 1e-11 on the
+    red cell, at twice the cost.) ``tol`` is unused (kept for callers). NotConverged if the Jacobian
+    is singular or the result is not finite."""
     prob = system.problem
     h = prob.contact_radius * step
-    values = {}
-    lu = spla.splu(system.jacobian(u))       # chord iterations: the neighbours are 1e-4 away
+    others, res = {}, {}
     for j in (-2, -1, 1, 2):
-        with np.errstate(all="ignore"):      # a diverging chord is non-finite, and told below
-            values[j] = _neighbour_energy(system, u, prob, replace(prob, contact_radius=prob.contact_radius + j * h),
-                                          lu, tol)
+        others[j] = BendingSystem(replace(prob, contact_radius=prob.contact_radius + j * h), system.order,
+                                  system.elements, system.beta, system.kappa)
+        res[j] = others[j].residual(u)[0]
+    dres = (8.0 * (res[1] - res[-1]) - (res[2] - res[-2])) / (12.0 * h)
+    try:
+        tangent = -system.factorize(system.jacobian(u)).solve(dres)
+    except RuntimeError as exc:                                  # singular Jacobian
+        raise NotConverged(f"bending FE: singular Jacobian in the energy release rate ({exc})") from None
+    with np.errstate(all="ignore"):                              # a broken state is non-finite, told below
+        values = {j: energies(others[j], u + (j * h) * tangent)[0] for j in others}
     de_drc = (8.0 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12.0 * h)
     rate = de_drc / (TWO_PI * prob.sphere_radius * math.tan(prob.contact_half_angle))
     if not math.isfinite(rate):
-        raise NotConverged("bending FE: the energy of a neighbouring contact is not finite")
+        raise NotConverged("bending FE: the energy along the family's tangent is not finite")
     return rate
-
-
-def _neighbour_energy(system, u, prob, moved, lu, tol) -> float:
-    """E of the equilibrium at the contact of ``moved``, from ``u`` by chord iterations (else Newton)."""
-    other = BendingSystem(moved, system.order, system.elements, system.beta, system.kappa)
-    start = u.copy()
-    start[-2] += moved.rim_area - prob.rim_area        # keep the free region's area
-    un, previous, converged = start, math.inf, False
-    for iteration in range(12):
-        res = other.residual(un)[0]
-        norm = float(np.max(np.abs(res))) if np.all(np.isfinite(res)) else math.inf
-        if norm <= tol:
-            converged = True
-            break
-        # the first chord step raises the max-norm (red cell, 128 P2: 3e-4 -> 6e-3, in the rim layer)
-        # before it falls by ~100 per step: judged from the second step on (else full Newton, 25 steps)
-        if not norm < (previous if iteration >= 2 else math.inf):       # the chord diverges: stop it
-            break
-        previous, un = norm, un - lu.solve(res)
-    if not converged:
-        un, _, _ = newton(other, start, tol=tol)       # too far for the chord: full Newton
-    return energies(other, un)[0]
 
 
 def apparent_rim_angle(prob: Problem, r0_squared, pc: float, kap: float, lam: float, a, s, z, free) -> float:
@@ -295,11 +311,12 @@ def apparent_rim_angle(prob: Problem, r0_squared, pc: float, kap: float, lam: fl
     s_m = s[-1] - MATCH_LAYERS * lam
     if not (math.isfinite(lam) and s_m > 0.5 * s[-1]) or not np.all(np.diff(s) > 0):
         return math.nan
-    at = lambda values: float(CubicSpline(s, values)(s_m))
-    r, th, k, tau = at(free[R]), at(free[THETA]), at(free[K]), at(free[TAU])
+    # one spline through all six (the same per column as six separate splines)
+    r, th, k, tau, z_m, a_m = CubicSpline(s, np.stack([free[R], free[THETA], free[K], free[TAU], z, a]), axis=1)(s_m)
     tau_hat = tau - 0.5 * kap * ((math.sin(th) / r) ** 2 - k * k)
     z_centre = float(z[-1]) + prob.sphere_radius * math.cos(prob.contact_half_angle)
-    th_app, alpha_app = apparent_angle(prob, r0_squared, pc, at(a), (r, th, at(z), r * tau_hat, 0.0, s_m), z_centre)
+    th_app, alpha_app = apparent_angle(prob, r0_squared, pc, float(a_m), (float(r), float(th), float(z_m),
+                                                                         float(r * tau_hat), 0.0, s_m), z_centre)
     return th_app - alpha_app + prob.contact_half_angle
 
 
@@ -367,6 +384,23 @@ def scalars(eq: Equilibrium) -> np.ndarray:
     return np.array([eq.internal_pressure_ratio, eq.length, eq.bending.curvature_jump, eq.bending.outer_rim_tension])
 
 
+def solution_scalars(system: BendingSystem, u) -> np.ndarray:
+    """:func:`scalars` of ``build(system, u, ...)`` without building it (no profile, energy or apparent
+    angle: those cost 5 to 10 ms, and the estimate needs two of these per mesh). The same formulas as
+    :func:`build` and Equilibrium.length (tests/test_fe_bending.py checks the two agree)."""
+    prob, kap = system.problem, system.kappa
+    cap, free, a_cap, a_t, pc = system.split(u)
+    _, z_cap = arc_and_height(system, "cap", cap, 0.0, a_cap)
+    _, z_free = arc_and_height(system, "free", free, a_t, prob.rim_area)
+    lcyl = (a_t - a_cap) / TWO_PI
+    lcyl = 0.0 if -1e-12 * prob.area < lcyl < 0.0 else lcyl          # as Equilibrium.cylinder_length
+    length = z_cap[-1] + lcyl + max(reach(system, free, a_t, prob.rim_area, z_free), z_free[-1])
+    k_rim, th_rim, tau_rim = free[K, -1], free[THETA, -1], free[TAU, -1]
+    kphi_rim = math.sin(th_rim) / prob.contact_radius
+    outer = tau_rim - 0.5 * kap * (kphi_rim ** 2 - k_rim ** 2)
+    return np.array([pc, length, k_rim + 1.0 / prob.sphere_radius, outer])
+
+
 def richardson(system: BendingSystem, u, *, tol: float, half=None):
     """(relative estimate, the half-mesh solution) of the discretisation error: the larger of the
     Richardson estimate of :data:`SCALARS`, max |Q_N - Q_{N/2}| / ((2^(2k) - 1) (1 + |Q_N|)), and the
@@ -375,11 +409,11 @@ def richardson(system: BendingSystem, u, *, tol: float, half=None):
     if half is None:
         coarse = BendingSystem(system.problem, system.order, system.elements // 2, system.beta, system.kappa)
         try:
-            uc, _, _ = newton(coarse, transfer(system, u, coarse), tol=tol)
+            uc, _, _ = newton(coarse, transfer(system, u, coarse), tol=tol, reuse=True)
         except NotConverged:
             return None, None
         half = (coarse, uc)
-    fine_q, coarse_q = scalars(build(system, u, {})), scalars(build(*half, {}))
+    fine_q, coarse_q = solution_scalars(system, u), solution_scalars(*half)
     rate = 2.0 ** (2 * system.order) - 1.0          # the nodal rate O(h^2k), observed for all four
     richardson_estimate = float(np.max(np.abs(fine_q - coarse_q) / (rate * (1.0 + np.abs(fine_q)))))
     return max(richardson_estimate, axial_defect(system, u)), half
@@ -437,7 +471,7 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         while accuracy is not None and (estimate is None or estimate > accuracy) and system.elements * 2 <= max_elements:
             finer = BendingSystem(problem, order, system.elements * 2, beta, system.kappa)
             try:
-                uf, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history)
+                uf, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history, reuse=True)
             except NotConverged as exc:
                 failures.append(exc)
                 break

@@ -33,6 +33,7 @@ from dataclasses import replace
 
 import numpy as np
 from scipy.integrate import solve_bvp
+from scipy.optimize import brentq
 
 from . import bvp, families
 from .errors import InfeasibleGeometry, NotConverged, SceneError
@@ -260,8 +261,8 @@ def solve_bending(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max
     (``Profile.k_m``; ``tau_m``, ``tau_phi`` are the in-plane elastic tensions, without the bending
     stresses), ``energy`` E (:func:`potential_energy`, units Pp Rp^3, up to a constant: compare
     equilibria of this method only) and, with ``release_rate``, G = dE/dA_c (units Pp Rp) by a
-    central difference of E in rc (:func:`release_rate_of`: two extra solves). ``tol``: solve_bvp's
-    relative collocation residual (boundary conditions tol / 10). ``time_limit``: seconds for the
+    Richardson-extrapolated central difference of E in rc (:func:`release_rate_of`: four extra
+    solves). ``tol``: solve_bvp's relative collocation residual (boundary conditions tol / 10). ``time_limit``: seconds for the
     kappa = 0 start (:func:`femcapsule.bvp.solve`) and again for the bending stage. Families that
     could not be continued are named in the warnings of the equilibria found.
 
@@ -331,14 +332,21 @@ def _at_contact(system, sol, rc, tol, max_nodes):
 
 
 def release_rate_of(system, sol, tol, max_nodes, step: float = 1e-3) -> float:
-    """G = dE/dA_c (units Pp Rp) by the central difference of :func:`potential_energy` at
-    rc (1 +- step): two extra solves at fixed Pp, A, V."""
+    """G = dE/dA_c (units Pp Rp) from :func:`potential_energy` at fixed Pp, A, V: the central
+    quotient D(h) = (E(rc (1 + h)) - E(rc (1 - h))) / (A_c(rc (1 + h)) - A_c(rc (1 - h))) at h = step
+    and 2 step, Richardson-extrapolated, (4 D(step) - D(2 step)) / 3 (D's error is even in h: the
+    extrapolation leaves O(step^4)). Four extra solves; D(step) alone was 6e-7 to 9e-7 off
+    (tests/test_bending_xcheck.py), too much for a 1e-6 cross-check of the FE's G."""
     rc = system.problem.contact_radius
-    values = []
-    for sign in (1.0, -1.0):
-        moved, new = _at_contact(system, sol, rc * (1.0 + sign * step), tol, max_nodes)
-        values.append((potential_energy(moved, new), moved.problem.contact_area))
-    return (values[0][0] - values[1][0]) / (values[0][1] - values[1][1])
+
+    def quotient(h):
+        values = []
+        for sign in (1.0, -1.0):
+            moved, new = _at_contact(system, sol, rc * (1.0 + sign * h), tol, max_nodes)
+            values.append((potential_energy(moved, new), moved.problem.contact_area))
+        return (values[0][0] - values[1][0]) / (values[0][1] - values[1][1])
+
+    return (4.0 * quotient(step) - quotient(2.0 * step)) / 3.0
 
 
 def _quadrature(fun, nodes, rule=GAUSS):
@@ -466,16 +474,36 @@ def equilibrium(system: _System, sol, info: dict, points: int) -> Equilibrium:
     bend = Bending(curvature_jump=k_rim + 1.0 / pb.sphere_radius, rim_curvature=k_rim,
                    apparent_rim_angle=th_app - alpha_app + pb.contact_half_angle, outer_rim_tension=tau_c,
                    bending_energy=_bending_energy(system, sol), layer_width=layer)
-    fine = sol.sol(np.linspace(0.0, 1.0, 20 * points + 1))[ROWS + 4]
     info = dict(info, pole_tension=tau0, unknowns=np.array([p_c, tau0, a_cap, a_t]), wall_exit=a_t,
                 pole_curvature=k0)
     eq = Equilibrium(problem=pb, method=METHOD, internal_pressure_ratio=p_c, cap_area=a_cap, cap_volume=cap_vol,
                      cap_length=cap_len, free_area=float(pb.rim_area - a_t), free_volume=float(fy[5, -1]),
-                     free_length=float(fy[4, -1]), free_reach=max(float(np.max(fine)), float(fy[4, -1])),
+                     free_length=float(fy[4, -1]), free_reach=_free_reach(sol, points),
                      rim_angle=float(fy[1, -1]), rim_tension=tau_c, profile=Profile.concatenate(parts), info=info,
                      bending=bend)
     eq.energy = energy
     return eq
+
+
+def _free_reach(sol, points: int) -> float:
+    """The largest z of the free region (units Rp): at an interior maximum the point where
+    theta = pi, located by brentq on the collocation interpolant, bracketed by samples uniform in t
+    plus the final mesh. Samples alone (uniform in t) were 2.5e-5 Rp low on a narrow neck (Dc = 0.2 Rp,
+    tests/test_bending_xcheck.py), where the rim layer, which holds the maximum, is a tiny interval of t."""
+    t = np.unique(np.concatenate([np.linspace(0.0, 1.0, 20 * points + 1), sol.x]))
+    z = sol.sol(t)[ROWS + 4]
+    i = int(np.argmax(z))
+    if i in (0, len(t) - 1):
+        return float(max(z[i], sol.y[ROWS + 4, -1]))
+
+    def theta_minus_pi(x):
+        return float(sol.sol(x)[ROWS + 1] - math.pi)
+
+    lo, hi = t[i - 1], t[i + 1]
+    if theta_minus_pi(lo) * theta_minus_pi(hi) > 0:
+        return float(z[i])
+    top = brentq(theta_minus_pi, lo, hi, xtol=1e-15)
+    return float(max(z[i], sol.sol(top)[ROWS + 4]))
 
 
 def _bending_energy(system, sol) -> float:

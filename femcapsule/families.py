@@ -220,8 +220,8 @@ def check_sealed(problem, p_c: float, lcyl: float) -> None:
             f"Lcyl = {lcyl * rp:.4g} um < 0)")).error()
     if p_c + 1.0 <= TENSION_FLOOR:
         raise FamilyEnd(TENSION_VANISHES, None, (
-            f"no equilibrium: the tension in the pipette vanishes (Pc/Pp = {p_c:.6g}, within {TENSION_FLOOR:g} "
-            f"of -1: the hard end of the model)")).error()
+            f"no equilibrium: the tension in the pipette vanishes (Pc/Pp = {p_c:.6g}, not above -1 + {TENSION_FLOOR:g}: "
+            f"the hard end of the model)")).error()
 
 
 def _pairs(points):

@@ -13,7 +13,7 @@ import importlib
 import importlib.util
 from dataclasses import dataclass
 
-from .errors import InfeasibleGeometry, SceneError
+from .errors import InfeasibleGeometry, NotConverged, SceneError
 from .result import Equilibrium, Result, order_solutions
 from .scene import METHODS, Scene
 
@@ -178,7 +178,21 @@ def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None 
             raise
         from .search import search
 
-        solutions = search(scene, exc)
+        if problem.kappa > 0:
+            # the search's families (fe.paths) are of the model without bending: search that model,
+            # then continue what it finds in kappa (the bending solve's own start). Searching the scene
+            # with bending itself used those paths on a bending problem and failed with an unrelated
+            # "FE Newton did not converge ... (path start)", hiding this InfeasibleGeometry
+            plain = search(scene.replace(bending_modulus=0.0), exc)
+            try:
+                solutions = entry.solver()(problem, **{**kwargs, "initial": plain})
+            except (InfeasibleGeometry, NotConverged) as again:
+                told = type(again)(f"{again} (tried: {len(plain)} equilibria without bending found by the wider "
+                                   f"search, each continued in the bending modulus)")
+                told.__dict__.update(again.__dict__)
+                raise told from None
+        else:
+            solutions = search(scene, exc)
     for eq in solutions:
         if eq.info.path is None:
             eq.info.path = PATHS.get(chosen)

@@ -33,7 +33,11 @@ from .bending import K, N_FIELDS, Q, R, REGIONS, TAU, THETA, BendingSystem, mate
 # 1 - beta = 3 lambda (clipped): on the red cell the rim curvature's error is then ~17 times smaller
 # than with 8 lambda at the same number of elements (both converge at O(h^4) with P2)
 GRADING_PER_LAYER = 3.0
-MIN_END_FRACTION = 0.02
+# the clip: at 0.02 a layer thinner than ~7e-3 Rp got no stronger grading, and at lambda = 2.2e-4 Rp
+# (kappa 1e-23 J on the red cell) P2 was rejected with an estimate of 1.4e-5 at 1024 elements (1.2e-3
+# at lambda = 7e-5); at 0.002 both reach 1e-6 at P2 (9.5e-7 at 512, 2.1e-7 at 1024 elements) and P3
+# (tests/test_bending_xcheck.py). Layers of 7e-3 Rp and thicker (the red cell's, the study's) keep their mesh
+MIN_END_FRACTION = 0.002
 
 
 def grading_for(kappa: float, tension: float) -> float:
@@ -89,6 +93,7 @@ def layer_start(system: BendingSystem, eq0: Equilibrium) -> np.ndarray:
 
 
 START_ELEMENTS = 64
+START_TRIALS = 5           # Newton from the layer start at kappa_bar / 4^j, j < START_TRIALS
 
 
 @functools.lru_cache(maxsize=8)
@@ -110,7 +115,8 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
     target = float(problem.kappa)
     kap, failure = target, None
     start_elements = min(elements, START_ELEMENTS)
-    for _ in range(5):
+    where = f"P{order}, {start_elements} elements per region, grading 1 - beta = {1.0 - beta:.3g}"
+    for _ in range(START_TRIALS):
         system = BendingSystem(problem, order, start_elements, beta, kap)
         try:
             start = layer_start(system, eq0)
@@ -122,7 +128,9 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
         except NotConverged as exc:
             failure, kap = exc, kap / 4.0
     else:
-        raise failure
+        raise NotConverged(f"bending FE: Newton from the kappa -> 0 layer start converged at none of kappa_bar = "
+                           f"{target:.3g} / 4^j, j = 0..{START_TRIALS - 1} ({where}; last: {failure})",
+                           history=failure.history)
     step = 2.0
     while kap < target:
         trial = min(target, kap * step)
@@ -134,12 +142,18 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
         except NotConverged as exc:
             step = math.sqrt(step)
             if step < 1.01:
-                raise NotConverged(f"bending FE: continuation in kappa stalled at kappa_bar = {kap:.3g}",
-                                   history=exc.history) from None
+                raise NotConverged(f"bending FE: continuation in kappa stalled at kappa_bar = {kap:.3g} on the way "
+                                   f"to {target:.3g} (step factors 2 down to {step:.4g} failed; {where}; "
+                                   f"last: {exc})", history=exc.history) from None
     system.kappa = target
     while system.elements < elements:
         finer = BendingSystem(problem, order, min(elements, 2 * system.elements), beta, target)
-        u, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history)
+        try:
+            u, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history)
+        except NotConverged as exc:
+            raise NotConverged(f"bending FE: converged at kappa_bar = {target:.3g} on {system.elements} elements, "
+                               f"but not on {finer.elements} (P{order}, from the coarser solution; {exc})",
+                               history=exc.history) from None
         system = finer
     return system, u
 
@@ -238,17 +252,27 @@ def energies(system: BendingSystem, u):
 
 
 CONTACT_STEP = 1e-4        # relative step in rc of the central difference of E
+# ... at most this fraction of lambda / rc: with 1e-4 rc the neighbours of a thin layer (kappa 1e-23 J on
+# the red cell, lambda = 3.7e-4 rc) were half a layer width away and Newton from u did not reach them
+LAYER_STEP = 0.02
 UNUSABLE_FACTOR = 10.0     # a result whose estimate exceeds this times the accuracy is rejected
 
 
-def release_rate(system: BendingSystem, u, *, tol: float, step: float = CONTACT_STEP) -> float:
+def release_rate(system: BendingSystem, u, *, tol: float, step: float | None = None) -> float:
     """G = dE/dA_c along the family at fixed Pp, A, V (units of Pp Rp): dE/drc by the five-point
     central difference of E (:func:`energies`) at rc (1 + j step), j = -2..2 (error O(step^4): the
     three-point one was 3e-5 off at Dc = 3.5 um on the red cell, where E(rc) bends strongly), the
     neighbours solved on the same mesh from ``u``, divided by dA_c/drc = 2 pi Rs tan(alpha). At
     equilibrium it equals the contact-curvature value kappa_bar Dk^2 / 4 (tests/test_fe_bending.py).
+    ``step`` (relative to rc): default :data:`CONTACT_STEP`, at most :data:`LAYER_STEP` lambda / rc.
     NotConverged if a neighbour does not converge."""
     prob = system.problem
+    if step is None:
+        _, free, *_ = system.split(u)
+        k_rim, kphi = free[K, -1], math.sin(free[THETA, -1]) / prob.contact_radius
+        outer = free[TAU, -1] - 0.5 * system.kappa * (kphi ** 2 - k_rim ** 2)
+        lam = math.sqrt(system.kappa / outer) if outer > 0 else math.inf
+        step = min(CONTACT_STEP, LAYER_STEP * lam / prob.contact_radius)
     h = prob.contact_radius * step
     values = {}
     lu = spla.splu(system.jacobian(u))       # chord iterations: the neighbours are 1e-4 away
@@ -403,13 +427,16 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
     is continued in kappa (:func:`reach_kappa`) on the graded mesh for its boundary layers, then
     refined (elements doubled, up to ``max_elements``) until the Richardson estimate of P_c, L, the
     curvature jump and tau_hat_c is below ``accuracy`` (else a warning in ``info["warnings"]``).
-    Units and outputs as :func:`femcapsule.fe.solve`, plus ``Equilibrium.bending``.
+    A start that fails at ``order`` < 4 (NotConverged: the continuation, or a result rejected by its
+    estimate) is solved again at ``order`` + 1 (:data:`HIGHER_ORDER_RETRY`; the result says so in
+    its warnings). Units and outputs as :func:`femcapsule.fe.solve`, plus ``Equilibrium.bending``.
 
     Raises InfeasibleGeometry when the start without bending has none or every converged state has
     Lcyl < 0 or P_c <= -1 (:func:`femcapsule.families.check_sealed`); NotConverged when no start
     reaches the target kappa, or the error estimate of every result stays above 10 accuracy
-    (:data:`UNUSABLE_FACTOR`) at ``max_elements``; ValueError for ``cap`` other than "free" (Berk & Evans'
-    hemisphere has no bending model) or an invalid ``order``.
+    (:data:`UNUSABLE_FACTOR`) at ``max_elements``, at both orders (the message names each order's
+    failure); ValueError for ``cap`` other than "free" (Berk & Evans' hemisphere has no bending
+    model) or an invalid ``order``.
     """
     from . import solve as fe_solve
 
@@ -420,59 +447,85 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
         initial = [e for e in (initial if isinstance(initial, (list, tuple)) else [initial]) if e.bending is None]
     starts = initial or fe_solve(plain, order=order, accuracy=accuracy)
     results, failures = [], []
+    options = dict(elements=elements, tol=tol, accuracy=accuracy, max_elements=max_elements)
     for eq0 in starts:
         eq0 = replace(eq0, problem=plain) if eq0.problem != plain else eq0
-        history: list = []
-        beta = grading_for(problem.kappa, min(eq0.rim_tension, eq0.internal_pressure_ratio + 1.0))
         try:
-            system, u = reach_kappa(problem, eq0, order, elements, beta, tol=tol, history=history)
-            families.check_sealed(problem, u[-1], (u[-2] - u[-3]) / TWO_PI)
-        except (NotConverged, InfeasibleGeometry) as exc:
-            failures.append(exc)
+            results.append(_from_start(problem, eq0, order, **options))
             continue
-        estimate, half = richardson(system, u, tol=tol)
-        meshes, warnings = [system.elements], []
-        while accuracy is not None and (estimate is None or estimate > accuracy) and system.elements * 2 <= max_elements:
-            finer = BendingSystem(problem, order, system.elements * 2, beta, system.kappa)
-            try:
-                uf, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history)
-            except NotConverged as exc:
-                failures.append(exc)
-                break
-            estimate, _ = richardson(finer, uf, tol=tol, half=(system, u))
-            system, u = finer, uf
-            meshes.append(system.elements)
-        try:
-            families.check_sealed(problem, u[-1], (u[-2] - u[-3]) / TWO_PI)
         except InfeasibleGeometry as exc:
             failures.append(exc)
             continue
-        # stricter than without bending (100 accuracy): the free region's axial force is conserved only
-        # to the discretisation error here, so an estimate far above the target is a wrong profile
-        unusable = UNUSABLE_FACTOR * accuracy if accuracy is not None else None
-        if unusable is not None and (estimate is None or estimate > unusable):
-            # no usable estimate, or the finest mesh is still far from the target: not an answer
-            failures.append(NotConverged(f"bending FE result rejected: discretisation error estimate {estimate} "
-                                         f"at {system.elements} elements per region (P_c = {u[-1]:.6g})",
-                                         history=[h["residual"] for h in history]))
-            continue
-        if accuracy is not None and estimate > accuracy:
-            warnings.append(f"bending FE: discretisation error estimate {estimate} above the accuracy {accuracy:g} "
-                            f"at {system.elements} elements per region")
-        info = {"iterations": len(history), "residual": history[-1]["residual"] if history else None,
-                "elements": system.elements, "order": order, "dofs": system.size, "cap_model": cap,
-                "history": history, "mesh": "graded", "grading_ratio": (1.0 + beta) / (1.0 - beta),
-                "error_estimate": estimate, "accuracy": accuracy, "refinements": meshes, "warnings": warnings,
-                "assembly": "numpy", "path": "equilibrium without bending continued in the bending modulus",
-                "kappa_start": history[0]["stage"] if history else None}
-        try:
-            info["release_rate"] = float(release_rate(system, u, tol=tol))
         except NotConverged as exc:
-            warnings.append(f"energy release rate not established: a neighbouring contact did not converge ({exc})")
-            info["release_rate"] = None
-        results.append(build(system, u, info))
+            first = exc
+        if not HIGHER_ORDER_RETRY or order >= 4:
+            failures.append(first)
+            continue
+        try:
+            eq = _from_start(problem, eq0, order + 1, **options)
+        except (NotConverged, InfeasibleGeometry) as exc:
+            told = type(exc)(f"{exc} (at order {order + 1}; at order {order}: {first})")
+            told.__dict__.update(exc.__dict__)
+            failures.append(told)
+            continue
+        eq.info.warnings.append(f"bending FE: solved at order {order + 1}; at order {order}: {first}")
+        results.append(eq)
     if not results:
         infeasible = [f for f in failures if isinstance(f, InfeasibleGeometry)]
         raise (infeasible or failures)[0]
     results.sort(key=lambda e: e.free_area)
     return results
+
+
+# On a failure at the order asked for, try once at the next order. Seen at 25 dyn/cm^2, Dc 2.25 um
+# (docs/bending.md): P2 from the layer start converges to a discrete solution near P_c = -0.59 whose
+# P_c moves at O(h) (estimate 1.5e-4 at 1024 elements: rejected), while P3 and P4 both converge at
+# their orders to P_c = -1.13246 (agreeing to 1e-8): below -1, the tension in the pipette vanishes.
+HIGHER_ORDER_RETRY = True
+
+
+def _from_start(problem: Problem, eq0: Equilibrium, order: int, *, elements: int, tol: float,
+                accuracy: float | None, max_elements: int) -> Equilibrium:
+    """The equilibrium with bending continued from ``eq0`` at ``order`` (:func:`solve`); raises
+    NotConverged or InfeasibleGeometry (:func:`solve`'s failure modes for one start)."""
+    history: list = []
+    beta = grading_for(problem.kappa, min(eq0.rim_tension, eq0.internal_pressure_ratio + 1.0))
+    system, u = reach_kappa(problem, eq0, order, elements, beta, tol=tol, history=history)
+    families.check_sealed(problem, u[-1], (u[-2] - u[-3]) / TWO_PI)
+    estimate, half = richardson(system, u, tol=tol)
+    meshes, warnings = [system.elements], []
+    while accuracy is not None and (estimate is None or estimate > accuracy) and system.elements * 2 <= max_elements:
+        finer = BendingSystem(problem, order, system.elements * 2, beta, system.kappa)
+        try:
+            uf, _, _ = newton(finer, transfer(system, u, finer), tol=tol, history=history)
+        except NotConverged as exc:
+            # the refinement stops here; the result is judged on the meshes reached
+            warnings.append(f"bending FE: Newton failed on {finer.elements} elements ({exc})")
+            break
+        estimate, _ = richardson(finer, uf, tol=tol, half=(system, u))
+        system, u = finer, uf
+        meshes.append(system.elements)
+    families.check_sealed(problem, u[-1], (u[-2] - u[-3]) / TWO_PI)
+    # stricter than without bending (100 accuracy): the free region's axial force is conserved only
+    # to the discretisation error here, so an estimate far above the target is a wrong profile
+    unusable = UNUSABLE_FACTOR * accuracy if accuracy is not None else None
+    if unusable is not None and (estimate is None or estimate > unusable):
+        # no usable estimate, or the finest mesh is still far from the target: not an answer
+        raise NotConverged(f"bending FE result rejected: discretisation error estimate {estimate} "
+                           f"at {system.elements} elements per region (P{order}, meshes {meshes}, "
+                           f"P_c = {u[-1]:.6g})", history=[h["residual"] for h in history])
+    if accuracy is not None and estimate > accuracy:
+        warnings.append(f"bending FE: discretisation error estimate {estimate} above the accuracy {accuracy:g} "
+                        f"at {system.elements} elements per region")
+    info = {"iterations": len(history), "residual": history[-1]["residual"] if history else None,
+            "elements": system.elements, "order": order, "dofs": system.size, "cap_model": "free",
+            "history": history, "mesh": "graded", "grading_ratio": (1.0 + beta) / (1.0 - beta),
+            "error_estimate": estimate, "accuracy": accuracy, "refinements": meshes, "warnings": warnings,
+            "assembly": "numpy", "path": "equilibrium without bending continued in the bending modulus",
+            "kappa_start": history[0]["stage"] if history else None}
+    try:
+        info["release_rate"] = float(release_rate(system, u, tol=tol))
+    except NotConverged as exc:
+        warnings.append(f"energy release rate not established: a neighbouring contact did not converge ({exc})")
+        info["release_rate"] = None
+    return build(system, u, info)

@@ -87,9 +87,9 @@ def test_contact_curvature_w_equals_the_energy_release_rate(model, kappa):
     energy of the whole membrane minus the suction work), central difference in Dc at fixed Pp, A, V."""
     eq = bending_eq(model, kappa, release_rate=True)
     w_rate = 0.5 * eq.fracture_energy_bending      # tension units (Pp Rp / 2) -> G's units (Pp Rp)
-    # the method's own G (two solves next to it): observed relative 6.5e-7 (fluid), 8.0e-7 and 6.6e-7
-    # (shear): the O(h^2) error of the central difference, which falls 4x per halving of the step
-    assert eq.release_rate == pytest.approx(w_rate, rel=2e-6)
+    # the method's own G (four solves next to it, Richardson-extrapolated): observed relative 5e-11
+    # (fluid and shear at 2e-19 J; the quotient at one step alone was 6.5e-7 to 8e-7 off, its O(h^2) error)
+    assert eq.release_rate == pytest.approx(w_rate, rel=1e-8)
     # the same derivative from two independent solves of neighbouring scenes (Dc +- 0.1 %)
     dc = scene(model).contact_diameter
     sides = [bending_eq(model, kappa, contact_diameter=dc * (1 + h)) for h in (1e-3, -1e-3)]

@@ -8,6 +8,7 @@ agree with each other where the lower one does not converge at its order.
 """
 
 import math
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -130,3 +131,30 @@ def test_failure_messages_say_what_was_tried(monkeypatch, red_cell_without_bendi
     if limit:
         # the start converged at kappa / 4^j <= 0.3 kappa; the steps towards kappa were cut to below 1.01
         assert "step factors 2 down to 1.00" in text
+
+
+def test_release_rate_where_the_family_is_steep_in_the_contact():
+    """25 dyn/cm^2, Dc 3.5 um (the study's row without G): P_c goes from 15.9 to 22.1 over rc +- 0.1 %,
+    and the neighbours at 1e-4 rc are out of Newton's reach; the step is cut until they converge, and
+    G = dE/dA_c (differences of the energy) equals w / 2 (the curvature jump)."""
+    problem = Scene.default().replace(suction=2.5, contact_diameter=3.5, bending_modulus=2e-19).problem()
+    [eq] = bs.solve(problem)
+    assert not eq.info["warnings"], eq.info["warnings"]
+    # observed 1.7e-7 (estimate 1.5e-7)
+    assert 2.0 * eq.release_rate == pytest.approx(eq.fracture_energy_bending, rel=1e-6)
+
+
+def test_continuation_in_kappa_stops_where_the_tension_vanishes():
+    """25 dyn/cm^2, Dc 2.5 um, 1e-18 J: the continuation in kappa used to go on below P_c = -1 and
+    stall at half the target (NotConverged); it now ends where the family leaves the model, as the
+    continuation in mu does (InfeasibleGeometry, naming where). Below that kappa the family is sealed
+    with P_c falling towards -1 as kappa grows."""
+    sc = Scene.default().replace(suction=2.5, contact_diameter=2.5)
+    with pytest.raises(InfeasibleGeometry, match="tension in the pipette vanishes") as err:
+        solve(sc.replace(bending_modulus=1e-18), "fe", analyse=False)
+    end = float(re.search(r"at bending modulus kappa_bar ~ ([0-9.e-]+)", str(err.value)).group(1))
+    scale = sc.suction * (sc.pipette_radius * 1e-6) ** 3 / 2.0        # J per unit kappa_bar
+    plain = solve(sc, "fe", analyse=False).primary.internal_pressure_ratio
+    before = [solve(sc.replace(bending_modulus=f * end * scale), "fe", analyse=False).primary.internal_pressure_ratio
+              for f in (0.125, 0.25)]
+    assert plain > before[0] > before[1] > -1.0, (plain, before)

@@ -80,9 +80,11 @@ def test_fe_agrees_with_collocation(pair):
             # sphere for the continuation without bending to meet it; both methods must say so
             assert math.isnan(x) and undefined, (name, q, x)
             continue
-        # relative to max(|y|, 1): P_c passes through 0 along a detachment
+        # relative to max(|y|, 1): P_c passes through 0 along a detachment. Observed at most 7e-8 (the
+        # narrow neck's Young-Dupre value), 6e-8 (w, weak bending), else 5e-11 to 3e-8
         assert abs(x - y) <= 1e-6 * max(abs(y), 1.0), (name, q, x, y)
-    # each method's G equals its own contact-curvature w (units: G in Pp Rp, w in Pp Rp / 2)
+    # each method's G equals its own contact-curvature w (units: G in Pp Rp, w in Pp Rp / 2): observed
+    # FE 6e-9 to 6e-8, bvp 1.5e-11 to 9e-11
     for e in (a, b):
         assert 2.0 * e.release_rate == pytest.approx(e.fracture_energy_bending, rel=1e-6), (name, e.method)
 

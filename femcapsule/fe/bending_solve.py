@@ -135,6 +135,14 @@ def reach_kappa(problem: Problem, eq0: Equilibrium, order: int, elements: int, b
     while kap < target:
         trial = min(target, kap * step)
         system.kappa = trial
+        if u[-1] + 1.0 <= families.TENSION_FLOOR:
+            # the family has left the model (as the continuation in mu stops there): at 25 dyn/cm^2
+            # with 1e-18 J the continuation went on to P_c = -1.26 and stalled at half the target,
+            # a NotConverged that hid this end
+            raise families.FamilyEnd(families.TENSION_VANISHES, kap, (
+                f"no equilibrium: the tension in the pipette vanishes (Pc/Pp = {u[-1]:.4g}) at bending modulus "
+                f"kappa_bar ~ {kap:.3g}, before the target kappa_bar = {target:.3g} (continuation in kappa from "
+                f"the equilibrium without bending, {where})")).error()
         try:
             # a step from a neighbouring kappa converges in a few iterations or not at all
             u, _, _ = newton(system, u, tol=tol, history=history, max_iterations=12)
@@ -264,8 +272,9 @@ def release_rate(system: BendingSystem, u, *, tol: float, step: float | None = N
     three-point one was 3e-5 off at Dc = 3.5 um on the red cell, where E(rc) bends strongly), the
     neighbours solved on the same mesh from ``u``, divided by dA_c/drc = 2 pi Rs tan(alpha). At
     equilibrium it equals the contact-curvature value kappa_bar Dk^2 / 4 (tests/test_fe_bending.py).
-    ``step`` (relative to rc): default :data:`CONTACT_STEP`, at most :data:`LAYER_STEP` lambda / rc.
-    NotConverged if a neighbour does not converge."""
+    ``step`` (relative to rc): default :data:`CONTACT_STEP`, at most :data:`LAYER_STEP` lambda / rc;
+    where a neighbour does not converge, the step is cut by 4, :data:`STEP_CUTS` times.
+    NotConverged (naming the steps tried) if a neighbour does not converge at any of them."""
     prob = system.problem
     if step is None:
         _, free, *_ = system.split(u)
@@ -273,9 +282,28 @@ def release_rate(system: BendingSystem, u, *, tol: float, step: float | None = N
         outer = free[TAU, -1] - 0.5 * system.kappa * (kphi ** 2 - k_rim ** 2)
         lam = math.sqrt(system.kappa / outer) if outer > 0 else math.inf
         step = min(CONTACT_STEP, LAYER_STEP * lam / prob.contact_radius)
+    lu = spla.splu(system.jacobian(u))       # chord iterations: the neighbours are close
+    tried = []
+    for cut in range(STEP_CUTS + 1):
+        trial = step / 4.0 ** cut
+        try:
+            return _five_point_rate(system, u, prob, trial, lu, tol)
+        except NotConverged as exc:
+            tried.append(f"{trial:.3g} ({exc})")
+    raise NotConverged("bending FE: a neighbouring contact did not converge at the relative steps "
+                       + ", ".join(tried))
+
+
+# where the family is steep in rc the neighbours at 1e-4 rc are out of Newton's reach: at 25 dyn/cm^2,
+# Dc = 3.5 um on the red cell (P_c from 15.9 to 22.1 over rc +- 0.1 %) only steps <= 3e-5 converge,
+# and G is the same to 4e-10 at 3e-5, 1e-5 and 3e-6 (2 G = w to 1.7e-7)
+STEP_CUTS = 3
+
+
+def _five_point_rate(system, u, prob, step, lu, tol) -> float:
+    """G of :func:`release_rate` at one relative step (NotConverged if a neighbour fails)."""
     h = prob.contact_radius * step
     values = {}
-    lu = spla.splu(system.jacobian(u))       # chord iterations: the neighbours are 1e-4 away
     for j in (-2, -1, 1, 2):
         with np.errstate(all="ignore"):      # a diverging chord is non-finite, and told below
             values[j] = _neighbour_energy(system, u, prob, replace(prob, contact_radius=prob.contact_radius + j * h),
@@ -526,6 +554,6 @@ def _from_start(problem: Problem, eq0: Equilibrium, order: int, *, elements: int
     try:
         info["release_rate"] = float(release_rate(system, u, tol=tol))
     except NotConverged as exc:
-        warnings.append(f"energy release rate not established: a neighbouring contact did not converge ({exc})")
+        warnings.append(f"energy release rate not established ({exc})")
         info["release_rate"] = None
     return build(system, u, info)

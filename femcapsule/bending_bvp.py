@@ -262,8 +262,8 @@ def solve_bending(problem: Problem, *, tol: float = 1e-8, cap: str = "free", max
     stresses), ``energy`` E (:func:`potential_energy`, units Pp Rp^3, up to a constant: compare
     equilibria of this method only) and, with ``release_rate``, G = dE/dA_c (units Pp Rp) by a
     Richardson-extrapolated central difference of E in rc (:func:`release_rate_of`: four extra
-    solves). ``tol``: solve_bvp's relative collocation residual (boundary conditions tol / 10). ``time_limit``: seconds for the
-    kappa = 0 start (:func:`femcapsule.bvp.solve`) and again for the bending stage. Families that
+    solves). ``tol``: solve_bvp's relative collocation residual (boundary conditions tol / 10).
+    ``time_limit``: seconds for the kappa = 0 start (:func:`femcapsule.bvp.solve`) and again for the bending stage. Families that
     could not be continued are named in the warnings of the equilibria found.
 
     Raises SceneError (pressure-less variant, hemisphere cap), InfeasibleGeometry (no kappa = 0

@@ -36,7 +36,7 @@ GRADING_PER_LAYER = 3.0
 # the clip: at 0.02 a layer thinner than ~7e-3 Rp got no stronger grading, and at lambda = 2.2e-4 Rp
 # (kappa 1e-23 J on the red cell) P2 was rejected with an estimate of 1.4e-5 at 1024 elements (1.2e-3
 # at lambda = 7e-5); at 0.002 both reach 1e-6 at P2 (9.5e-7 at 512, 2.1e-7 at 1024 elements) and P3
-# (tests/test_bending_xcheck.py). Layers of 7e-3 Rp and thicker (the red cell's, the study's) keep their mesh
+# (tests/test_bending_failures.py). Layers of 7e-3 Rp and thicker (the red cell's, the study's) keep their mesh
 MIN_END_FRACTION = 0.002
 
 

@@ -66,7 +66,7 @@ LOW_TENSION = dict(suction=2.5, contact_diameter=2.25, bending_modulus=2e-19)   
 
 
 @pytest.mark.slow
-def test_low_tension_study_point_is_infeasible_not_rejected():
+def test_low_tension_study_point_is_infeasible_not_rejected(monkeypatch):
     """The study's point rejected by its estimate (25 dyn/cm^2, Dc 2.25 um). From the layer start P2
     reaches discrete states whose P_c drifts with the mesh at O(h) (-0.65, -0.62, -0.61 on 64, 128,
     256 elements, the cap compressed to tau_m ~ -14; P4 from the same start finds another drifting
@@ -79,7 +79,10 @@ def test_low_tension_study_point_is_infeasible_not_rejected():
     beta = bs.grading_for(problem.kappa, min(eq0.rim_tension, eq0.internal_pressure_ratio + 1.0))
 
     def pc(order, n, start=eq0):
-        return bs.reach_kappa(problem, start, order, n, beta, tol=1e-10, history=[])[1][-1]
+        # the discrete states beyond the model's end (P_c < -1), where the continuation now stops
+        with monkeypatch.context() as m:
+            m.setattr(bs.families, "TENSION_FLOOR", -math.inf)
+            return bs.reach_kappa(problem, start, order, n, beta, tol=1e-10, history=[])[1][-1]
 
     p2 = np.array([pc(2, n) for n in (64, 128, 256)])
     assert math.log2(abs(p2[0] - p2[1]) / abs(p2[1] - p2[2])) < 1.5          # observed 0.88

@@ -78,8 +78,9 @@ MEANING = {
 }
 
 # P_c + 1 below this (Pc/Pp < -0.75) and falling on a path that cannot go on: the tension in the
-# pipette is vanishing (the shooting path stops near P_c = -0.83 on the red cell: the cap problem
-# gets ill-conditioned, cond ~ 1e6, as its tension vanishes)
+# pipette is vanishing (single shooting gets ill-conditioned there as the cap's tension vanishes,
+# cond 9e4 at P_c + 1 = 0.09 on the red cell; shooting.solve goes on by multiple shooting from it,
+# femcapsule.multishoot)
 TENSION_END = 0.25
 # P_c + 1 at or below this on a converged equilibrium: the tension has vanished for all practical
 # purposes. It is also where FE and bvp *locate* that end (the crossing of P_c + 1 = TENSION_FLOOR,

@@ -10,6 +10,10 @@ hemisphere cap) and solves them by a damped Newton method with a forward-differe
 adapter of :mod:`femcapsule.arclength`, the one pseudo-arclength continuation (through folds,
 with located folds and family ends).
 
+Where the tension in the pipette vanishes this single-shooting problem is exponentially
+ill-conditioned; :mod:`femcapsule.multishoot` subclasses :class:`Shooter` with both regions split
+into segments (the unknowns' first four entries keep their meaning).
+
 Failure modes are exceptions the caller turns into physics or numerics: :class:`TrialFailed`
 (a trial point cannot be integrated; a RuntimeError, so that a continuation step that meets one is
 rejected and retried shorter), :class:`DeadlinePassed` (the shooter's deadline) and
@@ -196,6 +200,27 @@ class Shooter:
             raise TrialFailed(f"free-region integration stopped: {sol.message}")
         return sol
 
+    def cap_samples(self, x, points: int):
+        """(a, y): the cap's states at ``points - 1`` values of u = sqrt(a) from u0 to sqrt(a_cap)
+        (without the pole; the last column the end state), from one dense integration."""
+        p_c, pole_tension, a_cap = x[0], x[1], x[2]
+        cap_sol = self.integrate_cap(p_c, pole_tension, a_cap, dense=True)
+        u = np.linspace(POLE_START, math.sqrt(a_cap), points - 1)
+        y = cap_sol.sol(u)
+        y[:, -1] = cap_sol.y[:, -1]
+        return u * u, y
+
+    def free_samples(self, x, points: int):
+        """(a, y, reach): the free region's states at ``points`` values of a from the wall exit to the
+        rim (first and last columns exact) and its farthest reach in z (the samples, the rim and
+        every point where the meridian turns back)."""
+        free_sol = self.integrate_free(x[0], x[3], dense=True)
+        a = np.linspace(x[3], self.problem.rim_area, points)
+        y = free_sol.sol(a)
+        y[:, 0], y[:, -1] = free_sol.y[:, 0], free_sol.y[:, -1]
+        reach = max(float(np.max(y[2])), float(free_sol.y[2, -1]), *(float(e[2]) for e in free_sol.y_events[2]))
+        return a, y, reach
+
     # ---- residual --------------------------------------------------------------------------------
     def _cap_end(self, x):
         if self.cap == "hemisphere":
@@ -304,7 +329,7 @@ class Shooter:
                 dx = np.linalg.solve(jac, -f)
             except np.linalg.LinAlgError:
                 raise NotConverged("shooting: singular Jacobian (fold or bifurcation point)", history) from None
-            step = np.zeros(4)
+            step = np.zeros(x.size)
             step[mask] = dx
             damping = 1.0
             while True:
@@ -454,7 +479,9 @@ class Family(arclength.Problem):
         return (forward - backward) / (2.0 * h)
 
     def observe(self, dx, dlam, x, lam):
-        d = np.zeros(4)
+        # only (P_c, tau_0, a_cap, a_t) are observed: the node states of a segmented cap
+        # (femcapsule.multishoot) are functions of them on the family
+        d = np.zeros(self.template.size)
         mask = self.mask()
         d[mask] = dx
         base = self.template.copy()
@@ -462,7 +489,7 @@ class Family(arclength.Problem):
         area = self.shooter.problem.area
         y = np.array([d[0] / (1.0 + abs(base[0])), d[1] / (1.0 + abs(base[1])),
                       AREA_WEIGHT * d[2] / area, AREA_WEIGHT * d[3] / area])
-        return np.append(y[mask], dlam / self.lam_scale)
+        return np.append(y[mask[:4]], dlam / self.lam_scale)
 
     def events(self, x, lam, data) -> dict:
         x = data.x if data is not None else self.full(x)

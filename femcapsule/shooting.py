@@ -20,9 +20,12 @@ The fluid solution (:mod:`femcapsule.cmc`, exact for ``mu = 0``) gives ``x``; it
 ``mu`` from 0 to the target by the one pseudo-arclength continuation
 (:func:`femcapsule.arclength.continue_family` with :class:`femcapsule.shooter.Family`), so the
 result belongs to the fluid start's family (a Newton jump straight to the target can land on
-another one). Where the family ends before the target, the end is *located* along the arc length
-(the secant method on Lcyl, P_c + 1 or the neck radius, to 1e-10 in mu), not interpolated
-between steps; a fold before the target is located the same way and reported. When the fluid
+another one). Where the tension in the pipette is vanishing (P_c + 1 < families.TENSION_END and
+falling) the continuation goes on with both regions by multiple shooting
+(:class:`femcapsule.multishoot.SegmentedShooter`; single shooting is exponentially
+ill-conditioned there). Where the family ends before the target, the end is *located* along the
+arc length (the secant method on Lcyl, P_c + 1 - families.TENSION_FLOOR or the neck radius, to
+1e-10 in mu), not interpolated between steps; a fold before the target is located the same way and reported. When the fluid
 problem has no sealed equilibrium but ``mu > 0``, the volume is continued too, from the nearest
 fluid-feasible volume. The pressure-less variant is reached from the volume-constrained solution
 by continuing the fixed ``P_c`` to 0. Each fluid start is one *family*; the families share the
@@ -48,6 +51,7 @@ from .errors import InfeasibleGeometry, NotConverged
 from .geometry import HEMISPHERE_AREA, Problem
 from .meridian import POLE_START, FamilyClock, check_cap_model, distinct, equilibrium
 from .result import CAP, Equilibrium
+from .multishoot import SegmentedShooter
 from .shooter import (NEWTON_ITERATIONS, DeadlinePassed, Family, IterationsExhausted, Parameters, Shooter, Solution,
                       TrialFailed)
 
@@ -79,17 +83,19 @@ class RunsAway(arclength.Interrupted):
 
 class TensionEnding(arclength.Interrupted):
     """P_c + 1 fell below families.TENSION_END and is falling: the tension in the pipette is
-    vanishing. The shooting problem gets ill-conditioned there (cond ~ 1e6 near P_c = -0.8 on the
-    red cell: Newton converges only linearly and the steps shrink), so the end is not located by
-    the continuation but extrapolated like sqrt(P_c + 1) (:func:`femcapsule.families.classify_end`,
-    rule 3); ``at`` is that extrapolated value of the parameter."""
+    vanishing. Single shooting gets ill-conditioned there (cond 9e4 at P_c + 1 = 0.09 on the red
+    cell, the cap cannot be integrated at 2e-3: :mod:`femcapsule.multishoot`). :func:`solve`'s
+    internal paths go on from the last point by multiple shooting (which locates the end);
+    :func:`follow` ends there, the end extrapolated like sqrt(P_c + 1)
+    (:func:`femcapsule.families.classify_end`, rule 3); ``at`` is that extrapolated value."""
 
     def __init__(self, message: str, at: float):
         super().__init__(message)
         self.at = at
 
 
-def _watch(fixed_pressure: bool, span: float, direction: float | None = None, target: float | None = None):
+def _watch(fixed_pressure: bool, span: float, direction: float | None = None, target: float | None = None,
+           tension: bool = True):
     """The ``progress`` callback of a continuation ``span`` long in its parameter: raises RunsAway
     (RUNAWAY_STEPS steps within RUNAWAY_SPAN of the span while P_c grows by RUNAWAY_GROWTH) or TensionEnding
     (P_c + 1 < TENSION_END and falling, its end extrapolated like sqrt(P_c + 1) before ``target``
@@ -111,7 +117,7 @@ def _watch(fixed_pressure: bool, span: float, direction: float | None = None, ta
         if len(recent) == RUNAWAY_STEPS and max(lams) - min(lams) < RUNAWAY_SPAN * span \
                 and p_c > RUNAWAY_GROWTH * abs(recent[0][1]) + 1.0:
             raise RunsAway(f"Pc/Pp = {p_c:.4g} growing while the parameter stalls near {point.lam:.6g}")
-        if len(recent) >= 2 and p_c + 1.0 < families.TENSION_END:
+        if tension and len(recent) >= 2 and p_c + 1.0 < families.TENSION_END:
             (lam0, p0), (lam1, p1) = recent[-2], recent[-1]
             w0, w1 = math.sqrt(max(p0 + 1.0, 0.0)), math.sqrt(max(p1 + 1.0, 0.0))
             if p1 < p0 and w0 > w1 and lam1 != lam0:
@@ -208,9 +214,9 @@ def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterat
         except InfeasibleGeometry as exc:
             unsealed.append(exc)  # outside the model; the other families' equilibria still count
             continue
-        if not distinct(equilibria, x, rtol=1e-7, atol=1e-9):
+        if not distinct(equilibria, x[:4], rtol=1e-7, atol=1e-9):
             continue
-        equilibria.append(_equilibrium(shooter, x, dict(
+        equilibria.append(_equilibrium(shooter if len(x) == 4 else _shooter_for(x, problem, cap, rtol), x, dict(
             iterations=its, residual=norm, tolerance=tol, history=history, cap_model=cap,
             continuation_steps=steps, rtol=rtol, evaluations=shooter.evaluations,
             warnings=list(warnings), **origin), profile_points))
@@ -218,6 +224,16 @@ def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterat
         raise unsealed[0]
     equilibria.sort(key=lambda e: e.free_area)
     return equilibria
+
+
+def _shooter_for(x, problem: Problem, cap: str, rtol: float) -> Shooter:
+    """The shooter whose unknowns ``x`` are: single shooting (4 unknowns) or the segmented cap
+    (:mod:`femcapsule.multishoot` with its default segments)."""
+    if len(x) == 4:
+        return Shooter(problem, cap=cap, rtol=rtol)
+    if len(x) != SegmentedShooter(problem, cap=cap, rtol=rtol).size:
+        raise ValueError(f"{len(x)} unknowns: not those of a SegmentedShooter with the default segments")
+    return SegmentedShooter(problem, cap=cap, rtol=rtol)
 
 
 def _budget_message(max_iterations, history):
@@ -290,7 +306,21 @@ def _from_fluid_starts(problem: Problem, shooter: Shooter, tol, max_iterations, 
 # --------------------------------------------------------------------------------------------
 # one family: the internal paths (shear modulus, volume, fixed P_c), each by the one continuation
 # --------------------------------------------------------------------------------------------
-def _continue(shooter: Shooter, x, at, start: float, target: float, tol, history, targets=()):
+def _setter(shooter: Shooter, params):
+    """``at(lam)`` of a path: puts ``params(lam)`` into ``shooter``."""
+    def at(lam):
+        shooter.params = params(lam)
+    return at
+
+
+def _segmented(shooter: Shooter) -> SegmentedShooter:
+    """A SegmentedShooter of the same problem, tolerance, deadline and Newton budget."""
+    out = SegmentedShooter(shooter.problem, cap=shooter.cap, rtol=shooter.rtol, deadline=shooter.deadline)
+    out.params, out.iterations_left, out.evaluations = shooter.params, shooter.iterations_left, shooter.evaluations
+    return out
+
+
+def _continue(shooter: Shooter, x, at, start: float, target: float, tol, history, targets=(), tension_watch=True):
     """Continue the solution ``x`` (full unknowns, solving at ``lam = start``) along ``at(lam)``
     towards ``target``: the :class:`femcapsule.arclength.Branch`, bounded by [start, target]
     (a family that turns back and returns to ``start`` ends there as "range_end")."""
@@ -298,7 +328,8 @@ def _continue(shooter: Shooter, x, at, start: float, target: float, tol, history
                     history=history, pressure_event=False)
     x0 = family.start(start, x)
     direction = 1.0 if target >= start else -1.0
-    watch = _watch(shooter.params.fixed_pressure is not None, abs(target - start), direction, target)
+    watch = _watch(shooter.params.fixed_pressure is not None, abs(target - start), direction, target,
+                   tension=tension_watch)
     return arclength.continue_family(family, x0, start, direction=direction, bounds=(start, target), targets=targets,
                                      first_step=FIRST_STEP, max_step=MAX_STEP, min_step=MIN_STEP, max_steps=MAX_STEPS,
                                      fold_tol=LOCATE_TOL, progress=watch)
@@ -337,26 +368,34 @@ def _follow(problem: Problem, shooter: Shooter, eq: Equilibrium, family: int, fl
     x = np.array([eq.internal_pressure_ratio, eq.internal_pressure_ratio + 1.0, HEMISPHERE_AREA, eq.wall_exit])
     steps = 0
     shooter.iterations_left = max_iterations
-    stages = [("shear", lambda lam: setattr(shooter, "params", Parameters(lam, fluid_volume, None)), 0.0, mu,
-               mu_parameter)]
+    # each stage's path: ``params(lam)`` what the shooter solves at the path's value lam
+    stages = [("shear", lambda lam: Parameters(lam, fluid_volume, None), 0.0, mu, mu_parameter)]
     if volume != fluid_volume:
-        stages.append(("volume", lambda lam: setattr(shooter, "params", Parameters(mu, lam, None)), fluid_volume,
-                       volume, volume_parameter))
+        stages.append(("volume", lambda lam: Parameters(mu, lam, None), fluid_volume, volume, volume_parameter))
     if problem.pressureless:
-        stages.append(("pressure", lambda lam: setattr(shooter, "params", Parameters(mu, volume, lam)), None, 0.0,
-                       None))
+        stages.append(("pressure", lambda lam: Parameters(mu, volume, lam), None, 0.0, None))
     path = []
-    for name, at, start, target, parameter in stages:
+    for name, params, start, target, parameter in stages:
         if name == "pressure":
             start = float(x[0])
         if start == target:
             continue
         try:
-            branch = _continue(shooter, x, at, start, target, tol, history)
+            branch = _continue(shooter, x, _setter(shooter, params), start, target, tol, history)
+            steps += len(branch.points) - 1
+            cause = branch.end.cause if branch.end is not None else None
+            if isinstance(cause, TensionEnding) and shooter.cap == "free" and len(x) == 4:
+                # the cap gets ill-conditioned as the tension vanishes: go on from the last point
+                # with the cap solved by multiple shooting, which locates the end (or reaches the target)
+                shooter = _segmented(shooter)
+                last = branch.points[-1]
+                x = shooter.extend(last.data.x)
+                branch = _continue(shooter, x, _setter(shooter, params), last.lam, target, tol, history,
+                                   tension_watch=False)
+                steps += len(branch.points) - 1
         except (TrialFailed, IterationsExhausted, np.linalg.LinAlgError) as exc:
             return "failed", NotConverged(f"shooting: the {name} continuation of the {origin} cannot start ({exc})",
                                           history)
-        steps += len(branch.points) - 1
         if _reached(branch, target):
             x = branch.end.point.data.x
             path.append(name)
@@ -461,7 +500,17 @@ def verify(eq: Equilibrium, tol: float = 1e-10, *, max_iterations: int = NEWTON_
     shooter = Shooter(eq.problem, cap=cap, rtol=rtol_for(tol))
     history: list[float] = []
     try:
-        x, norm, its = shooter.newton(unknowns_of(eq), tol, max_iterations, history)
+        try:
+            x, norm, its = shooter.newton(unknowns_of(eq), tol, max_iterations, history)
+        except (NotConverged, TrialFailed):
+            if cap != "free" or eq.internal_pressure_ratio + 1.0 >= families.TENSION_END:
+                raise
+            # where the tension vanishes the whole cap cannot be integrated (femcapsule.multishoot):
+            # the node states of the segmented shooter from eq's profile
+            shooter = SegmentedShooter(eq.problem, cap=cap, rtol=rtol_for(tol))
+            history.clear()
+            x, norm, its = shooter.newton(shooter.unknowns_from(unknowns_of(eq), eq.profile), tol, max_iterations,
+                                          history)
     except TrialFailed as exc:      # a Jacobian trial that cannot be integrated (a neck pinching)
         raise NotConverged(f"shooting: Newton from the {eq.method} equilibrium failed: {exc}", history) from None
     return _equilibrium(shooter, x, dict(
@@ -550,7 +599,7 @@ def equilibrium_at(point, *, profile_points: int = 201, info=None) -> Equilibriu
     branch, or its :class:`femcapsule.shooter.Solution`): both regions re-integrated at the
     integrator tolerance the point was found with."""
     solution: Solution = getattr(point, "data", point)
-    shooter = Shooter(solution.problem, cap=solution.cap, rtol=solution.rtol)
+    shooter = _shooter_for(solution.x, solution.problem, solution.cap, solution.rtol)
     return _equilibrium(shooter, solution.x, dict(info or {}, cap_model=solution.cap), profile_points)
 
 
@@ -558,20 +607,11 @@ def equilibrium_at(point, *, profile_points: int = 201, info=None) -> Equilibriu
 # the returned equilibrium
 # --------------------------------------------------------------------------------------------
 def _equilibrium(shooter: Shooter, x, info, points) -> Equilibrium:
-    """The Equilibrium of the solution ``x``: both regions re-integrated with dense output."""
+    """The Equilibrium of the solution ``x``: both regions re-integrated with dense output (the cap
+    segment by segment for a :class:`femcapsule.multishoot.SegmentedShooter`)."""
     problem = shooter.problem
-    p_c, pole_tension, a_cap, a_t = x
-    cap = None
-    if shooter.cap == "free":
-        cap_sol = shooter.integrate_cap(p_c, pole_tension, a_cap, dense=True)
-        u = np.linspace(POLE_START, math.sqrt(a_cap), points - 1)
-        y = cap_sol.sol(u)
-        y[:, -1] = cap_sol.y[:, -1]
-        cap = (u * u, y)
-    free_sol = shooter.integrate_free(p_c, a_t, dense=True)
-    a = np.linspace(a_t, problem.rim_area, points)
-    y = free_sol.sol(a)
-    y[:, 0], y[:, -1] = free_sol.y[:, 0], free_sol.y[:, -1]
-    # the farthest reach: the samples, the rim and every point where the meridian turns back
-    free_reach = max(float(np.max(y[2])), float(free_sol.y[2, -1]), *(float(e[2]) for e in free_sol.y_events[2]))
-    return equilibrium(problem, METHOD, shooter.ref, shooter.params.mu, x, cap, (a, y), free_reach, info, points)
+    cap = shooter.cap_samples(x, points) if shooter.cap == "free" else None
+    a, y, free_reach = shooter.free_samples(x, points)
+    if isinstance(shooter, SegmentedShooter):
+        info = dict(info, segments=[shooter.segments, shooter.free_segments])
+    return equilibrium(problem, METHOD, shooter.ref, shooter.params.mu, x[:4], cap, (a, y), free_reach, info, points)

@@ -146,10 +146,11 @@ TENSION_END_MU = 3.0337685   # FE, located on P2/64 ... P2/2048 (3.03376848); bv
 
 @pytest.fixture(scope="module")
 def tension_ends():
-    """(FE end, bvp end, shooting end) of the red cell followed towards mu = 40."""
+    """(FE end, bvp end, shooting end) of the red cell followed towards mu = 40 (shooting given the
+    time and Newton budget of its multiple-shooting stretch, ~1 min on a quiet core)."""
     problem = Problem(mu=40.0, **RED_CELL)
     return (end_of(fe.solve, problem), end_of(bvp.solve, problem, tol=1e-6, time_limit=120.0),
-            end_of(shooting.solve, problem))
+            end_of(shooting.solve, problem, time_limit=600.0, max_iterations=4000))
 
 
 @pytest.mark.slow
@@ -163,25 +164,23 @@ def test_tension_vanishing_end_is_located_alike(tension_ends):
     3.03376848: the slope magnifies the error of P_c by 1/0.030 in mu, so the coarse mesh is 1e-3
     off); bvp (solve_bvp at tol 1e-6, its own continuation from the fluid start to P_c + 1 < 0.1,
     then fresh solves aimed at the floor and the Illinois method on P_c + 1 - 1e-3) puts it at
-    3.03376849: achieved 2e-9 relative, asked 1e-5. Same kind, same words.
-
-    Shooting cannot locate this end: its cap problem is ill-conditioned as the cap's tension
-    vanishes (cond ~ 1e6 near P_c = -0.8; from the FE equilibrium at mu = 3.0, P_c + 1 = 2.0e-3,
-    the cap cannot even be integrated; at mu = 2.5 Newton stalls at a residual of 5e-8). Its
-    continuation stops at P_c + 1 < 0.25 (mu = 2.23) and extrapolates sqrt(P_c + 1) linearly:
-    2.90, 4.4 % before the located end; it names the same kind in the same words, and its value
-    is asked only to lie within 5 % before the located one."""
+    3.03376849. Shooting: single shooting follows the family to P_c + 1 < families.TENSION_END
+    (mu = 2.23), where its cap gets ill-conditioned (growth of a perturbation over the cap
+    ~exp(integral sqrt(4 mu / tau_m) sin(theta) / r ds), cond 9e4 at P_c + 1 = 0.09, e^100 at
+    2e-3: femcapsule.multishoot), then goes on with both regions by multiple shooting (32 cap and
+    12 free segments) and locates the event on the arc length: 3.03376849 (2e-9 from FE). Asked
+    1e-5 of all three; same kind, same words."""
     finite, colloc, shot = tension_ends
     assert finite.kind == colloc.kind == shot.kind == "pipette_tension_vanishes"
     assert finite.at == pytest.approx(TENSION_END_MU, rel=1e-6)
     assert colloc.at == pytest.approx(finite.at, rel=AGREE)
-    assert 0.95 * finite.at < shot.at < finite.at
+    assert shot.at == pytest.approx(finite.at, rel=AGREE)
     tail = "before the target shear modulus = 0.5 mN/m (mu = 40): the family ends there"
     for end in tension_ends:
         message = unlabelled(end.message)
         assert message.startswith("no equilibrium: the tension in the pipette vanishes (Pc/Pp -> -1)")
         assert message.endswith(tail)
-    assert unlabelled(colloc.message) == unlabelled(finite.message)
+    assert unlabelled(colloc.message) == unlabelled(finite.message) == unlabelled(shot.message)
 
 
 def test_tension_vanishing_end_is_where_the_floor_is_crossed():

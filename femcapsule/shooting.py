@@ -384,15 +384,24 @@ def _follow(problem: Problem, shooter: Shooter, eq: Equilibrium, family: int, fl
             branch = _continue(shooter, x, _setter(shooter, params), start, target, tol, history)
             steps += len(branch.points) - 1
             cause = branch.end.cause if branch.end is not None else None
+            single = None
             if isinstance(cause, TensionEnding) and shooter.cap == "free" and len(x) == 4:
                 # the cap gets ill-conditioned as the tension vanishes: go on from the last point
-                # with the cap solved by multiple shooting, which locates the end (or reaches the target)
-                shooter = _segmented(shooter)
+                # with both regions by multiple shooting, which locates the end (or reaches the target)
+                single, shooter = branch, _segmented(shooter)
                 last = branch.points[-1]
                 x = shooter.extend(last.data.x)
                 branch = _continue(shooter, x, _setter(shooter, params), last.lam, target, tol, history,
                                    tension_watch=False)
                 steps += len(branch.points) - 1
+                if isinstance(branch.end.cause, (DeadlinePassed, IterationsExhausted)):
+                    # out of time or iterations on the way: the end as the points so far show it
+                    # (sqrt(P_c + 1) extrapolated, families.classify_end rule 3), as before
+                    points = _path_points(single) + _path_points(branch)[1:]
+                    physics = families.classify_end(points, target, parameter, stalled_at=points[-1][0],
+                                                    rp_um=problem.pipette_radius_um)
+                    if physics is not None:
+                        return "infeasible", families.labelled(physics, origin)
         except (TrialFailed, IterationsExhausted, np.linalg.LinAlgError) as exc:
             return "failed", NotConverged(f"shooting: the {name} continuation of the {origin} cannot start ({exc})",
                                           history)

@@ -159,7 +159,12 @@ def solve(problem: Problem, *, tol: float = 1e-10, cap: str = "free", max_iterat
         share of the time left; one stopped by its share is retried with what is left at the
         end). Equilibria found are returned even if another family was not finished (the warning
         "the family from fluid start k was not finished within the time limit of T s" in their
-        ``info.warnings``); NotConverged only when nothing was found.
+        ``info.warnings``); NotConverged only when nothing was found. Where the tension in the
+        pipette vanishes the family is followed by multiple shooting, about 30 times the work of a
+        single-shooting step (the red cell from mu = 2.23 to its end at 3.0338: 4 min of wall time
+        on a 2-core machine at load 7); a family that runs out of time there ends with the
+        end extrapolated like sqrt(P_c + 1) from the points found ("~" and "followed to ..." in
+        the message), located only when the time suffices.
     initial : sequence of 4 floats, optional
         Start ``(P_c, tau_0, a_cap, a_t)`` for a Newton solve at the target parameters instead of
         the fluid start (``tau_0``: pole tension).

@@ -147,7 +147,7 @@ TENSION_END_MU = 3.0337685   # FE, located on P2/64 ... P2/2048 (3.03376848); bv
 @pytest.fixture(scope="module")
 def tension_ends():
     """(FE end, bvp end, shooting end) of the red cell followed towards mu = 40 (shooting given the
-    time and Newton budget of its multiple-shooting stretch, ~1 min on a quiet core)."""
+    time and Newton budget of its multiple-shooting stretch: 4 min on a 2-core machine at load 7)."""
     problem = Problem(mu=40.0, **RED_CELL)
     return (end_of(fe.solve, problem), end_of(bvp.solve, problem, tol=1e-6, time_limit=120.0),
             end_of(shooting.solve, problem, time_limit=600.0, max_iterations=4000))

@@ -13,7 +13,10 @@ kappa from the model without bending) gives:
 * the relative difference (w_YD - w) / w against sqrt(kappa tau_c) / (rc tau_c) = lambda / rc, the
   width of the boundary layer over the contact radius, and against tau_c.
 
-Points without a sealed equilibrium are listed with the solver's reason. Writes
+Where a scene has several equilibria the row is solve()'s primary, the stable one of lowest energy
+(at 400 dyn/cm^2, Dc 1.5 um: the detachment family's; the other, deep-neck one has index 1), and
+the row counts and lists the others. Points without a sealed equilibrium are listed with the
+solver's reason. Writes
 OUT/bending_detachment.csv and OUT/bending_detachment.png.
 
     python examples/bending_detachment.py --out docs/bending [--quick]
@@ -24,6 +27,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import time
 
 import numpy as np
 from _common import UM, arguments, done, new_figure, progress, save_figure
@@ -37,17 +41,42 @@ SUCTIONS_DYN = (10.0, 25.0, 50.0, 100.0, 200.0, 400.0)   # dyn/cm^2 (1 dyn/cm^2 
 COLUMNS = ("suction_Pa", "contact_diameter_um", "status", "tension_rim_mN_per_m", "layer_over_rc",
            "fracture_energy_bending_mJ_per_m2", "energy_release_rate_mJ_per_m2",
            "fracture_energy_young_dupre_mJ_per_m2", "relative_difference", "apparent_contact_angle_deg",
-           "reason")
+           "reason", "equilibria", "stable", "stability_index", "primary_rule",
+           "other_fracture_energies_bending_mJ_per_m2", "other_stability_indices")
+
+
+def distinct(solutions) -> list:
+    """``solutions`` with one copy of each equilibrium: two whose P_c and free area agree to 1e-6
+    are one equilibrium reached from two starts (at 200 dyn/cm^2, Dc 1.5 um, both equilibria of
+    the model without bending are continued in kappa to the same one)."""
+    kept = []
+    for e in solutions:
+        if all(abs(e.internal_pressure_ratio - k.internal_pressure_ratio) > 1e-6 * (1 + abs(k.internal_pressure_ratio))
+               or abs(e.free_area - k.free_area) > 1e-6 * (1 + k.free_area) for k in kept):
+            kept.append(e)
+    return kept
 
 
 def point(scene: Scene) -> dict:
-    """One row of the table: the primary equilibrium's numbers, or the reason there is none."""
+    """One row of the table: the primary equilibrium's numbers, or the reason there is none.
+
+    Where the scene has several equilibria the row is solve()'s primary: the stable one of lowest
+    energy (the stability analysis of the model with bending; ``primary_rule`` says which rule
+    chose it). ``equilibria`` counts the distinct ones (:func:`distinct`);
+    ``other_fracture_energies_bending_mJ_per_m2`` and ``other_stability_indices`` list the others'
+    w (mJ/m^2) and index (negative eigenvalues of the constrained second variation), ";"-separated."""
     row = {"suction_Pa": scene.suction, "contact_diameter_um": scene.contact_diameter}
     try:
-        eq = solve(scene).primary
+        result = solve(scene)
     except FemcapsuleError as exc:
         return dict(row, status=type(exc).__name__, reason=str(exc).splitlines()[0])
+    eq = result.primary
     d = eq.to_dict()
+    others = [e.to_dict() for e in distinct(result.solutions)[1:]]
+    row.update(equilibria=1 + len(others), stable=d["stable"], stability_index=d["stability_index"], primary_rule=result.primary_rule,
+               other_fracture_energies_bending_mJ_per_m2=";".join(
+                   repr(o["fracture_energy_bending_mJ_per_m2"]) for o in others),
+               other_stability_indices=";".join(str(o["stability_index"]) for o in others))
     w, w_yd = d["fracture_energy_bending_mJ_per_m2"], d["fracture_energy_young_dupre_mJ_per_m2"]
     rc = 0.5 * scene.contact_diameter
     return dict(row, status="ok", tension_rim_mN_per_m=d["tension_rim_mN_per_m"],
@@ -101,7 +130,9 @@ def main():
     contacts = CONTACTS[::4] if args.quick else CONTACTS
     suctions = SUCTIONS_DYN[2:4] if args.quick else SUCTIONS_DYN
     grid = [(0.1 * p, float(dc)) for p in suctions for dc in contacts]
+    start = time.perf_counter()
     rows = [point(base.replace(suction=pp, contact_diameter=dc)) for pp, dc in progress(grid, "bending study", "point")]
+    print(f"{len(rows)} points in {time.perf_counter() - start:.0f} s")
     atomic_write_text(args.out / "bending_detachment.csv", table_text(rows))
     plot(rows, args.out / "bending_detachment.png")
     ok = [r for r in rows if r["status"] == "ok"]
@@ -121,6 +152,11 @@ def main():
     for r in rows:
         if r["status"] == "ok" and not finite(r):
             print(f"no apparent angle at {10 * r['suction_Pa']:g} dyn/cm^2, Dc = {r['contact_diameter_um']:g} um")
+        if r["status"] == "ok" and r["equilibria"] > 1:
+            print(f"{r['equilibria']} equilibria at {10 * r['suction_Pa']:g} dyn/cm^2, Dc = {r['contact_diameter_um']:g} um: "
+                  f"the row's (w = {r['fracture_energy_bending_mJ_per_m2']:.4g} mJ/m^2, index {r['stability_index']}) "
+                  f"by the rule '{r['primary_rule']}'; the others' w {r['other_fracture_energies_bending_mJ_per_m2']}, "
+                  f"index {r['other_stability_indices']}")
         if r["status"] != "ok":
             print(f"no equilibrium at {10 * r['suction_Pa']:g} dyn/cm^2, Dc = {r['contact_diameter_um']:g} um: "
                   f"{r['reason']}")

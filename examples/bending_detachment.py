@@ -42,7 +42,8 @@ COLUMNS = ("suction_Pa", "contact_diameter_um", "status", "tension_rim_mN_per_m"
            "fracture_energy_bending_mJ_per_m2", "energy_release_rate_mJ_per_m2",
            "fracture_energy_young_dupre_mJ_per_m2", "relative_difference", "apparent_contact_angle_deg",
            "reason", "equilibria", "stable", "stability_index", "primary_rule",
-           "other_fracture_energies_bending_mJ_per_m2", "other_stability_indices")
+           "other_fracture_energies_bending_mJ_per_m2", "other_stability_indices", "internal_pressure_ratio",
+           "energy_fJ", "other_internal_pressure_ratios", "other_energies_fJ")
 
 
 def distinct(solutions) -> list:
@@ -63,8 +64,8 @@ def point(scene: Scene) -> dict:
     Where the scene has several equilibria the row is solve()'s primary: the stable one of lowest
     energy (the stability analysis of the model with bending; ``primary_rule`` says which rule
     chose it). ``equilibria`` counts the distinct ones (:func:`distinct`);
-    ``other_fracture_energies_bending_mJ_per_m2`` and ``other_stability_indices`` list the others'
-    w (mJ/m^2) and index (negative eigenvalues of the constrained second variation), ";"-separated."""
+    the ``other_...`` columns list the others' w (mJ/m^2), index (negative eigenvalues of the
+    constrained second variation), P_c = Pc/Pp and energy E (fJ), ";"-separated."""
     row = {"suction_Pa": scene.suction, "contact_diameter_um": scene.contact_diameter}
     try:
         result = solve(scene)
@@ -76,7 +77,10 @@ def point(scene: Scene) -> dict:
     row.update(equilibria=1 + len(others), stable=d["stable"], stability_index=d["stability_index"], primary_rule=result.primary_rule,
                other_fracture_energies_bending_mJ_per_m2=";".join(
                    repr(o["fracture_energy_bending_mJ_per_m2"]) for o in others),
-               other_stability_indices=";".join(str(o["stability_index"]) for o in others))
+               other_stability_indices=";".join(str(o["stability_index"]) for o in others),
+               internal_pressure_ratio=d["internal_pressure_ratio"], energy_fJ=d["energy_fJ"],
+               other_internal_pressure_ratios=";".join(repr(o["internal_pressure_ratio"]) for o in others),
+               other_energies_fJ=";".join(repr(o["energy_fJ"]) for o in others))
     w, w_yd = d["fracture_energy_bending_mJ_per_m2"], d["fracture_energy_young_dupre_mJ_per_m2"]
     rc = 0.5 * scene.contact_diameter
     return dict(row, status="ok", tension_rim_mN_per_m=d["tension_rim_mN_per_m"],

@@ -145,6 +145,18 @@ def test_the_page_states_why_points_are_missing():
     assert len(plain) + len(bent) == len(missing)
     assert f"{len(plain)} points have no sealed equilibrium even without bending" in text
     assert f"{len(bent)} points have an equilibrium without bending, and bending takes its P_c below -1" in text
+    # the points bending ends: the model without bending has an equilibrium there, P_c > -1 (the
+    # page's values); the continuation in kappa takes it below -1 (the row's reason)
+    flat = " ".join(text.split())
+    found = {}
+    for r in bent:
+        scene = Scene.default().replace(suction=float(r["suction_Pa"]), contact_diameter=float(r["contact_diameter_um"]))
+        found[(float(r["suction_Pa"]), float(r["contact_diameter_um"]))] = [
+            e.internal_pressure_ratio for e in solve(scene, analyse=False).solutions]
+    assert all(len(pcs) == 1 and -1.0 < pcs[0] < 0.0 for pcs in found.values())
+    assert f"10 dyn/cm^2 at Dc 3.25 um: P_c = {found[(1.0, 3.25)][0]:.3f} without bending" in flat
+    low = [pcs[0] for (suction, _), pcs in found.items() if suction == 2.5]
+    assert f"from Dc 2.5 um down: P_c = {max(low):.2f} to {min(low):.2f} without bending" in flat
     no_angle = [r for r in solved() if not math.isfinite(float(r["relative_difference"]))]
     assert f"{len(no_angle)} points (25 dyn/cm^2, Dc 3.25 to 2.75 um) have an equilibrium and w, but no apparent angle" in text
     assert sorted(float(r["contact_diameter_um"]) for r in no_angle) == [2.75, 3.0, 3.25]

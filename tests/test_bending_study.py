@@ -67,7 +67,7 @@ def test_rows_agree_with_the_independent_collocation_solver(suction, contact):
     the largest difference w_YD - w): w, the Young-Dupre value and tau_c to 1e-5 (FE at its default
     accuracy 1e-6), and where the scene has several equilibria, bvp's primary by the same rule (stable,
     lowest energy: the stability analysis of bvp's equilibria) and the others' w and stability index.
-    6 to 135 s each (bvp's own solve; the analysis only where there are several)."""
+    4 to 135 s each as observed under load (bvp's own solve; the analysis only where there are several)."""
     r = next(r for r in solved() if float(r["suction_Pa"]) == suction and float(r["contact_diameter_um"]) == contact)
     scene = Scene.default().replace(bending_modulus=KAPPA_J, suction=float(r["suction_Pa"]),
                                     contact_diameter=float(r["contact_diameter_um"]))

@@ -110,6 +110,17 @@ class BendingRitzProblem(ritz.RitzProblem):
         p = self.problem
         return super().contact_energy() + 0.25 * self.kappa * (2.0 / p.sphere_radius) ** 2 * p.contact_area
 
+    def _gradient(self, coefs, u, *state):
+        """The Ritz problem's weighted gradient plus the rows of the linear constraints ``pole``
+        (theta_cap at xi = 0) and ``rim_tangent`` (theta_free at xi = 1)."""
+        coefs = dict(coefs)
+        pole, rim = coefs.pop("pole", 0.0), coefs.pop("rim_tangent", 0.0)
+        g = super()._gradient(coefs, u, *state)
+        k, b = self.n_theta, self.basis
+        g[..., :k] += pole * b.start
+        g[..., k:2 * k] += rim * b.end
+        return g
+
     def evaluate(self, u, gradient: bool = True):
         self._inner = True       # the Ritz problem's gradients are looked up by its constraint names
         try:

@@ -210,21 +210,25 @@ class RitzProblem:
         d_ax = d_ax + adj_f1 * c
         return d_th @ b.interp, d_a, d_ax
 
+    def _state(self, u):
+        """Region quantities of a batch u (B, n) shared by the energy, the constraints and their
+        gradients: (free region, cap region or None, span a_rim - a_t, a_cap, a_t, Lcyl, cylinder
+        energy and its derivatives)."""
+        b = self.basis
+        th_c, th_f, a_cap, a_t = self.split(u)
+        span = self.problem.rim_area - a_t
+        fq = self._region(th_f, a_t[..., None] + span[..., None] * self.g, span[..., None] * self.gx, 1.0)
+        cq = None
+        if self.cap_free:
+            cq = self._region(th_c, a_cap[..., None] * b.xq**2, 2.0 * a_cap[..., None] * b.xq, 0.0)
+        return fq, cq, span, a_cap, a_t, (a_t - a_cap) / TWO_PI, self._cylinder(a_cap, a_t)
+
     def evaluate(self, u, gradient: bool = True):
         """Energy, constraints and (optionally) their gradients for a batch u (B, n)."""
         p, b = self.problem, self.basis
-        th_c, th_f, a_cap, a_t = self.split(u)
-        a_rim = p.rim_area
-        span = a_rim - a_t
-        free_a = a_t[..., None] + span[..., None] * self.g
-        free_ax = span[..., None] * self.gx
-        fq = self._region(th_f, free_a, free_ax, 1.0)
-        lcyl = (a_t - a_cap) / TWO_PI
-        w_cyl, dwcyl_dcap, dwcyl_dt = self._cylinder(a_cap, a_t)
+        th_c, th_f, _, _ = self.split(u)
+        fq, cq, span, a_cap, a_t, lcyl, (w_cyl, dwcyl_dcap, dwcyl_dt) = self._state(u)
         if self.cap_free:
-            cap_a = a_cap[..., None] * b.xq**2
-            cap_ax = 2.0 * a_cap[..., None] * b.xq
-            cq = self._region(th_c, cap_a, cap_ax, 0.0)
             v_cap, w_cap = cq["v"], cq["w"]
         else:
             v_cap, w_cap = np.full(a_t.shape, HEMISPHERE_VOLUME), 0.0
@@ -239,14 +243,19 @@ class RitzProblem:
         if not gradient:
             return energy, cons, None, None
         # gradients of the energy and of each constraint: (B, n) and (B, k, n)
-        outputs = ["energy"] + [f"c{i}" for i in range(cons.shape[-1])]
-        grads = []
-        names = self.constraint_names
-        for out in outputs:
-            grads.append(self._gradient(out if out == "energy" else names[int(out[1:])], u, fq,
-                                        cq if self.cap_free else None, span, dwcyl_dcap, dwcyl_dt))
+        grads = [self._gradient({name: 1.0}, u, fq, cq, span, dwcyl_dcap, dwcyl_dt)
+                 for name in ["energy"] + self.constraint_names]
         g = np.stack(grads, axis=-2)       # (B, 1 + k, n)
         return energy, cons, g[..., 0, :], g[..., 1:, :]
+
+    def lagrangian_gradient(self, u, multipliers):
+        """Gradient (B, n) of E + multipliers . c (multipliers in the order of
+        :attr:`constraint_names`) for a batch u (B, n), in one adjoint pass: the region adjoints
+        are linear in the output weights, so the weighted sum of the outputs costs one gradient
+        (:meth:`evaluate` gives each output's, 1 + k passes)."""
+        fq, cq, span, _, _, _, (_, dwcyl_dcap, dwcyl_dt) = self._state(u)
+        coefs = {"energy": 1.0, **{name: float(c) for name, c in zip(self.constraint_names, multipliers)}}
+        return self._gradient(coefs, u, fq, cq, span, dwcyl_dcap, dwcyl_dt)
 
     def contact_energy(self) -> float:
         """Elastic energy of the bonded contact (fixed on the sphere: r = Rs sin(phi) for the polar
@@ -275,57 +284,83 @@ class RitzProblem:
         w = span * (dens(a) @ b.wq)
         return w, -dens(a_cap), dens(a_t)
 
-    def _gradient(self, name, u, fq, cq, span, dwcyl_dcap, dwcyl_dt):
-        """Gradient (B, n) of the energy or of one named constraint."""
+    def _gradient(self, coefs, u, fq, cq, span, dwcyl_dcap, dwcyl_dt):
+        """Gradient (B, n) of sum coefs[name] * output, over the energy ("energy") and the named
+        constraints (:attr:`constraint_names`; a name of neither is a KeyError)."""
         zeros = np.zeros(u.shape[:-1])
-        one = np.ones(u.shape[:-1])
         weights_free = {"z": zeros, "v": zeros, "w": zeros, "r2_end": zeros}
         weights_cap = dict(weights_free)
-        d_acap, d_at = zeros.copy(), zeros.copy()
-        direct_free, direct_cap = None, None
-        if name == "energy":
-            weights_free = {"z": -math.pi * one, "v": zeros, "w": one, "r2_end": zeros}
-            weights_cap = {"z": zeros, "v": -one, "w": one, "r2_end": zeros}
-            d_acap, d_at = dwcyl_dcap + 0.5 * one, dwcyl_dt - 0.5 * one
-            if not self.cap_free:
-                d_acap = zeros
-        elif name == "volume":
-            weights_free = {"z": zeros, "v": one, "w": zeros, "r2_end": zeros}
-            weights_cap = {"z": zeros, "v": one, "w": zeros, "r2_end": zeros}
-            d_acap, d_at = -0.5 * one, 0.5 * one
-        elif name == "rim":
-            weights_free = {"z": zeros, "v": zeros, "w": zeros, "r2_end": one}
-        elif name == "cap_end":
-            weights_cap = {"z": zeros, "v": zeros, "w": zeros, "r2_end": one}
-        elif name == "cap_tangent":
-            direct_cap = self.basis.end
-        elif name == "free_tangent":
-            direct_free = self.basis.start
+        d_acap, d_at = zeros, zeros
+        direct_free, direct_cap = 0.0, 0.0
+        for name, c in coefs.items():
+            if name == "energy":
+                weights_free = {**weights_free, "z": weights_free["z"] - math.pi * c, "w": weights_free["w"] + c}
+                weights_cap = {**weights_cap, "v": weights_cap["v"] - c, "w": weights_cap["w"] + c}
+                d_at = d_at + c * (dwcyl_dt - 0.5)
+                if self.cap_free:
+                    d_acap = d_acap + c * (dwcyl_dcap + 0.5)
+            elif name == "volume":
+                weights_free = {**weights_free, "v": weights_free["v"] + c}
+                weights_cap = {**weights_cap, "v": weights_cap["v"] + c}
+                d_acap, d_at = d_acap - 0.5 * c, d_at + 0.5 * c
+            elif name == "rim":
+                weights_free = {**weights_free, "r2_end": weights_free["r2_end"] + c}
+            elif name == "cap_end":
+                weights_cap = {**weights_cap, "r2_end": weights_cap["r2_end"] + c}
+            elif name == "cap_tangent":
+                direct_cap = direct_cap + c * self.basis.end
+            elif name == "free_tangent":
+                direct_free = direct_free + c * self.basis.start
+            else:
+                raise KeyError(f"no output {name!r} in the Ritz problem")
         g_th_f, d_a, d_ax = self._region_gradient(fq, weights_free)
         # free map: a = a_t + span g, a_xi = span g'  (span = a_rim - a_t)
         d_at = d_at + (d_a * (1.0 - self.g)).sum(-1) - (d_ax * self.gx).sum(-1)
-        if direct_free is not None:
-            g_th_f = g_th_f + direct_free
+        g_th_f = g_th_f + direct_free
         parts = []
         if self.cap_free:
             g_th_c, d_a_c, d_ax_c = self._region_gradient(cq, weights_cap)
             xq = self.basis.xq
             d_acap = d_acap + (d_a_c * xq**2).sum(-1) + (d_ax_c * 2.0 * xq).sum(-1)
-            if direct_cap is not None:
-                g_th_c = g_th_c + direct_cap
+            g_th_c = g_th_c + direct_cap
             parts = [g_th_c, g_th_f, d_acap[..., None], d_at[..., None]]
         else:
             parts = [g_th_f, d_at[..., None]]
         return np.concatenate(parts, axis=-1)
 
+    def regions(self) -> np.ndarray:
+        """(n,) the region (0 cap, 1 free) each unknown belongs to: theta_cap and a_cap to the cap,
+        theta_free and a_t to the free region. The Lagrangian is a sum of one term per region (its
+        energy, its constraints, its part of the volume) plus terms of a_cap or a_t alone (the
+        cylinder's energy and its linear terms), so its Hessian has no entry between unknowns of
+        different regions."""
+        k = self.n_theta
+        if not self.cap_free:
+            return np.ones(self.size, dtype=int)
+        return np.concatenate([np.zeros(k, int), np.ones(k, int), [0, 1]])
+
     def lagrangian_hessian(self, u, multipliers):
-        """Hessian of E + multipliers . c at u: central differences of the analytic gradient."""
+        """Hessian of E + multipliers . c at u: central differences of the analytic gradient
+        (:meth:`lagrangian_gradient`, steps FD_STEP max(1, |u_i|)), symmetrised.
+
+        One batched gradient evaluation: the cap and free unknowns are perturbed together in pairs
+        (the i-th of each region's unknowns), since a cap unknown moves only the cap's rows of the
+        gradient and a free one only the free region's (:meth:`regions`) -- the same difference
+        quotients as perturbing each unknown alone, at half the evaluations."""
         n = u.size
         h = FD_STEP * np.maximum(1.0, np.abs(u))
-        shifts = np.concatenate([u + np.diag(h), u - np.diag(h)])
-        _, _, g, jac = self.evaluate(shifts)
-        grad_l = g + np.einsum("k,bkn->bn", multipliers, jac)
-        hess = (grad_l[:n] - grad_l[n:]) / (2.0 * h[:, None])
+        region = self.regions()
+        columns = [np.flatnonzero(region == r) for r in (0, 1)]
+        pairs = max(c.size for c in columns)
+        delta = np.zeros((pairs, n))
+        for cols in columns:
+            delta[np.arange(cols.size), cols] = h[cols]
+        grad = self.lagrangian_gradient(np.concatenate([u + delta, u - delta]), multipliers)
+        diff = grad[:pairs] - grad[pairs:]                      # (pairs, n)
+        hess = np.zeros((n, n))
+        for cols in columns:
+            rows = cols                                          # the same region's rows
+            hess[np.ix_(cols, rows)] = diff[np.arange(cols.size)][:, rows] / (2.0 * h[cols, None])
         return 0.5 * (hess + hess.T)
 
 

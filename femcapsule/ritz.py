@@ -29,7 +29,7 @@ boundary layer at its end nodes, so the stiffness it gives these modes falls lik
 negative eigenvalues are established, small positive ones are the discretisation's: docs/model.md,
 section 13; :func:`reduced_spectrum` relaxes a constraint). Gradients are analytic (checked against
 finite differences in tests/test_energy.py); the Hessian of the Lagrangian is the central
-difference of the gradient.
+difference of its gradient, in one batched evaluation (:meth:`RitzProblem.lagrangian_hessian`).
 The method shares nothing with the FE, shooting or collocation solvers.
 """
 
@@ -47,6 +47,7 @@ from .result import CAP, FREE, Equilibrium
 
 STATIONARITY_TOL = 1e-10      # KKT residual accepted for the polished Ritz equilibrium
 FD_STEP = 1e-6                # central differences of the analytic gradient
+CONTACT_GAUSS = leg.leggauss(64)   # the bonded contact's energy (smooth on the sphere); computed once
 
 
 @functools.lru_cache(maxsize=8)
@@ -99,6 +100,15 @@ class FreeMap:
         self._g, self._gx = g / total, gx / total
         grid = np.linspace(0.0, 1.0, 513)
         self._table = (self.value(grid), grid)
+        self._at_basis = {}
+
+    def at_basis(self, m: int):
+        """(g, g') at the Gauss points of ``basis(m)``, computed once per degree (every Ritz problem
+        of one equilibrium -- the polish and the envelope derivative's two -- shares the map)."""
+        if m not in self._at_basis:
+            xq = basis(m).xq
+            self._at_basis[m] = (self.value(xq), self.derivative(xq))
+        return self._at_basis[m]
 
     def derivative(self, xi):
         return cheb.chebval(2 * np.asarray(xi, float) - 1, self._gx)
@@ -124,7 +134,7 @@ class RitzProblem:
         self.problem, self.mu = p, float(p.mu)
         self.basis = b = basis(m)
         self.free_map = free_map
-        self.g, self.gx = free_map.value(b.xq), free_map.derivative(b.xq)
+        self.g, self.gx = free_map.at_basis(m)
         # the cap is a free membrane unless the method used the hemisphere simplification (the
         # fluid solution's cap is a hemisphere because it is the equilibrium, not by assumption)
         self.cap_free = eq.info.get("cap_model", "free") == "free"
@@ -264,7 +274,7 @@ class RitzProblem:
             return 0.0
         p = self.problem
         rs, alpha = p.sphere_radius, p.contact_half_angle
-        x, w = leg.leggauss(64)
+        x, w = CONTACT_GAUSS
         phi = 0.5 * alpha * (x + 1.0)
         a = p.area - 2.0 * math.pi * rs * rs * 2.0 * np.sin(0.5 * phi) ** 2
         ratio = (rs * np.sin(phi)) ** 2 / self.reference.radius_squared(a)

@@ -44,6 +44,55 @@ def test_ritz_gradients_match_finite_differences(scene):
     assert np.max(np.abs(fd_jac - jac[0])) <= 1e-7 * max(1.0, np.max(np.abs(jac[0])))
 
 
+def _lagrangian_values(problem, u, lam):
+    e, c, _, _ = problem.evaluate(u, gradient=False)
+    return e + c @ lam
+
+
+@pytest.mark.parametrize("case", ["fluid", "shear", "hemisphere cap", "bending"])
+def test_batched_lagrangian_hessian_is_the_per_unknown_difference_and_the_second_difference(case):
+    """RitzProblem.lagrangian_hessian (one weighted adjoint pass, cap and free unknowns perturbed in
+    pairs) against (a) the central difference of the per-output gradients of ``evaluate`` with each
+    unknown perturbed alone (the same quotients up to the order of the sums: rounding amplified by
+    1 / FD_STEP, observed <= 5e-10 relative to the largest entry) and (b) the second difference of
+    the Lagrangian's values along random unit directions (no gradient code; step 1e-3: truncation
+    ~1e-7, rounding ~1e-9 relative; observed <= 4e-7, the hemisphere cap). With bending the
+    gradient is also checked against central differences of the values (1e-7 as above; observed
+    1.5e-9)."""
+    if case == "bending":
+        eq = solve(SHEAR.replace(bending_modulus=2e-19), method="fe", analyse=False).primary
+        problem = energy._ritz(eq, energy.BENDING_DEGREES[0])
+    else:
+        scene = {"fluid": FLUID, "shear": SHEAR, "hemisphere cap": SHEAR.replace(solver={"cap": "hemisphere"})}[case]
+        eq = solve(scene.replace(contact_diameter=2.0)).primary
+        problem = _ritz(eq)
+    u = ritz.initial_state(eq, problem)
+    _, _, g, jac = problem.evaluate(u[None])
+    lam = np.linalg.solve(jac[0] @ jac[0].T, -(jac[0] @ g[0]))
+    grad_l = g[0] + lam @ jac[0]
+    assert np.max(np.abs(problem.lagrangian_gradient(u[None], lam)[0] - grad_l)) <= 1e-13 * max(
+        1.0, np.max(np.abs(g[0])))
+    n = u.size
+    h = ritz.FD_STEP * np.maximum(1.0, np.abs(u))
+    if case == "bending":
+        shifts = np.concatenate([u + np.diag(h), u - np.diag(h)])
+        fd = (_lagrangian_values(problem, shifts, lam)[:n] - _lagrangian_values(problem, shifts, lam)[n:]) / (2 * h)
+        assert np.max(np.abs(fd - grad_l)) <= 1e-7 * max(1.0, np.max(np.abs(g[0])))
+    hess = problem.lagrangian_hessian(u, lam)
+    _, _, gs, js = problem.evaluate(np.concatenate([u + np.diag(h), u - np.diag(h)]))
+    gl = gs + np.einsum("k,bkn->bn", lam, js)
+    each = (gl[:n] - gl[n:]) / (2.0 * h[:, None])
+    assert np.max(np.abs(hess - 0.5 * (each + each.T))) <= 1e-8 * np.max(np.abs(hess))
+    rng = np.random.default_rng(3)
+    eps = 1e-3
+    for _ in range(3):
+        d = rng.standard_normal(n)
+        d /= np.linalg.norm(d)
+        values = _lagrangian_values(problem, np.stack([u + eps * d, u, u - eps * d]), lam)
+        second = (values[0] - 2.0 * values[1] + values[2]) / eps**2
+        assert second == pytest.approx(d @ hess @ d, abs=1e-5 * np.max(np.abs(hess)))
+
+
 @pytest.mark.parametrize("dc", [1.6, 2.0, 2.5, 3.0])
 def test_release_rate_is_young_dupre_for_the_fluid_membrane(dc):
     """G = dE/dA_c equals tau_c (1 - cos theta_c) to 1e-8 on every exact fluid equilibrium

@@ -1,11 +1,18 @@
 """Benchmark of issue 16: a 40-step detachment sequence with bending (target < 5 s).
 
-The default red cell with kappa = 2e-19 J, Dc 3.5 -> 1.5 um in 40 steps (``femcapsule.sequences
-.sequence``: the bending FE family followed by pseudo-arclength, fe/bending_paths.py, every step
-refined to the FE accuracy with its energy release rate), side by side with the same sequence
-without bending (the FE family of fe/paths.py), interleaved in one run and reported as a ratio.
+1. The analysis of one equilibrium (``femcapsule.energy.analyse``: E, G and the stability from the
+   polished Ritz problem) of the default red cell with kappa = 2e-19 J and without bending, with
+   the Ritz Hessian of the Lagrangian as it is (:meth:`femcapsule.ritz.RitzProblem.lagrangian_hessian`:
+   one batched gradient pass, cap and free unknowns perturbed in pairs) against the previous one
+   (``per_output_hessian`` below: every unknown perturbed alone, the gradient of E and of each
+   constraint by its own adjoint pass), interleaved, as a ratio; both must give the same stability.
+2. The default red cell with kappa = 2e-19 J, Dc 3.5 -> 1.5 um in 40 steps (``femcapsule.sequences
+   .sequence``: the bending FE family followed by pseudo-arclength, fe/bending_paths.py, every step
+   refined to the FE accuracy with its energy release rate, and every equilibrium analysed), side
+   by side with the same sequence without the analysis (``[solver] stability = false``) and without
+   bending (the FE family of fe/paths.py), interleaved in one run and reported as a ratio.
 
-    python benchmarks/bench_bending_sequence.py [--repeats 3] [--out FILE.md]
+    python benchmarks/bench_bending_sequence.py [--repeats 3] [--analysis-repeats 15] [--out FILE.md]
 """
 
 from __future__ import annotations
@@ -33,17 +40,73 @@ def interleaved(cases: dict, repeats: int) -> tuple:
     return ({n: statistics.median(v) for n, v in wall.items()}, {n: statistics.median(v) for n, v in cpu.items()})
 
 
+def per_output_hessian(problem, u, multipliers):
+    """The Hessian of the Lagrangian as femcapsule computed it before the batched one: each unknown
+    perturbed alone (2 n shifts), the gradient of E and of every constraint by its own adjoint pass
+    (``evaluate``), combined with the multipliers, central differences, symmetrised."""
+    from femcapsule.ritz import FD_STEP
+
+    n = u.size
+    h = FD_STEP * np.maximum(1.0, np.abs(u))
+    _, _, g, jac = problem.evaluate(np.concatenate([u + np.diag(h), u - np.diag(h)]))
+    grad_l = g + np.einsum("k,bkn->bn", multipliers, jac)
+    hess = (grad_l[:n] - grad_l[n:]) / (2.0 * h[:, None])
+    return 0.5 * (hess + hess.T)
+
+
+def analysis_table(repeats: int) -> str:
+    """Markdown rows: energy.analyse of one equilibrium with and without bending, the Hessian as it
+    is against ``per_output_hessian``, CPU medians, and the stability each gives."""
+    from femcapsule import Scene, energy, ritz, solve
+
+    batched = ritz.RitzProblem.lagrangian_hessian
+    equilibria = {"kappa 2e-19 J": solve(Scene.default().replace(bending_modulus=2e-19), method="fe",
+                                         analyse=False).primary,
+                  "no bending": solve(Scene.default(), method="fe", analyse=False).primary}
+    found = {}
+
+    def run(eq, key, hessian):
+        def go():
+            ritz.RitzProblem.lagrangian_hessian = hessian
+            try:
+                found[key] = energy.analyse(eq).stability
+            finally:
+                ritz.RitzProblem.lagrangian_hessian = batched
+        return go
+
+    cases = {}
+    for name, eq in equilibria.items():
+        cases[(name, "before")] = run(eq, (name, "before"), per_output_hessian)
+        cases[(name, "after")] = run(eq, (name, "after"), batched)
+    for go in cases.values():
+        go()                                                   # warm-up: caches of the bases
+    _, cpu = interleaved(cases, repeats)
+    lines = ["| analysis of one equilibrium (energy.analyse, default red cell) | previous Hessian, median CPU ms | "
+             "batched Hessian, median CPU ms | ratio | stability (index, smallest: previous / batched) |",
+             "|---|---|---|---|---|"]
+    for name in equilibria:
+        a, b = found[(name, "before")], found[(name, "after")]
+        lines.append(f"| {name} (degree {b.degree}) | {1e3 * cpu[(name, 'before')]:.1f} | {1e3 * cpu[(name, 'after')]:.1f} | "
+                     f"{cpu[(name, 'before')] / cpu[(name, 'after')]:.1f} | {a.index}, {a.smallest:.6g} / "
+                     f"{b.index}, {b.smallest:.6g} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     from femcapsule import Scene
     from femcapsule.sequences import sequence
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--analysis-repeats", type=int, default=15)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
+    analysis = analysis_table(args.analysis_repeats)
+    print(analysis, flush=True)
     contacts = list(np.linspace(3.5, 1.5, 40))
     plain = Scene.default()
     bent = plain.replace(bending_modulus=2e-19)
+    bent_only = bent.replace(solver={"stability": False})
     results = {}
 
     def run(scene, name):
@@ -51,13 +114,17 @@ def main(argv=None) -> int:
             results[name] = sequence(scene, contacts)
         return go
 
-    run(bent, "bending")(), run(plain, "no bending")()          # warm-up: imports, numba, caches
-    times, cpu = interleaved({"bending": run(bent, "bending"), "no bending": run(plain, "no bending")}, args.repeats)
+    names = {"bending": bent, "bending, stability = false": bent_only, "no bending": plain}
+    for name, scene in names.items():
+        run(scene, name)()                                     # warm-up: imports, numba, caches
+    times, cpu = interleaved({name: run(scene, name) for name, scene in names.items()}, args.repeats)
     ok = {name: sum(s.ok for s in r.steps) for name, r in results.items()}
-    lines = ["| case | median wall s | median CPU s | ratio to no bending (CPU) | steps ok |", "|---|---|---|---|---|"]
-    for name in ("bending", "no bending"):
+    analysed = {name: sum(s.ok and s.equilibrium.stability is not None for s in r.steps) for name, r in results.items()}
+    lines = [analysis, "", "| case | median wall s | median CPU s | ratio to no bending (CPU) | steps ok | "
+             "steps with stability |", "|---|---|---|---|---|---|"]
+    for name in names:
         lines.append(f"| 40-step sequence Dc 3.5 -> 1.5 um, {name} | {times[name]:.2f} | {cpu[name]:.2f} | "
-                     f"{cpu[name] / cpu['no bending']:.2f} | {ok[name]}/40 |")
+                     f"{cpu[name] / cpu['no bending']:.2f} | {ok[name]}/40 | {analysed[name]}/40 |")
     load = " ".join(f"{x:.1f}" for x in __import__("os").getloadavg())
     lines.append(f"\ntarget: bending < 5 s ({'met' if times['bending'] < 5.0 else 'NOT met'} in wall time, "
                  f"{'met' if cpu['bending'] < 5.0 else 'NOT met'} in CPU time); repeats {args.repeats}, medians; "

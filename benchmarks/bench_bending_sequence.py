@@ -9,8 +9,12 @@
 2. The default red cell with kappa = 2e-19 J, Dc 3.5 -> 1.5 um in 40 steps (``femcapsule.sequences
    .sequence``: the bending FE family followed by pseudo-arclength, fe/bending_paths.py, every step
    refined to the FE accuracy with its energy release rate, and every equilibrium analysed), side
-   by side with the same sequence without the analysis (``[solver] stability = false``) and without
+   by side with the same sequence without the analysis (``energy.annotate`` replaced by a no-op for
+   that case only: a sequence analyses every step whatever ``[solver] stability`` says) and without
    bending (the FE family of fe/paths.py), interleaved in one run and reported as a ratio.
+
+OpenBLAS' thread count (``OPENBLAS_NUM_THREADS``, read when numpy loads) is printed with the
+results: on a loaded 2-core machine its threads waiting for work beside the process cost CPU time.
 
     python benchmarks/bench_bending_sequence.py [--repeats 3] [--analysis-repeats 15] [--out FILE.md]
 """
@@ -102,33 +106,43 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     analysis = analysis_table(args.analysis_repeats)
-    print(analysis, flush=True)
+    print(analysis + "\n", flush=True)
     contacts = list(np.linspace(3.5, 1.5, 40))
     plain = Scene.default()
     bent = plain.replace(bending_modulus=2e-19)
-    bent_only = bent.replace(solver={"stability": False})
     results = {}
 
-    def run(scene, name):
+    def run(scene, name, analysed=True):
         def go():
-            results[name] = sequence(scene, contacts)
+            from femcapsule import energy
+
+            annotate = energy.annotate
+            if not analysed:
+                energy.annotate = lambda eq: eq          # this case only: the sequence without the analysis
+            try:
+                results[name] = sequence(scene, contacts)
+            finally:
+                energy.annotate = annotate
         return go
 
-    names = {"bending": bent, "bending, stability = false": bent_only, "no bending": plain}
-    for name, scene in names.items():
-        run(scene, name)()                                     # warm-up: imports, numba, caches
-    times, cpu = interleaved({name: run(scene, name) for name, scene in names.items()}, args.repeats)
+    names = {"bending": (bent, True), "bending, without the analysis": (bent, False), "no bending": (plain, True)}
+    for name, (scene, analysed) in names.items():
+        run(scene, name, analysed)()                           # warm-up: imports, numba, caches
+    times, cpu = interleaved({name: run(scene, name, analysed) for name, (scene, analysed) in names.items()},
+                             args.repeats)
     ok = {name: sum(s.ok for s in r.steps) for name, r in results.items()}
-    analysed = {name: sum(s.ok and s.equilibrium.stability is not None for s in r.steps) for name, r in results.items()}
+    with_stability = {name: sum(s.ok and s.equilibrium.stability is not None for s in r.steps)
+                      for name, r in results.items()}
     lines = [analysis, "", "| case | median wall s | median CPU s | ratio to no bending (CPU) | steps ok | "
              "steps with stability |", "|---|---|---|---|---|---|"]
     for name in names:
         lines.append(f"| 40-step sequence Dc 3.5 -> 1.5 um, {name} | {times[name]:.2f} | {cpu[name]:.2f} | "
-                     f"{cpu[name] / cpu['no bending']:.2f} | {ok[name]}/40 | {analysed[name]}/40 |")
+                     f"{cpu[name] / cpu['no bending']:.2f} | {ok[name]}/40 | {with_stability[name]}/40 |")
     load = " ".join(f"{x:.1f}" for x in __import__("os").getloadavg())
     lines.append(f"\ntarget: bending < 5 s ({'met' if times['bending'] < 5.0 else 'NOT met'} in wall time, "
                  f"{'met' if cpu['bending'] < 5.0 else 'NOT met'} in CPU time); repeats {args.repeats}, medians; "
-                 f"load average {load} on {__import__('os').cpu_count()} cores")
+                 f"load average {load} on {__import__('os').cpu_count()} cores; OPENBLAS_NUM_THREADS = "
+                 f"{__import__('os').environ.get('OPENBLAS_NUM_THREADS', 'unset')}")
     text = "\n".join(lines)
     print(text)
     if args.out:

@@ -1,11 +1,13 @@
 """Benchmark of issue 16: a 40-step detachment sequence with bending (target < 5 s).
 
 1. The analysis of one equilibrium (``femcapsule.energy.analyse``: E, G and the stability from the
-   polished Ritz problem) of the default red cell with kappa = 2e-19 J and without bending, with
-   the Ritz Hessian of the Lagrangian as it is (:meth:`femcapsule.ritz.RitzProblem.lagrangian_hessian`:
-   one batched gradient pass, cap and free unknowns perturbed in pairs) against the previous one
-   (``per_output_hessian`` below: every unknown perturbed alone, the gradient of E and of each
-   constraint by its own adjoint pass), interleaved, as a ratio; both must give the same stability.
+   polished Ritz problem) of the default red cell with kappa = 2e-19 J and without bending, as it
+   is (the Ritz Hessian of the Lagrangian by :meth:`femcapsule.ritz.RitzProblem.lagrangian_hessian`:
+   one batched gradient pass, cap and free unknowns perturbed in pairs; BLAS on one thread,
+   ``energy.one_blas_thread``) against the previous code (``per_output_hessian`` below: every
+   unknown perturbed alone, the gradient of E and of each constraint by its own adjoint pass; BLAS
+   on its threads) and against the previous Hessian on one BLAS thread, interleaved, as a ratio;
+   all must give the same stability.
 2. The default red cell with kappa = 2e-19 J, Dc 3.5 -> 1.5 um in 40 steps (``femcapsule.sequences
    .sequence``: the bending FE family followed by pseudo-arclength, fe/bending_paths.py, every step
    refined to the FE accuracy with its energy release rate, and every equilibrium analysed), side
@@ -59,40 +61,43 @@ def per_output_hessian(problem, u, multipliers):
 
 
 def analysis_table(repeats: int) -> str:
-    """Markdown rows: energy.analyse of one equilibrium with and without bending, the Hessian as it
-    is against ``per_output_hessian``, CPU medians, and the stability each gives."""
+    """Markdown rows: energy.analyse of one equilibrium with and without bending, CPU medians, as it
+    is against the previous code (``per_output_hessian``, BLAS on as many threads as it has) and
+    against the previous Hessian alone (one BLAS thread, as now), and the stability each gives."""
+    import contextlib
+
     from femcapsule import Scene, energy, ritz, solve
 
-    batched = ritz.RitzProblem.lagrangian_hessian
+    batched, limit = ritz.RitzProblem.lagrangian_hessian, energy.one_blas_thread
     equilibria = {"kappa 2e-19 J": solve(Scene.default().replace(bending_modulus=2e-19), method="fe",
                                          analyse=False).primary,
                   "no bending": solve(Scene.default(), method="fe", analyse=False).primary}
+    variants = {"previous": (per_output_hessian, contextlib.nullcontext),
+                "previous Hessian": (per_output_hessian, limit), "now": (batched, limit)}
     found = {}
 
-    def run(eq, key, hessian):
+    def run(eq, key, hessian, threads):
         def go():
-            ritz.RitzProblem.lagrangian_hessian = hessian
+            ritz.RitzProblem.lagrangian_hessian, energy.one_blas_thread = hessian, threads
             try:
                 found[key] = energy.analyse(eq).stability
             finally:
-                ritz.RitzProblem.lagrangian_hessian = batched
+                ritz.RitzProblem.lagrangian_hessian, energy.one_blas_thread = batched, limit
         return go
 
-    cases = {}
-    for name, eq in equilibria.items():
-        cases[(name, "before")] = run(eq, (name, "before"), per_output_hessian)
-        cases[(name, "after")] = run(eq, (name, "after"), batched)
+    cases = {(name, v): run(eq, (name, v), *variants[v]) for name, eq in equilibria.items() for v in variants}
     for go in cases.values():
         go()                                                   # warm-up: caches of the bases
     _, cpu = interleaved(cases, repeats)
-    lines = ["| analysis of one equilibrium (energy.analyse, default red cell) | previous Hessian, median CPU ms | "
-             "batched Hessian, median CPU ms | ratio | stability (index, smallest: previous / batched) |",
-             "|---|---|---|---|---|"]
+    lines = ["| analysis of one equilibrium (energy.analyse, default red cell), median CPU ms | previous: "
+             "per-output Hessian, BLAS threads as loaded | previous Hessian, one BLAS thread | now: batched "
+             "Hessian, one BLAS thread | ratio previous / now | stability (index, smallest: previous / now) |",
+             "|---|---|---|---|---|---|"]
     for name in equilibria:
-        a, b = found[(name, "before")], found[(name, "after")]
-        lines.append(f"| {name} (degree {b.degree}) | {1e3 * cpu[(name, 'before')]:.1f} | {1e3 * cpu[(name, 'after')]:.1f} | "
-                     f"{cpu[(name, 'before')] / cpu[(name, 'after')]:.1f} | {a.index}, {a.smallest:.6g} / "
-                     f"{b.index}, {b.smallest:.6g} |")
+        a, b = found[(name, "previous")], found[(name, "now")]
+        ms = [1e3 * cpu[(name, v)] for v in variants]
+        lines.append(f"| {name} (degree {b.degree}) | {ms[0]:.1f} | {ms[1]:.1f} | {ms[2]:.1f} | {ms[0] / ms[2]:.1f} | "
+                     f"{a.index}, {a.smallest:.6g} / {b.index}, {b.smallest:.6g} |")
     return "\n".join(lines)
 
 

@@ -135,8 +135,36 @@ def analyse(eq: Equilibrium) -> Analysis:
     smallest eigenvalue, relative to the largest, is below MARGINAL in magnitude. Axisymmetric
     perturbations only (the model's).
     """
-    with np.errstate(all="ignore"):   # a failed trial is non-finite, and told by the checks below
+    with np.errstate(all="ignore"), one_blas_thread():   # a failed trial is non-finite: told by the checks below
         return _analyse(eq)
+
+
+_BLAS = []        # the threadpoolctl controller of the loaded BLAS libraries, made on first use
+
+
+def one_blas_thread():
+    """A context in which the BLAS and LAPACK of numpy and scipy run on one thread (threadpoolctl;
+    a null context where it is not installed). The analysis' matrices are small (a few hundred
+    unknowns): on 2 cores OpenBLAS' second thread only spins, and on a machine loaded by other jobs
+    it costs 15 to 30 times the CPU time of the analysis of a bending equilibrium (observed
+    0.84 s against 29 ms, benchmarks/bending_sequence.md). The limit is process-wide while it
+    lasts (threadpoolctl's; other Python threads' BLAS calls run on one thread meanwhile) and
+    restored on exit. The controller is made once, after scipy.linalg is loaded, so that scipy's
+    own OpenBLAS is limited too (about 10 ms; entering the context about 15 us)."""
+    import contextlib
+
+    if not _BLAS:
+        try:
+            import scipy.linalg  # noqa: F401  (its BLAS must be loaded to be found)
+            from threadpoolctl import ThreadpoolController
+        except ImportError:
+            _BLAS.append(None)
+        else:
+            _BLAS.append(ThreadpoolController())
+    controller = _BLAS[0]
+    if controller is None:
+        return contextlib.nullcontext()
+    return controller.limit(limits=1, user_api="blas")
 
 
 def _analyse(eq: Equilibrium) -> Analysis:

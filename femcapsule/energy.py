@@ -25,6 +25,9 @@ With bending (kappa > 0) the Ritz problem is :class:`femcapsule.bending_ritz.Ben
 BENDING_DEGREES and accepted only at the method's P_c; the second variation is taken at fixed wall
 positions, a complement of the two slides that are its null directions with bending (docs/model.md,
 section 13, "With bending").
+
+Cost: 5 to 25 ms per equilibrium (docs/performance.md); :func:`analyse` runs BLAS on one thread
+(:func:`one_blas_thread`), since its small matrices gain nothing from more.
 """
 
 from __future__ import annotations

@@ -170,3 +170,25 @@ def test_high_tension_end_is_stable():
     """The contact nearest 2 Rp (highest tension at the rim of the red cell family) is stable."""
     eq = solve(FLUID.replace(contact_diameter=3.5)).primary
     assert energy.stability(eq).stable is True
+
+
+def test_analysis_runs_blas_on_one_thread_and_restores_it(monkeypatch):
+    """energy.analyse limits BLAS to one thread while it runs (energy.one_blas_thread: its small
+    matrices only pay for more) and restores the previous count afterwards."""
+    threadpoolctl = pytest.importorskip("threadpoolctl", reason="threadpoolctl (a dependency) is not installed")
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+
+    eq = solve(FLUID.replace(contact_diameter=2.0), analyse=False).primary
+    before, seen = blas_threads(), []
+    spectrum = ritz.reduced_spectrum
+
+    def recording(*args, **kwargs):
+        seen.append(blas_threads())
+        return spectrum(*args, **kwargs)
+
+    monkeypatch.setattr(ritz, "reduced_spectrum", recording)
+    assert energy.analyse(eq).stability.stable
+    assert seen and all(counts and set(counts) == {1} for counts in seen)
+    assert blas_threads() == before

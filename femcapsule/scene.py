@@ -196,7 +196,7 @@ class SolverSettings:
     cap: str = "free"
     tolerance: float | None = None  # None: each method's own default
     variant: str = "full"
-    # false skips the energy/stability analysis (~15-80 ms per equilibrium): for large sweeps
+    # false skips the energy/stability analysis (~5-25 ms of CPU time per equilibrium): for large sweeps
     stability: bool = True
 
 

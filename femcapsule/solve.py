@@ -142,7 +142,7 @@ def solve(scene: Scene, method: str | None = None, *, start: Equilibrium | None 
         its own starts, for methods that can (``REGISTRY[name].takes_start``); ignored otherwise.
     analyse : bool, optional
         Give every equilibrium its energy, energy release rate and stability
-        (:func:`femcapsule.energy.annotate`, ~10-80 ms each); then the primary is the stable
+        (:func:`femcapsule.energy.annotate`, ~5-25 ms each of CPU time); then the primary is the stable
         equilibrium of lowest energy (``Result.primary_rule``), else the one with the smallest
         free area. False: no analysis, smallest free area first (for loops that only compare).
         Default: the scene's ``[solver] stability`` (true unless the scene says false).

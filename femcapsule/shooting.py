@@ -406,7 +406,13 @@ def _follow(problem: Problem, shooter: Shooter, eq: Equilibrium, family: int, fl
                     physics = families.classify_end(points, target, parameter, stalled_at=points[-1][0],
                                                     rp_um=problem.pipette_radius_um)
                     if physics is not None:
-                        return "infeasible", families.labelled(physics, origin)
+                        # say that the end was extrapolated, not located, and why (a longer time
+                        # limit or more iterations locate it)
+                        ran_out = ("time limit" if isinstance(branch.end.cause, DeadlinePassed)
+                                   else "max_iterations")
+                        note = (f"extrapolated, not located: the {ran_out} was reached while multiple shooting "
+                                f"followed the family to its end; {origin}")
+                        return "infeasible", families.labelled(physics, note)
         except (TrialFailed, IterationsExhausted, np.linalg.LinAlgError) as exc:
             return "failed", NotConverged(f"shooting: the {name} continuation of the {origin} cannot start ({exc})",
                                           history)

@@ -191,6 +191,10 @@ def test_tension_vanishes_before_strong_shear():
         shooting.solve(Problem(mu=40.0, **RED_CELL))
     end = info.value.family_end
     assert end.kind == "pipette_tension_vanishes" and 2.6 < end.at < 3.3
+    # within the default 15 s the multiple-shooting stretch (mu 2.23 -> 3.03) may not finish: then
+    # the end is extrapolated and the message says so; else it is the located end (FE: 3.0337685)
+    if "extrapolated, not located: the time limit was reached" not in end.message:
+        assert end.at == pytest.approx(3.0337685, rel=1e-5), end.message
 
 
 def test_lost_seal_is_cannot_seal():

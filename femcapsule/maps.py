@@ -26,7 +26,6 @@ with :func:`femcapsule.cmc.contact_folds`).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -163,45 +162,26 @@ def _follow_fluid(scene, param, seed, seed_value, bounds, grid, index) -> Family
 
 
 def _follow_fe(scene, param, seed, seed_value, bounds, grid, index, progress=None) -> Family:
+    """A family of the FE model without bending (:mod:`femcapsule.fe.paths`)."""
     from .fe import paths
 
     fam_path = paths.follow(scene_at(scene, param, seed_value), param, seed, bounds, targets=grid, progress=progress)
-    fam = Family(index)
-    items = [(p.s, "grid", p) for p in fam_path.outputs] + [(e.point.s, e.kind, e.point) for e in fam_path.events]
-    items += [(e.point.s, e.kind, e.point) for e in fam_path.ends
-              if not any(e is x for x in fam_path.events)]
-    folds = {id(e.point): e for e in fam_path.events if e.kind == families.FOLD}
-    for _, kind, point in sorted(items, key=lambda t: t[0]):
-        if kind in ("stalled", "max_steps"):
-            fam.events.append(event_record(kind, point.lam, param, "the continuation could not go on here"))
-            continue
-        if kind == families.FOLD:
-            value, error = paths.refine_fold(fam_path, folds[id(point)])
-            note = f"located on P2/128, estimated error {error:.1e} {param.unit}" if error is not None else ""
-            fam.events.append(event_record(kind, value, param, note))
-            fam.events[-1]["coarse_value"] = float(point.lam)
-        elif kind != "grid":
-            fam.events.append(event_record(kind, point.lam, param))
-        if kind in ("grid", families.FOLD):
-            try:
-                eq = paths.polish(fam_path.path, point)
-            except (InfeasibleGeometry, NotConverged):
-                eq = fam_path.path.equilibrium(point)
-            fam.points.append(MapPoint(float(point.lam), kind, eq))
-    fam.curve = []
-    for p in fam_path.points:
-        e = fam_path.path.equilibrium(p)
-        fam.curve.append((p.lam, e.internal_pressure_ratio, e.length, e.contact_angle, e.rim_tension))
-    return fam
+    return _family(fam_path, paths, "P2/128", param, bounds, index)
 
 
 def _follow_bending(scene, param, seed, seed_value, bounds, grid, index, progress=None) -> Family:
-    """A family with bending (:mod:`femcapsule.fe.bending_paths`): its grid equilibria and folds
-    refined to the FE accuracy (:func:`bending_paths.polish`), its events named as without bending."""
+    """A family with bending (:mod:`femcapsule.fe.bending_paths`)."""
     from .fe import bending_paths
 
     fam_path = bending_paths.follow(scene_at(scene, param, seed_value), param, seed, bounds, targets=grid,
                                     progress=progress)
+    return _family(fam_path, bending_paths, f"P2/{2 * bending_paths.ELEMENTS}", param, bounds, index)
+
+
+def _family(fam_path, adapter, fine_mesh: str, param, bounds, index) -> Family:
+    """The Family of an FE family path: its grid equilibria and folds refined to the FE accuracy
+    (``adapter.polish``; folds re-located by ``adapter.refine_fold`` on ``fine_mesh``), its events
+    named by :mod:`femcapsule.families` (the same for every adapter)."""
     fam = Family(index)
     items = [(p.s, "grid", p) for p in fam_path.outputs] + [(e.point.s, e.kind, e.point) for e in fam_path.events]
     items += [(e.point.s, e.kind, e.point) for e in fam_path.ends if not any(e is x for x in fam_path.events)]
@@ -210,22 +190,23 @@ def _follow_bending(scene, param, seed, seed_value, bounds, grid, index, progres
             fam.events.append(event_record(kind, point.lam, param, "the continuation could not go on here"))
             continue
         if kind == "range_end" and param.key == "capsule.bending_modulus" and point.lam < max(bounds) * (1 - 1e-9):
-            floor = bending_paths.KAPPA_FLOOR_FRACTION
+            from .fe.bending_paths import KAPPA_FLOOR_FRACTION as floor
+
             fam.events.append(event_record(kind, point.lam, param, f"followed down to {floor:g} of the range's top: "
                                            f"the layers are not resolved below; kappa = 0 is the model without bending"))
             continue
         if kind == families.FOLD:
             fold = next(e for e in fam_path.events if e.point is point)
-            value, error = bending_paths.refine_fold(fam_path, fold)
-            note = (f"located on P2/{2 * bending_paths.ELEMENTS}, estimated error {error:.1e} {param.unit}"
-                    if error is not None else "located on the continuation mesh only")
+            value, error = adapter.refine_fold(fam_path, fold)
+            note = (f"located on {fine_mesh}, estimated error {error:.1e} {param.unit}" if error is not None
+                    else "located on the continuation mesh only")
             fam.events.append(event_record(kind, value, param, note))
             fam.events[-1]["coarse_value"] = float(point.lam)
         elif kind != "grid":
             fam.events.append(event_record(kind, point.lam, param))
         if kind in ("grid", families.FOLD):
             try:
-                eq = bending_paths.polish(fam_path.path, point)
+                eq = adapter.polish(fam_path.path, point)
             except (InfeasibleGeometry, NotConverged):
                 eq = fam_path.path.equilibrium(point)
             fam.points.append(MapPoint(float(point.lam), kind, eq))

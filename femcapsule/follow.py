@@ -159,12 +159,13 @@ class ScenePath:
 ENDS_REACH = 4.0
 
 
-def annotate_steps(steps) -> list:
+def annotate_steps(steps, enabled: bool = True) -> list:
     """Give the equilibrium of every ok step its energy, energy release rate and stability
-    (:func:`femcapsule.energy.annotate`; once per equilibrium); returns ``steps``."""
+    (:func:`femcapsule.energy.annotate`; once per equilibrium); returns ``steps``. ``enabled``
+    False (a scene's ``[solver] stability = false``) leaves them as they are."""
     from .energy import annotate
 
-    for step in steps:
+    for step in steps if enabled else ():
         if step.ok and step.equilibrium.stability is None:
             annotate(step.equilibrium)
     return steps

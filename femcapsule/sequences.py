@@ -191,10 +191,11 @@ def sequence(scene: Scene, contact_diameters, method: str | None = None, *, suct
             and after_end in ("stop", "restart")):
         # with shear: the family followed by pseudo-arclength, its folds and ends located (femcapsule.detachment)
         steps, events = follow_sequence(scene, diameters, after_end=after_end, options=options, progress=progress)
-        return SequenceResult(scene=scene, method=chosen, steps=annotate_steps(steps), events=events)
+        steps = annotate_steps(steps, scene.solver.stability)
+        return SequenceResult(scene=scene, method=chosen, steps=steps, events=events)
     follower = Follower(ScenePath(scene, diameters, suctions), chosen, options, max_jump=max_jump,
                          resolution=resolution, after_end=after_end)
-    steps = annotate_steps(follower.run())
+    steps = annotate_steps(follower.run(), scene.solver.stability)
     return SequenceResult(scene=scene, method=chosen, steps=steps, events=follower.events)
 
 
@@ -320,7 +321,7 @@ def suction_sweep(scene: Scene, suctions, variants=VARIANTS, method: str | None 
             continue
         follower = Follower(ScenePath(base, dc, [values[i] for i in order]), chosen, opts,
                              max_jump=max_jump, resolution=resolution)
-        followed = annotate_steps(follower.run(backward=True))
+        followed = annotate_steps(follower.run(backward=True), scene.solver.stability)
         steps = [None] * len(values)
         for j, i in enumerate(order):
             steps[i] = followed[j]

@@ -170,3 +170,16 @@ def test_suction_sweep_full_tends_to_fluid_at_high_suction():
     for s in full:  # each is the fresh FE solution at its suction
         fresh = solve(scene.replace(suction=s.suction), method="fe").primary
         assert abs(fresh.internal_pressure_ratio - s.equilibrium.internal_pressure_ratio) < 1e-8
+
+
+def test_sequence_without_stability_has_the_same_steps_unanalysed():
+    """``[solver] stability = false`` skips only the analysis: the same equilibria, bit for bit,
+    and no energy or stability on them (with the default they have both)."""
+    base = fluid()
+    bare = base.replace(solver={"method": "auto", "stability": False})
+    with_analysis, without = (sequence(s, [3.0, 2.5, 2.0]) for s in (base, bare))
+    assert [s.ok for s in without.steps] == [s.ok for s in with_analysis.steps] == [True] * 3
+    for a, b in zip(with_analysis.steps, without.steps):
+        assert b.equilibrium.internal_pressure_ratio == a.equilibrium.internal_pressure_ratio
+        assert a.equilibrium.stability is not None and a.equilibrium.energy is not None
+        assert b.equilibrium.stability is None and b.equilibrium.energy is None

@@ -265,13 +265,13 @@ def _segment_progress(path: BendingPath, outer):
     return progress
 
 
-def _one_way(scene, param, path, u0, lam0, way, bounds, targets, progress, max_steps):
+def _one_way(scene, param, path, u0, lam0, way, bounds, targets, progress, max_steps, max_step=0.3):
     """The branch from (u0, lam0) in direction ``way`` as a list of segments [(path, Branch)]."""
     segments = []
     s0, regrades = 0.0, 0
     for _ in range(MAX_SEGMENTS):
         branch = arclength.continue_family(path, u0, lam0, direction=way, bounds=bounds, targets=targets,
-                                           first_step=0.05, max_step=0.3, min_step=1e-6, max_steps=max_steps,
+                                           first_step=min(0.05, max_step), max_step=max_step, min_step=1e-6, max_steps=max_steps,
                                            progress=_segment_progress(path, progress))
         for item in {id(p): p for p in list(branch.points) + [e.point for e in branch.events]
                      + [p for _, p in branch.outputs] + ([branch.end.point] if branch.end else [])}.values():
@@ -301,11 +301,13 @@ def _one_way(scene, param, path, u0, lam0, way, bounds, targets, progress, max_s
 
 
 def follow(scene, param: Parameter, start, bounds, *, direction: float = 0.0, targets=(), elements: int = ELEMENTS,
-           progress=None, max_steps: int = 400) -> BendingFamily:
+           progress=None, max_steps: int = 400, max_step: float = 0.3) -> BendingFamily:
     """The bending family of ``start`` (an FE bending Equilibrium of ``scene``) in ``param`` within
     ``bounds`` (canonical units), as :func:`femcapsule.fe.paths.follow`: ``direction`` > 0 only
     towards larger values, < 0 smaller, 0 both ways; ``targets`` the values whose equilibria are
-    wanted (every passage). Folds and ends are located events; the mesh is re-graded along it."""
+    wanted (every passage). Folds and ends are located events; the mesh is re-graded along it.
+    ``max_step`` bounds the arclength step (observed metric): smaller for points closely spaced
+    through a fold (a target crossed twice within one step is not output)."""
     lo, hi = min(bounds), max(bounds)
     if param.key == "capsule.bending_modulus":
         lo = max(lo, KAPPA_FLOOR_FRACTION * hi)
@@ -315,7 +317,8 @@ def follow(scene, param: Parameter, start, bounds, *, direction: float = 0.0, ta
     result = BendingFamily(path)
     outputs, ends = [], []
     for way in ways:
-        segments, regrades = _one_way(scene, param, path, u0, lam0, way, (lo, hi), targets, progress, max_steps)
+        segments, regrades = _one_way(scene, param, path, u0, lam0, way, (lo, hi), targets, progress, max_steps,
+                                      max_step)
         result.regrades += regrades
         pts = [p for _, b in segments for p in b.points]
         evs = [e for _, b in segments for e in b.events]

@@ -98,7 +98,7 @@ def test_red_cell_family_turns_at_a_fold_and_returns_on_the_other_branch_of_the_
     got = [bp.polish(fam.path, p, release=False) for p in passes]
     want = sorted(direct, key=lambda e: e.internal_pressure_ratio)
     for g, w in zip(got, want):
-        # the second passage is the direct solve's other equilibrium (observed 1e-9 relative)
+        # the second passage is the direct solve's other equilibrium (observed 2e-8 and 1e-9 relative)
         assert g.problem == w.problem
         assert abs(g.internal_pressure_ratio - w.internal_pressure_ratio) <= 1e-6 * w.internal_pressure_ratio
     assert got[1].internal_pressure_ratio - got[0].internal_pressure_ratio > 2.0           # 3.589 and 5.914
@@ -122,9 +122,10 @@ def test_red_cell_index_is_0_before_the_fold_and_1_after_it(red):
 def test_red_cell_eigenvalue_through_zero_at_the_fold(red):
     """The eigenvalue that changes sign, followed by its eigenvector from the far unstable point
     (largest metric overlap with the previous point's), is positive before the fold, negative
-    after, grows in magnitude away from it, and is linear in the arclength: mu / (s - s_fold) the
-    same to 25 % (observed -11.3 .. -13.7), its zero by linear interpolation at s_fold to 0.01
-    (observed 1e-3; the nearest points are 0.03 and 0.05 away)."""
+    after and grows in magnitude away from it; a quadratic in the arclength s fits it to 2 % of its
+    largest value (observed 0.6 %) and has its zero at s_fold to 0.005 (observed 3e-4; the nearest
+    points are 0.03 and 0.05 away), with the slope there negative (observed -12.0 per unit s): it
+    crosses zero transversally where the FE family turns."""
     _, fold, _, analysed = red
     tracked, previous = [], None
     for p, _, _, (values, vectors, metric) in reversed(analysed):
@@ -143,19 +144,20 @@ def test_red_cell_eigenvalue_through_zero_at_the_fold(red):
     for side in (ds < 0, ds > 0):
         order = np.argsort(np.abs(ds[side]))
         assert np.all(np.diff(np.abs(mu[side][order])) > 0)
-    slopes = mu / ds
-    assert np.max(slopes) / np.min(slopes) < 1.25, slopes
-    i = int(np.argmax(ds[ds < 0]))                                   # nearest before, then nearest after
-    j = int(np.sum(ds < 0))
-    zero = ds[i] - mu[i] * (ds[j] - ds[i]) / (mu[j] - mu[i])
-    assert abs(zero) < 0.01, zero
+    fit = np.polyfit(ds, mu, 2)
+    assert np.max(np.abs(np.polyval(fit, ds) - mu)) < 0.02 * np.max(np.abs(mu))
+    roots = np.roots(fit).real
+    zero = roots[np.argmin(np.abs(roots))]
+    assert abs(zero) < 0.005, zero
+    assert np.polyval(np.polyder(fit), zero) < 0
 
 
 @pytest.mark.slow
 def test_red_cell_stable_branch_is_lower_in_energy_and_the_gaps_are_those_of_a_quadratic_fold(red):
     """At the same contact the stable branch has the lower E (FE quadrature; the Ritz E agrees to
-    1e-7); E_unstable - E_stable grows like delta^(3/2) and G_stable - G_unstable like delta^(1/2)
-    (delta = Dc - Dc_fold): the exponents to 0.1 (observed 1.51 and 0.50)."""
+    1e-7, observed 1.5e-9 relative); E_unstable - E_stable grows like delta^(3/2) and G_unstable -
+    G_stable (Ritz envelope derivative) like delta^(1/2) (delta = Dc - Dc_fold): the exponents to
+    0.1 (observed 1.51 and 0.52)."""
     _, fold, _, analysed = red
     by_target = {t: sorted(((p.s, eq, an) for p, eq, an, _ in analysed if p.lam == t), key=lambda x: x[0])
                  for t in RED_TARGETS}
@@ -164,10 +166,11 @@ def test_red_cell_stable_branch_is_lower_in_energy_and_the_gaps_are_those_of_a_q
         (_, stable, an_s), (_, unstable, an_u) = by_target[t]
         assert stable.problem == unstable.problem and stable.energy < unstable.energy
         for eq, an in ((stable, an_s), (unstable, an_u)):
-            assert an.energy == pytest.approx(eq.energy, abs=1e-7 * abs(eq.energy))          # observed 2e-9
+            assert an.energy == pytest.approx(eq.energy, abs=1e-7 * abs(eq.energy))
         assert an_u.energy - an_s.energy > 0
         e_gaps.append(unstable.energy - stable.energy)
-        g_gaps.append(an_s.release_rate - an_u.release_rate)
+        g_gaps.append(an_u.release_rate - an_s.release_rate)
+    assert all(g > 0 for g in g_gaps)                                                     # 0.80, 1.63
     deltas = [t - fold.lam for t in RED_TARGETS]
     assert _gap_exponent(deltas, e_gaps)[0] == pytest.approx(1.5, abs=0.1)
     assert _gap_exponent(deltas, g_gaps)[0] == pytest.approx(0.5, abs=0.1)
@@ -228,7 +231,7 @@ def test_red_cell_exit_does_not_flatten_at_its_fold(red):
 
 def test_fig1_gaps_between_the_branches_are_those_of_the_slide(fig1):
     """E_before - E_after grows like delta^(5/2) and G_before - G_after like delta^(3/2) (observed
-    2.53, 2.62 and 1.54, 1.66): the family turns along the slide, the branches' G meet with a common
+    2.55, 2.63 and 1.55, 1.67): the family turns along the slide, the branches' G meet with a common
     tangent (a generic fold: 3/2 and 1/2, as on the red cell). The returning branch has the lower E
     (as without bending, docs/model.md section 13)."""
     _, _, pairs = fig1

@@ -13,6 +13,8 @@ alone:
   that changes sign (followed by its eigenvector) falls linearly in arclength to zero where the FE
   family turns; the stable branch has the lower energy, the gaps in E and G between the branches
   grow like delta^(3/2) and delta^(1/2) (delta the distance from the fold): a quadratic fold;
+  likewise the index changes by one at every fold of the fluid red cell at 2e-19 J and of the red
+  cell with shear at 2e-20 J (two folds);
 - the Fig. 1 cell, kappa = 2e-20 J (its fold at 4.2449 um): not a generic fold -- the FE tangent
   at the fold is the slide of the membrane through the pipette mouth (only a_t moves), which
   solves the linearised equations where the exit's curvature gradient (and its shear resultant Q)
@@ -261,3 +263,34 @@ def test_fig1_no_eigenvalue_changes_sign_at_the_slide_fold(fig1):
         assert np.all(values > 0)
         spectra.append(values)
     np.testing.assert_allclose(spectra[0], spectra[1], rtol=1e-3)
+
+
+# ---- more generic folds: a stiffer fluid membrane, and with shear a pair of folds ----------------
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shear, kappa, folds, bounds", [(0.0, 2e-19, (1.3164,), (1.25, 1.47)),
+                                                          (None, 2e-20, (1.2068, 1.2072), (1.15, 1.47))])
+def test_index_changes_by_one_at_each_fold(shear, kappa, folds, bounds):
+    """The red cell, fluid at 2e-19 J (one fold, 1.3164 um) and with its shear modulus (6e-3 mN/m)
+    at 2e-20 J (two folds 4e-4 um apart, an S of the family): the index at the family point nearest
+    each fold on either side (0.02 in arclength or more from any fold) is 0 before the first fold
+    and changes by one at every fold (0, 1 / 0, 1, 0), decided, with the Ritz P_c the FE's to 1e-5
+    (observed 4e-6 with shear)."""
+    scene = Scene.default().replace(contact_diameter=1.46, bending_modulus=kappa)
+    if shear is not None:
+        scene = scene.replace(shear_modulus=shear)
+    start = min(solve(scene, method="fe", analyse=False).solutions, key=lambda e: e.internal_pressure_ratio)
+    fam = bp.follow(scene, parameter("contact.diameter"), start, bounds, direction=-1.0, max_step=0.05)
+    located = [e.point for e in fam.events if e.kind == "fold"]
+    assert [round(p.lam, 4) for p in located] == list(folds)
+    edges = [-math.inf] + [p.s for p in located] + [math.inf]
+    indices = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        inside = [p for p in fam.points if lo + 0.02 < p.s < hi - 0.02 and p.s > edges[1] - 0.15 and p.s < edges[-2] + 0.15]
+        assert inside, (lo, hi)
+        # nearest the fold that bounds the interval (the first interval: its upper fold; else its lower)
+        point = min(inside, key=lambda p: abs(p.s - (hi if lo == -math.inf else lo)))
+        an = energy.analyse(bp.polish(fam.path, point, release=False))
+        assert abs(an.stability.smallest) > 1e3 * energy.MARGINAL and an.stability.pressure_error < 1e-5
+        indices.append(an.stability.index)
+    assert indices == [k % 2 for k in range(len(folds) + 1)], indices

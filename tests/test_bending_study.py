@@ -187,3 +187,15 @@ def test_the_page_quotes_the_table():
             f"index {r['stability_index']}, E = {float(r['energy_fJ']):.3f} fJ)") in " ".join(text.split())
     assert (f"w = {w_other:.3f} mJ/m^2 (P_c = {pc_other:.3f}, index {r['other_stability_indices']}, "
             f"E = {e_other:.3f} fJ)") in " ".join(text.split())
+
+
+def test_two_starts_reaching_one_equilibrium_give_it_once_with_a_warning():
+    """At 200 dyn/cm^2, Dc 1.5 um both equilibria without bending continue in kappa to P_c 2.48822
+    (test above): the solver returns that equilibrium once, saying that a start's family was not
+    followed to the target (not as two equilibria)."""
+    scene = Scene.default().replace(bending_modulus=KAPPA_J, suction=20.0, contact_diameter=1.5)
+    eqs = bs.solve(scene.problem())
+    assert len(eqs) == 1
+    assert eqs[0].internal_pressure_ratio == pytest.approx(2.48822, rel=1e-5)
+    assert any("2 equilibria without bending were continued in kappa, 1 of them to an equilibrium already found"
+               in w for w in eqs[0].info.warnings)

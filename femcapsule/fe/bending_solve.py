@@ -492,6 +492,8 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
 
     if cap != "free":
         raise ValueError("the bending model solves the cap as a free membrane (cap = \"free\")")
+    from . import _distinct
+
     plain = replace(problem, kappa=0.0)
     if initial is not None:
         initial = [e for e in (initial if isinstance(initial, (list, tuple)) else [initial]) if e.bending is None]
@@ -523,8 +525,19 @@ def solve(problem: Problem, *, order: int = 2, elements: int = 64, cap: str = "f
     if not results:
         infeasible = [f for f in failures if isinstance(f, InfeasibleGeometry)]
         raise (infeasible or failures)[0]
-    results.sort(key=lambda e: e.free_area)
-    return results
+    distinct = _distinct(results)
+    if len(distinct) < len(results):
+        # two starts reached one equilibrium (seen at 200 dyn/cm^2, Dc 1.5 um on the red cell: the
+        # stable and the index-1 equilibrium without bending both end at P_c 2.48822): the index-1
+        # start's continuation left its family or that family ends before the target kappa; which of
+        # the two is not established, so the result says so instead of counting it twice
+        for eq in distinct:
+            eq.info.warnings.append(
+                f"bending FE: {len(results)} equilibria without bending were continued in kappa, "
+                f"{len(results) - len(distinct)} of them to an equilibrium already found (the family of "
+                "the other may end before this kappa, or its continuation left it: not established)")
+    distinct.sort(key=lambda e: e.free_area)
+    return distinct
 
 
 # On a failure at the order asked for, try once at the next order. Seen at 25 dyn/cm^2, Dc 2.25 um

@@ -67,13 +67,15 @@ def test_rows_agree_with_the_independent_collocation_solver(suction, contact):
     the largest difference w_YD - w): w, the Young-Dupre value and tau_c to 1e-5 (FE at its default
     accuracy 1e-6), and where the scene has several equilibria, bvp's primary by the same rule (stable,
     lowest energy: the stability analysis of bvp's equilibria) and the others' w and stability index.
-    4 to 135 s each as observed under load (bvp's own solve; the analysis only where there are several)."""
+    2 to 25 s each at low load (bvp's own solve; the analysis only where there are several)."""
     r = next(r for r in solved() if float(r["suction_Pa"]) == suction and float(r["contact_diameter_um"]) == contact)
     scene = Scene.default().replace(bending_modulus=KAPPA_J, suction=float(r["suction_Pa"]),
                                     contact_diameter=float(r["contact_diameter_um"]))
     several = int(r["equilibria"]) > 1
-    # a generous time limit: under load the default 60 s once dropped the first family
-    result = solve(scene, "bvp", analyse=several, time_limit=600.0)
+    # a generous time limit: under load the default 60 s once dropped the first family; collocation
+    # at tol 1e-6 agrees with the rows to 6e-7 (well inside the 1e-5 asked) in a third to a tenth of
+    # the time at 1e-8 (23 s instead of 80 s at 5 Pa)
+    result = solve(scene, "bvp", analyse=several, time_limit=600.0, tol=1e-6)
     d = result.primary.to_dict()
     if several:
         assert result.primary_rule == r["primary_rule"] == "stable equilibrium of lowest energy"
